@@ -1,0 +1,1 @@
+"""Shared flax building blocks."""
