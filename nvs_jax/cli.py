@@ -1,0 +1,96 @@
+"""The ``nvs-jax`` command.
+
+    nvs-jax generate FAMILY OUT [--size N] [--seed N] [--scenes N] [--views N] [--object NAME]
+    nvs-jax inspect DATASET [--split S] [--out SHEET.png]
+
+and, from `nvs_jax.commands` when present, train / evaluate / render / report. Errors a user can act on
+(bad arguments, a corrupt dataset file) print one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+
+def _generate(args) -> int:
+    from nvs_jax.data import generate
+
+    out = generate(args.family, args.out, size=args.size, seed=args.seed, scenes=args.scenes, views=args.views,
+                   object_name=args.object, progress=not args.quiet)
+    print(f"dataset ready: {out}")
+    return 0
+
+
+def _inspect(args) -> int:
+    from nvs_jax.data import load_dataset
+    from nvs_jax.data.dataset import read_json
+    from nvs_jax.data.sheets import contact_sheet, summary
+
+    root = Path(args.dataset)
+    splits = [args.split]
+    if args.split is None:
+        meta_path = root / "meta.json"
+        splits = read_json(meta_path).get("splits", ["train"]) if meta_path.exists() else ["train"]
+    report = {}
+    for split in splits:
+        ds = load_dataset(root, split)
+        report[split] = summary(ds)
+    print(json.dumps(report, indent=1))
+    first = load_dataset(root, splits[0])
+    sheet = Path(args.out) if args.out else root / f"contact_sheet_{splits[0]}.png"
+    contact_sheet(first, sheet)
+    print(f"contact sheet: {sheet}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nvs-jax", description="Novel-view synthesis in JAX: data, training, "
+                                     "evaluation and reports for DeepVoxels, SynSin and RGBD-GAN.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    g = sub.add_parser("generate", help="render a synthetic dataset (object, room or category)")
+    g.add_argument("family", choices=["object", "room", "category"])
+    g.add_argument("out", help="output directory (created; an interrupted run resumes)")
+    g.add_argument("--size", type=int, default=64, help="image side in pixels (default 64)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--scenes", type=int, default=None, help="rooms (room) or instances (category)")
+    g.add_argument("--views", type=int, default=None,
+                   help="object: training views; room: image pairs per room")
+    g.add_argument("--object", default=None, help="object family: which object (cube, sphere, vase, chair, "
+                   "pedestal, mug)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.set_defaults(func=_generate)
+
+    i = sub.add_parser("inspect", help="summarise a dataset and write a contact sheet")
+    i.add_argument("dataset")
+    i.add_argument("--split", default=None, help="one split (default: all, sheet of the first)")
+    i.add_argument("--out", default=None, help="contact sheet path (default DATASET/contact_sheet_SPLIT.png)")
+    i.set_defaults(func=_inspect)
+
+    if importlib.util.find_spec("nvs_jax.commands") is not None:
+        from nvs_jax import commands
+
+        commands.register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    from nvs_jax.data.dataset import DatasetError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (DatasetError, ValueError, FileNotFoundError) as e:
+        print(f"nvs-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"nvs-jax {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
