@@ -1,6 +1,6 @@
 """Synthetic scenes rendered offscreen by pyrender, dataset IO and deterministic batches.
 
-The only package that imports pyrender and trimesh (lazily, in `render`, `scenes` and `generate`).
+The only package that imports pyrender and trimesh (lazily, in `render`, `scenes` and `generation`).
 """
 
 from nvs_jax.data.dataset import (  # noqa: F401
@@ -14,12 +14,6 @@ from nvs_jax.data.dataset import (  # noqa: F401
     load_transforms,
     resize_dataset,
 )
+from nvs_jax.data.generation import generate  # noqa: F401  (pyrender is imported only when rendering)
 
 FAMILIES = ("object", "room", "category")
-
-
-def generate(family, out, **kwargs):
-    """Render a dataset of ``family`` into ``out``; see `nvs_jax.data.generate.generate`."""
-    from nvs_jax.data.generate import generate as _generate
-
-    return _generate(family, out, **kwargs)

@@ -82,22 +82,42 @@ def _import_pyrender():
         np.infty = np.inf
     try:
         import pyrender
+        import pyrender.renderer as _pr_renderer
     except Exception as e:  # missing EGL / Mesa libraries surface as ImportError or OSError
         raise RuntimeError(
             "pyrender could not start offscreen rendering "
             f"({type(e).__name__}: {e}). On Debian install libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri "
             "(bash setup.sh does), or set PYOPENGL_PLATFORM=osmesa with libosmesa6.") from e
+    # pyrender always renders into a 4x multisampled framebuffer and resolves depth by taking one
+    # sample, which sits up to 0.4 px away from the pixel centre: depth would not be the depth at the
+    # centre. Single-sample buffers (0 samples) make depth exact; `Renderer` antialiases colour itself
+    # by supersampling instead.
+    gl_storage = _pr_renderer.glRenderbufferStorageMultisample
+    if not getattr(gl_storage, "_single_sample", False):
+        def single_sample(target, samples, internal_format, width, height):
+            return gl_storage(target, 0, internal_format, width, height)
+
+        single_sample._single_sample = True
+        _pr_renderer.glRenderbufferStorageMultisample = single_sample
     return pyrender
 
 
 class Renderer:
-    """One offscreen GL context of a fixed size; call `render` for every view, `close` at the end."""
+    """One offscreen GL context of a fixed size; call `render` for every view, `close` at the end.
 
-    def __init__(self, image_size):
+    Colour is antialiased by rendering ``supersample`` x ``supersample`` samples per pixel (odd, so the
+    middle sample lies exactly on the pixel centre) and averaging them; depth is the middle sample's,
+    i.e. the exact z-depth of the surface seen through the pixel centre.
+    """
+
+    def __init__(self, image_size, *, supersample: int = 3):
         self.height, self.width = (int(s) for s in image_size)
+        if supersample < 1 or supersample % 2 == 0:
+            raise ValueError(f"supersample must be a positive odd number, got {supersample}")
+        self.supersample = int(supersample)
         pr = _import_pyrender()
         self._pr = pr
-        self._r = pr.OffscreenRenderer(self.width, self.height)
+        self._r = pr.OffscreenRenderer(self.width * self.supersample, self.height * self.supersample)
         self._scene_key = None
         self._scene = None
         self._cam_node = None
@@ -141,7 +161,8 @@ class Renderer:
             self._scene = self._build(spec)
             self._scene_key = spec
             self._cam_node = None
-        k = np.asarray(intrinsics, np.float64)
+        s = self.supersample
+        k = camera.scale_intrinsics(intrinsics, s).astype(np.float64)  # sample (s i + s//2) is pixel i's centre
         # pyrender puts pixel centres at +0.5 (OpenGL window coordinates), like the files do
         cam = pr.IntrinsicsCamera(fx=k[0, 0], fy=k[1, 1], cx=k[0, 2] + 0.5, cy=k[1, 2] + 0.5,
                                   znear=znear, zfar=zfar)
@@ -149,8 +170,9 @@ class Renderer:
             self._scene.remove_node(self._cam_node)
         self._cam_node = self._scene.add(cam, pose=camera.opencv_to_opengl(c2w))
         color, depth = self._r.render(self._scene)
-        rgb = color[..., :3].astype(np.float32) / 255.0
-        depth = np.asarray(depth, np.float32)
+        h, w = self.height, self.width
+        rgb = color[..., :3].astype(np.float32).reshape(h, s, w, s, 3).mean(axis=(1, 3)) / 255.0
+        depth = np.asarray(depth, np.float32)[s // 2::s, s // 2::s]
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))
         return rgb, depth
 

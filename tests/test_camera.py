@@ -1,0 +1,195 @@
+"""Camera conventions: round trips, look_at, samplers' ranges, and errors on inputs that are no camera."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nvs_jax import camera
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+def _k(h=24, w=32):
+    return camera.intrinsics_from_params(30.0, 28.0, (w - 1) / 2 + 1.3, (h - 1) / 2 - 0.7)
+
+
+def test_project_unproject_roundtrip(rng):
+    k = _k()
+    pts = np.stack([rng.uniform(-2, 2, 100), rng.uniform(-2, 2, 100), rng.uniform(0.1, 10, 100)], -1).astype(np.float32)
+    uv, z = camera.project(pts, k)
+    back = camera.unproject(uv, z, k)
+    np.testing.assert_allclose(np.asarray(back), pts, rtol=1e-5, atol=1e-5)
+    # projection formula by hand: u = fx X / Z + cx, v = fy Y / Z + cy
+    np.testing.assert_allclose(np.asarray(uv[:, 0]), k[0, 0] * pts[:, 0] / pts[:, 2] + k[0, 2], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(uv[:, 1]), k[1, 1] * pts[:, 1] / pts[:, 2] + k[1, 2], rtol=1e-5)
+
+
+def test_project_batched_over_leading_axes(rng):
+    pts = rng.uniform(0.5, 2, (2, 3, 5, 3)).astype(np.float32)
+    ks = np.stack([_k(), _k(10, 12)])[:, None, None]  # [2, 1, 1, 3, 3]
+    uv, _ = camera.project(pts, ks)
+    assert uv.shape == (2, 3, 5, 2)
+    loop = np.stack([np.asarray(camera.project(pts[b], ks[b, 0, 0])[0]) for b in range(2)])
+    np.testing.assert_allclose(np.asarray(uv), loop, rtol=1e-6)
+
+
+def test_unproject_depth_pixel_centres_are_integers():
+    k = _k(6, 8)
+    depth = np.full((6, 8), 2.0, np.float32)
+    pts = camera.unproject_depth(depth, k)
+    uv, z = camera.project(pts.reshape(-1, 3), k)
+    v, u = np.mgrid[0:6, 0:8]
+    np.testing.assert_allclose(np.asarray(uv).reshape(6, 8, 2), np.stack([u, v], -1), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(z), 2.0)
+
+
+def test_project_jits_and_is_finite_at_z0():
+    k = _k()
+    f = jax.jit(lambda p: camera.project(p, k)[0])
+    uv = f(jnp.zeros((4, 3)))
+    assert np.all(np.isfinite(np.asarray(uv)))
+
+
+def test_opengl_opencv_roundtrip(rng):
+    for _ in range(5):
+        c2w = camera.look_at(rng.normal(size=3) * 3, rng.normal(size=3) * 0.1)
+        gl = camera.opencv_to_opengl(c2w)
+        np.testing.assert_allclose(camera.opengl_to_opencv(gl), c2w, atol=1e-12)
+        # OpenGL looks down -z: its -z axis equals OpenCV's +z axis, its +y is OpenCV's -y
+        np.testing.assert_allclose(-gl[:3, 2], c2w[:3, 2], atol=1e-12)
+        np.testing.assert_allclose(-gl[:3, 1], c2w[:3, 1], atol=1e-12)
+
+
+def test_look_at_points_z_at_target_and_keeps_up(rng):
+    for _ in range(10):
+        eye, target = rng.normal(size=3) * 4, rng.normal(size=3)
+        c2w = camera.look_at(eye, target)
+        camera.check_pose(c2w)
+        d = target - eye
+        np.testing.assert_allclose(c2w[:3, 2], d / np.linalg.norm(d), atol=1e-12)
+        assert c2w[2, 1] <= 1e-12  # image down (y) never points up in a z-up world
+        # the target projects to the principal point
+        k = _k()
+        p = camera.transform_points(camera.invert_pose(c2w), target)
+        uv, z = camera.project(np.asarray(p, np.float32), k)
+        np.testing.assert_allclose(np.asarray(uv), k[:2, 2], atol=1e-3)
+        assert float(z) > 0
+
+
+def test_relative_transform_direction(rng):
+    a = camera.look_at([3.0, 0, 1], [0, 0, 0])
+    b = camera.look_at([0, 3.0, 1], [0, 0, 0])
+    tgt_from_src = np.asarray(camera.relative_transform(a, b))
+    x_world = np.array([0.2, -0.1, 0.3])
+    x_a = np.linalg.inv(a) @ np.append(x_world, 1)
+    x_b = np.linalg.inv(b) @ np.append(x_world, 1)
+    np.testing.assert_allclose(tgt_from_src @ x_a, x_b, atol=1e-5)  # jnp float32
+
+
+def test_intrinsics_file_convention_and_fov():
+    k = camera.intrinsics_from_fov(90.0, (64, 64))
+    np.testing.assert_allclose(k[0, 0], 32.0, rtol=1e-6)  # half the image over tan(45°)
+    np.testing.assert_allclose(k[:2, 2], [31.5, 31.5])
+    f = camera.intrinsics_to_file(k)
+    assert f["cx"] == 32.0 and f["cy"] == 32.0
+    np.testing.assert_allclose(camera.intrinsics_from_file(**f), k)
+
+
+def test_scale_intrinsics_keeps_pixel_edges():
+    k = camera.intrinsics_from_fov(60.0, (64, 48))
+    k2 = camera.scale_intrinsics(k, 0.5)
+    # the image edge at u = -0.5 stays at the edge, and the centre stays at the centre
+    np.testing.assert_allclose(k2[:2, 2], [(24 - 1) / 2, (32 - 1) / 2])
+    np.testing.assert_allclose(k2[0, 0], k[0, 0] / 2)
+
+
+def test_sample_hemisphere_ranges(rng):
+    poses = camera.sample_hemisphere(200, radius=2.5, rng=rng, min_elevation_deg=10, max_elevation_deg=80)
+    centres = poses[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(centres, axis=1), 2.5, rtol=1e-9)
+    el = np.degrees(np.arcsin(centres[:, 2] / 2.5))
+    assert el.min() >= 10 - 1e-9 and el.max() <= 80 + 1e-9
+    for p in poses[:10]:
+        camera.check_pose(p)
+        np.testing.assert_allclose(p[:3, 2], -p[:3, 3] / 2.5, atol=1e-9)  # looks at the origin
+
+
+def test_sample_azimuth_circle_ranges(rng):
+    poses, ang = camera.sample_azimuth_circle(500, radius=1.0, rng=rng, max_elevation_deg=17.5)
+    assert np.abs(np.degrees(ang[:, 1])).max() <= 17.5
+    assert ang[:, 0].min() < -3.0 and ang[:, 0].max() > 3.0  # the full circle is covered
+    el = np.degrees(np.arcsin(poses[:, 2, 3]))
+    np.testing.assert_allclose(el, np.degrees(ang[:, 1]), atol=1e-9)
+    az = np.arctan2(poses[:, 1, 3], poses[:, 0, 3])
+    np.testing.assert_allclose(np.cos(az - ang[:, 0]), 1.0, atol=1e-9)
+
+
+def test_perturb_pose_ranges(rng):
+    base = camera.look_at([0.3, 0.2, 1.5], [3.0, 1.0, 1.4])
+    for _ in range(200):
+        p = camera.perturb_pose(base, rng=rng, max_angle_deg=20, max_translation=0.32)
+        camera.check_pose(p)
+        delta = np.linalg.inv(base) @ p  # in the base camera's frame
+        assert np.abs(delta[:3, 3]).max() <= 0.32 + 1e-12
+        r = delta[:3, :3]
+        # R = Rz Ry Rx: recover the three angles and check each bound
+        b = -np.arcsin(r[2, 0])
+        a = np.arctan2(r[2, 1], r[2, 2])
+        c = np.arctan2(r[1, 0], r[0, 0])
+        assert np.degrees(np.abs([a, b, c])).max() <= 20 + 1e-9
+
+
+def test_spiral_path_is_smooth():
+    poses = camera.spiral_path(60, radius=3.0)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert steps.max() < 3 * np.median(steps)
+
+
+@pytest.mark.parametrize(
+    "k, msg",
+    [
+        (np.eye(2), "shape"),
+        (np.array([[0.0, 0, 1], [0, 1, 1], [0, 0, 1]]), "positive focal"),
+        (np.array([[-5.0, 0, 1], [0, 5, 1], [0, 0, 1]]), "positive focal"),
+        (np.array([[5.0, 0, np.nan], [0, 5, 1], [0, 0, 1]]), "non-finite"),
+        (np.array([[5.0, 0, 1], [0, 5, 1], [0, 1, 1]]), "last row"),
+    ],
+)
+def test_bad_intrinsics_raise(k, msg):
+    with pytest.raises(ValueError, match=msg) as e:
+        camera.project(np.ones((2, 3), np.float32), k)
+    assert "intrinsics" in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "pose, msg",
+    [
+        (np.eye(3), "shape"),
+        (np.diag([1.0, 1.0, 2.0, 1.0]), "orthonormal"),
+        (np.diag([1.0, 1.0, -1.0, 1.0]), "determinant"),
+        (np.where(np.eye(4) > 0, np.inf, 0.0), "non-finite"),
+    ],
+)
+def test_bad_poses_raise(pose, msg):
+    with pytest.raises(ValueError, match=msg) as e:
+        camera.relative_transform(pose, np.eye(4))
+    assert "c2w_src" in str(e.value)
+
+
+def test_other_bad_inputs_raise():
+    with pytest.raises(ValueError, match="points"):
+        camera.project(np.ones((4, 2), np.float32), _k())
+    with pytest.raises(ValueError, match="coincide"):
+        camera.look_at([1.0, 1, 1], [1.0, 1, 1])
+    with pytest.raises(ValueError, match="eye"):
+        camera.look_at([np.nan, 1, 1])
+    with pytest.raises(ValueError, match="fov_y_deg"):
+        camera.intrinsics_from_fov(0.0, (8, 8))
+    with pytest.raises(ValueError, match="image_size"):
+        camera.intrinsics_from_fov(40.0, (0, 8))
+    with pytest.raises(ValueError, match="rng"):
+        camera.sample_hemisphere(3, radius=1.0, rng=0)
