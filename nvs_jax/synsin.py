@@ -1,0 +1,398 @@
+"""SynSin (Wiles et al., CVPR 2020): view synthesis from a single image, its ablations and its voxel
+baselines, as configurations of one model.
+
+Reads like the paper's Fig. 2: the spatial feature network f embeds the input image I into features F
+(ResNet blocks, Sec. 3.1), the depth regressor d predicts a depth map D (U-Net, sigmoid scaled to
+[min_depth, max_depth]); F and D give a point cloud P which is moved by the relative pose T and rendered
+by `nvs_jax.render.splat.splat_points` (Sec. 3.2, Eq. 1-2); the refinement network g turns the rendered
+features into the image I_G (ResNet blocks with two down- and two up-sampling blocks, noise-injected
+batch norm, spectral norm, tanh; Sec. 3.3). Training minimises
+L = λ_GAN L_GAN + λ_l1 L_l1 + λ_c L_c (Sec. 3.4) against two multi-layer patch discriminators at two
+scales with a hinge loss and discriminator feature matching.
+
+Variants (each a `SynSinConfig`; see `VARIANTS`): ``synsin``; ``small_footprint`` (r = 0.5 px at 256²,
+K = 128); ``hard_z`` (K = 1, r = 4); ``rgb`` (colours are splatted, no f); ``gt_depth`` (D is the
+ground truth); ``depth_supervised`` (d is trained with L1 against ground-truth depth as well); and the
+voxel baselines ``vox_ours`` and ``vox_unet`` (appendix C): f's features are lifted into a voxel grid
+in the source camera frame (`nvs_jax.render.voxels.lift`), resampled onto the target camera's frustum
+(`sample_frustum`), weighted by a 3D occlusion network with a softmax over depth (`composite_depth`)
+and decoded by g — with ResNet blocks (``vox_ours``) or U-Nets (``vox_unet``) for f and g.
+
+Departures, each for a stated reason:
+* The content (perceptual) loss needs pretrained VGG weights, which cannot be downloaded here; with
+  ``content_weights=""`` (the default) λ_c is not applied and results say so. A user with weights
+  passes ``content_weights=/path/vgg19.npz`` (see `nvs_jax.nets.vgg`).
+* The splat radius is given at 256² (the paper's 4 px) and scaled with the image, so a 64² model uses
+  1 px: the same footprint relative to the image.
+* Noise in g's batch norm is drawn while training; evaluation uses its mean (zero), so `predict` is
+  deterministic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from nvs_jax import camera, models, train
+from nvs_jax.nets import vgg
+from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, UNet3D, resample
+from nvs_jax.render import voxels
+from nvs_jax.render.splat import splat_points
+
+__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "init", "train_step", "predict", "variant_config"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SynSinConfig:
+    """SynSin's hyperparameters; the defaults are the paper's (Sec. 3-4, appendix).
+
+    renderer: ``"points"`` (SynSin) or ``"voxels"`` (the Vox baselines).
+    nets: ``"resnet"`` (SynSin, Vox w/ ours) or ``"unet"`` (Vox w/ UNet) for f and g.
+    use_features: False is the ``rgb`` ablation: the point cloud carries the input colours.
+    f_blocks / g_blocks: ((width, "id" | "down" | "up"), ...) ResNet blocks of f and g.
+    depth_features: widths of d's U-Net encoder (each one stride-2 level).
+    depth_source: ``"predicted"`` or ``"gt"`` (the source view's ground-truth depth).
+    depth_supervision: weight of an L1 loss between d's depth and the ground truth (0: none).
+    min_depth, max_depth: range of d's sigmoid (the dataset's).
+    radius_256: splat radius in pixels at 256² (scaled to the image size).
+    points_per_pixel, gamma, compositor: `splat_points`' K, γ and compositor.
+    voxel_*: the Vox baselines' grid (in the source camera frame), its frustum and occlusion net.
+    l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, feature matching).
+    content_weights: path of local VGG19 weights for the content loss ("" = no content loss).
+    disc_features, disc_layers: the patch discriminators.
+    lr_g, lr_d, b1, b2: Adam for the generator (f, d, g) and the discriminators.
+    """
+
+    renderer: str = "points"
+    nets: str = "resnet"
+    use_features: bool = True
+    feature_dim: int = 64
+    f_blocks: tuple = ((32, "id"), (32, "id"), (64, "id"), (64, "id"), (64, "id"), (64, "id"), (64, "id"),
+                       (64, "id"))
+    g_blocks: tuple = ((64, "id"), (64, "id"), (128, "down"), (128, "down"), (128, "up"), (128, "up"),
+                       (64, "id"), (64, "id"))
+    depth_features: tuple = (32, 64, 128, 256, 256, 256)
+    depth_source: str = "predicted"
+    depth_supervision: float = 0.0
+    min_depth: float = 0.1
+    max_depth: float = 10.0
+    radius_256: float = 4.0
+    points_per_pixel: int = 128
+    gamma: float = 1.0
+    compositor: str = "alpha"
+    voxel_resolution: int = 32
+    voxel_side: float = 8.0
+    voxel_center_z: float = 4.1
+    voxel_planes: int = 32
+    voxel_scale: int = 2
+    occlusion_features: tuple = (16, 32)
+    l1_weight: float = 1.0
+    content_weight: float = 10.0
+    gan_weight: float = 1.0
+    fm_weight: float = 10.0
+    content_weights: str = ""
+    disc_features: int = 64
+    disc_layers: int = 3
+    lr_g: float = 1e-4
+    lr_d: float = 1e-2
+    b1: float = 0.0
+    b2: float = 0.9
+
+    def __post_init__(self):
+        if self.renderer not in ("points", "voxels"):
+            raise ValueError(f"renderer must be 'points' or 'voxels', got {self.renderer!r}")
+        if self.nets not in ("resnet", "unet"):
+            raise ValueError(f"nets must be 'resnet' or 'unet', got {self.nets!r}")
+        if self.depth_source not in ("predicted", "gt"):
+            raise ValueError(f"depth_source must be 'predicted' or 'gt', got {self.depth_source!r}")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+        if self.renderer == "voxels" and not self.use_features:
+            raise ValueError("the voxel baselines lift features; use_features must be True")
+        for name in ("lr_g", "lr_d", "radius_256"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.content_weights and not os.path.isfile(self.content_weights):
+            raise ValueError(f"content_weights: no such file {self.content_weights!r}")
+
+    @property
+    def uses_content_loss(self) -> bool:
+        return bool(self.content_weights) and self.content_weight > 0
+
+
+# --------------------------------------------------------------------------------------------------
+# The generator: f, d, splat (or voxels), g
+
+
+class SynSinGenerator(nn.Module):
+    """I [B, H, W, 3] in [0, 1], T = tgt_from_src [B, 4, 4], K [B, 3, 3] -> I_G, depths, coverage."""
+
+    cfg: SynSinConfig
+
+    def _scale_levels(self) -> int:
+        return int(np.log2(self.cfg.voxel_scale)) if self.cfg.renderer == "voxels" else 0
+
+    def _f(self, x, train):
+        c = self.cfg
+        n = self._scale_levels()
+        if c.nets == "unet":
+            f = UNet(c.depth_features[:4], c.feature_dim, name="f")(x, train=train)
+            for _ in range(n):  # down to the voxel features' resolution
+                f = nn.avg_pool(f, (2, 2), strides=(2, 2))
+            return f
+        # Vox w/ ours: f's blocks downsample to the voxel features' resolution (appendix, Fig. 21)
+        blocks = tuple(c.f_blocks) + ((c.f_blocks[-1][0], "down"),) * n
+        return ResNetStack(blocks, c.feature_dim, name="f")(x, train=train)
+
+    def _g(self, x, train):
+        c = self.cfg
+        n = self._scale_levels()
+        if c.nets == "unet":
+            for _ in range(n):
+                x = resample(x, "up")
+            return UNet(c.depth_features[:4], 3, name="g")(x, train=train)
+        blocks = ((c.g_blocks[0][0], "up"),) * n + tuple(c.g_blocks)
+        return ResNetStack(blocks, 3, noise=True, name="g")(x, train=train)
+
+    @nn.compact
+    def __call__(self, image, tgt_from_src, intrinsics, src_depth=None, *, train: bool):
+        c = self.cfg
+        b, h, w, _ = image.shape
+        x = image * 2.0 - 1.0
+        # f: spatial features F (Sec. 3.1); the rgb ablation splats the colours instead
+        feats = self._f(x, train) if c.use_features else x
+        # d: depth D, sigmoid scaled to the dataset's range (Sec. 3.1)
+        depth_logit = UNet(c.depth_features, 1, name="d")(x, train=train)[..., 0]
+        depth_pred = c.min_depth + (c.max_depth - c.min_depth) * nn.sigmoid(depth_logit)
+        depth = depth_pred if c.depth_source == "predicted" else src_depth
+        if c.renderer == "points":
+            rendered, tgt_depth, alpha = self._render_points(feats, depth, tgt_from_src, intrinsics)
+        else:
+            rendered, tgt_depth, alpha = self._render_voxels(feats, tgt_from_src, intrinsics, train)
+        out = self._g(rendered, train)
+        return {"image": (jnp.tanh(out) + 1.0) * 0.5, "depth": tgt_depth, "alpha": alpha,
+                "src_depth": depth_pred}
+
+    def _render_points(self, feats, depth, tgt_from_src, intrinsics):
+        """P = unproject(D) moved by T, rendered with the soft z-buffer (Sec. 3.2, Eq. 1-2)."""
+        c = self.cfg
+        b, h, w, ch = feats.shape
+        pts = camera.unproject_depth(depth, intrinsics)  # [B, H, W, 3] source camera frame
+        pts = camera.transform_points(tgt_from_src[:, None, None], pts)
+        radius = c.radius_256 * h / 256.0
+
+        def one(p, f, k):
+            return splat_points(p.reshape(-1, 3), f.reshape(-1, ch), k, image_size=(h, w), radius=radius,
+                                points_per_pixel=c.points_per_pixel, gamma=c.gamma, compositor=c.compositor)
+
+        res = jax.vmap(one)(pts, feats, intrinsics)
+        return res.features, res.depth, res.alpha
+
+    def _render_voxels(self, feats, tgt_from_src, intrinsics, train):
+        """Vox baselines: lift F into a grid in the source camera frame, resample it onto the target
+        frustum, weight the planes with a 3D occlusion net and a softmax over depth."""
+        c = self.cfg
+        b, h, w, ch = feats.shape  # features at 1 / voxel_scale of the image
+        k = jnp.asarray(intrinsics)
+        s = 1.0 / c.voxel_scale  # intrinsics of the low-resolution feature map (pixel edges scale)
+        k_low = k.at[:, 0, 0].multiply(s).at[:, 1, 1].multiply(s)
+        k_low = k_low.at[:, 0, 2].set(s * (k[:, 0, 2] + 0.5) - 0.5).at[:, 1, 2].set(s * (k[:, 1, 2] + 0.5) - 0.5)
+        grid = voxels.VoxelGrid(center=(0.0, 0.0, c.voxel_center_z), side=c.voxel_side,
+                                resolution=c.voxel_resolution)
+        eye = jnp.eye(4, dtype=feats.dtype)
+        volume, _ = jax.vmap(lambda f, kk: voxels.lift(f, kk, eye, grid))(feats, k_low)
+        src_from_tgt = camera.invert_pose(tgt_from_src)  # the target camera's pose in the source frame
+        near = max(c.min_depth, c.voxel_center_z - c.voxel_side / 2)
+        far = c.voxel_center_z + c.voxel_side / 2
+
+        def frustum(vol, kk, pose):
+            return voxels.sample_frustum(vol, grid, kk, pose, image_size=(h, w), num_depth=c.voxel_planes,
+                                         near=near, far=far)
+
+        fr, depths = jax.vmap(frustum)(volume, k_low, src_from_tgt)  # [B, D, h, w, C], [B, D]
+        logits = UNet3D(c.occlusion_features, 1, name="occlusion")(fr, train=train)[..., 0]
+        out, depth = jax.vmap(lambda f, l, z: voxels.composite_depth(f, l, z, mode="softmax"))(fr, logits, depths)
+        depth_full = jax.image.resize(depth, (b, h * c.voxel_scale, w * c.voxel_scale), "nearest")
+        alpha = jnp.ones_like(depth_full)
+        return out, depth_full, alpha
+
+
+# --------------------------------------------------------------------------------------------------
+# Losses (Sec. 3.4)
+
+
+def _hinge_d(real_out, fake_out):
+    """Discriminator hinge loss, averaged over scales: E[max(0, 1 - D(x))] + E[max(0, 1 + D(G))]."""
+    terms = [jnp.mean(nn.relu(1.0 - r[-1])) + jnp.mean(nn.relu(1.0 + f[-1])) for r, f in zip(real_out, fake_out)]
+    return sum(terms) / len(terms)
+
+
+def _hinge_g(fake_out):
+    return sum(-jnp.mean(f[-1]) for f in fake_out) / len(fake_out)
+
+
+def _feature_matching(real_out, fake_out):
+    """pix2pixHD's discriminator feature matching: L1 between intermediate activations, per scale."""
+    total = 0.0
+    for r, f in zip(real_out, fake_out):
+        total = total + sum(jnp.mean(jnp.abs(jax.lax.stop_gradient(a) - b)) for a, b in zip(r[:-1], f[:-1])) / (len(r) - 1)
+    return total / len(real_out)
+
+
+# --------------------------------------------------------------------------------------------------
+# init / train_step / predict for the shared trainer
+
+
+def _nets(cfg: SynSinConfig):
+    return SynSinGenerator(cfg), MultiscaleDiscriminator(cfg.disc_features, cfg.disc_layers, scales=2)
+
+
+def _optimizers(cfg: SynSinConfig):
+    return {"g": optax.adam(cfg.lr_g, b1=cfg.b1, b2=cfg.b2), "d": optax.adam(cfg.lr_d, b1=cfg.b1, b2=cfg.b2)}
+
+
+def _gen_inputs(batch):
+    return (batch["src_image"], batch["tgt_from_src"], batch["intrinsics"], batch.get("src_depth"))
+
+
+def _check_batch(cfg: SynSinConfig, batch) -> None:
+    h, w = batch["src_image"].shape[1:3]
+    levels = len(cfg.depth_features)
+    if h % (2 ** levels) or w % (2 ** levels):
+        raise ValueError(f"image size {h}x{w} must be divisible by {2 ** levels} for the U-Nets "
+                         f"(depth_features={cfg.depth_features})")
+    if (cfg.depth_source == "gt" or cfg.depth_supervision > 0) and "src_depth" not in batch:
+        raise ValueError("this SynSin variant needs ground-truth depth (src_depth) in the data")
+
+
+def init(cfg: SynSinConfig, batch, *, key) -> train.TrainState:
+    _check_batch(cfg, batch)
+    gen, disc = _nets(cfg)
+    kg, kd, kn = jax.random.split(key, 3)
+    # jitted: an eager init would run the whole forward pass op by op
+    with jax.numpy_dtype_promotion("standard"):
+        vg = jax.jit(lambda k, n, *a: gen.init({"params": k, "noise": n}, *a, train=False))(kg, kn, *_gen_inputs(batch))
+        vd = jax.jit(lambda k, x: disc.init(k, x, train=False))(kd, batch["tgt_image"] * 2.0 - 1.0)
+    return train.create_state({"g": vg["params"], "d": vd["params"]}, _optimizers(cfg),
+                              batch_stats={"g": vg.get("batch_stats", {}), "d": vd.get("batch_stats", {})})
+
+
+def predict(cfg: SynSinConfig, state: train.TrainState, batch) -> dict:
+    """``{"image": [B, H, W, 3], "depth": [B, H, W]}``: I_G and the rendered depth in the target view."""
+    gen, _ = _nets(cfg)
+    with jax.numpy_dtype_promotion("standard"):
+        out = gen.apply({"params": state.params["g"], "batch_stats": state.batch_stats["g"]}, *_gen_inputs(batch),
+                        train=False)
+    return {"image": out["image"], "depth": out["depth"]}
+
+
+def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key):
+    """One generator and one discriminator Adam step (Sec. 3.4)."""
+    gen, disc = _nets(cfg)
+    real = batch["tgt_image"] * 2.0 - 1.0
+
+    def d_apply(params, stats, x):
+        out, upd = disc.apply({"params": params, "batch_stats": stats}, x, train=True, mutable=["batch_stats"])
+        return out, upd["batch_stats"]
+
+    def g_loss(g_params):
+        out, g_upd = gen.apply({"params": g_params, "batch_stats": state.batch_stats["g"]}, *_gen_inputs(batch),
+                               train=True, rngs={"noise": key}, mutable=["batch_stats"])
+        fake = out["image"] * 2.0 - 1.0
+        fake_out, _ = d_apply(state.params["d"], state.batch_stats["d"], fake)
+        real_out, _ = d_apply(state.params["d"], state.batch_stats["d"], real)
+        l1 = jnp.mean(jnp.abs(out["image"] - batch["tgt_image"]))
+        gan = _hinge_g(fake_out)
+        fm = _feature_matching(real_out, fake_out)
+        loss = cfg.l1_weight * l1 + cfg.gan_weight * (gan + cfg.fm_weight * fm)
+        terms = {"loss/l1": l1, "loss/gan_g": gan, "loss/feature_matching": fm}
+        if cfg.uses_content_loss:  # weights loaded once per process; constants of the compiled step
+            content = vgg.content_loss(vgg.load_vgg19(cfg.content_weights), out["image"], batch["tgt_image"])
+            loss = loss + cfg.content_weight * content
+            terms["loss/content"] = content
+        if cfg.depth_supervision > 0:
+            gt = batch["src_depth"]
+            mask = (gt > 0).astype(gt.dtype)
+            dl = jnp.sum(jnp.abs(out["src_depth"] - gt) * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+            loss = loss + cfg.depth_supervision * dl
+            terms["loss/depth"] = dl
+        return loss, (terms, g_upd["batch_stats"], jax.lax.stop_gradient(fake))
+
+    with jax.numpy_dtype_promotion("standard"):
+        (loss_g, (terms, g_stats, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
+
+        def d_loss(d_params):
+            real_out, stats = d_apply(d_params, state.batch_stats["d"], real)
+            fake_out, stats = d_apply(d_params, stats, fake)
+            return _hinge_d(real_out, fake_out), stats
+
+        (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
+    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, _optimizers(cfg),
+                                         batch_stats={"g": g_stats, "d": d_stats})
+    return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms}
+
+
+# --------------------------------------------------------------------------------------------------
+# Variants and presets
+
+
+VARIANTS = {
+    "synsin": {},
+    "small_footprint": {"radius_256": 0.5, "points_per_pixel": 128},
+    "hard_z": {"radius_256": 4.0, "points_per_pixel": 1},
+    "rgb": {"use_features": False},
+    "gt_depth": {"depth_source": "gt"},
+    "depth_supervised": {"depth_supervision": 1.0},
+    "vox_ours": {"renderer": "voxels", "nets": "resnet"},
+    "vox_unet": {"renderer": "voxels", "nets": "unet"},
+}
+
+# CPU sizes: the paper's structure (8 ResNet blocks in f and in g, two down / two up in g, a U-Net d,
+# two discriminator scales) with narrower layers; K from `splat.choose_points_per_pixel` on room data.
+_CPU = dict(feature_dim=32,
+            f_blocks=((16, "id"), (16, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id")),
+            g_blocks=((32, "id"), (32, "id"), (64, "down"), (64, "down"), (64, "up"), (64, "up"), (32, "id"), (32, "id")),
+            depth_features=(16, 32, 64, 64), points_per_pixel=16, disc_features=16, disc_layers=3,
+            voxel_resolution=16, voxel_planes=16, occlusion_features=(8, 16), lr_g=2e-4, lr_d=2e-4)
+# Smoke: the smallest network of each kind, for tests that compile every variant in seconds.
+_SMOKE = dict(feature_dim=8, f_blocks=((8, "id"),), g_blocks=((8, "down"), (8, "up")), depth_features=(8, 8),
+              points_per_pixel=4, disc_features=8, disc_layers=1, voxel_resolution=8, voxel_planes=8,
+              occlusion_features=(4,), lr_g=1e-3, lr_d=1e-3)
+
+
+def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinConfig:
+    """The `SynSinConfig` of ``variant`` at ``preset`` size ("smoke", "cpu" or "paper")."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown SynSin variant {variant!r}; choose from {sorted(VARIANTS)}")
+    sizes = {"smoke": _SMOKE, "cpu": _CPU, "paper": {}}
+    if preset not in sizes:
+        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(sizes)}")
+    v = dict(VARIANTS[variant])
+    size = dict(sizes[preset])
+    if variant == "small_footprint" or variant == "hard_z":
+        size.pop("points_per_pixel", None)  # these ablations fix K themselves
+    return SynSinConfig(**{**size, **v, **overrides})
+
+
+_TRAIN = {
+    "smoke": dict(steps=3, batch_size=2, log_every=1, image_every=2, ckpt_every=2, eval_every=2, eval_batches=1,
+                  keep=2),
+    "cpu": dict(steps=3000, batch_size=4, log_every=25, image_every=500, ckpt_every=500, eval_every=500,
+                eval_batches=4),
+    "paper": dict(steps=50000, batch_size=32, image_size=256, log_every=100, image_every=2000, ckpt_every=2000,
+                  eval_every=2000, eval_batches=16),
+}
+
+for _variant in VARIANTS:
+    _name = "synsin" if _variant == "synsin" else f"synsin_{_variant}"
+    models.register(models.ModelSpec(
+        name=_name, family="room", config=SynSinConfig,
+        presets={p: (_TRAIN[p], variant_config(_variant, p)) for p in _TRAIN},
+        init=init, train_step=train_step, predict=predict, needs_pairs=True,
+        description=f"SynSin ({_variant.replace('_', ' ')}): single-image view synthesis on room pairs"), replace=True)
