@@ -255,8 +255,10 @@ def transform_points(transform, points):
     if len(shape) < 2 or shape[-2:] != (4, 4):
         raise ValueError(f"transform must have shape [..., 4, 4], got {shape}")
     t = jnp.asarray(transform, dtype=jnp.asarray(points).dtype)
-    r = t[..., :3, :3]
-    return jnp.einsum("...ij,...j->...i", r, points) + t[..., :3, 3]
+    rotated = jnp.einsum("...ij,...j->...i", t[..., :3, :3], points)
+    shift = t[..., :3, 3]
+    # explicit leading axes, so one transform applies to points of any rank under strict rank promotion
+    return rotated + shift.reshape((1,) * (rotated.ndim - shift.ndim) + shift.shape)
 
 
 def invert_pose(pose):

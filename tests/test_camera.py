@@ -193,3 +193,11 @@ def test_other_bad_inputs_raise():
         camera.intrinsics_from_fov(40.0, (0, 8))
     with pytest.raises(ValueError, match="rng"):
         camera.sample_hemisphere(3, radius=1.0, rng=0)
+
+
+def test_transform_points_one_transform_many_points(rng):
+    t = camera.look_at([1.0, 2.0, 3.0], [0.0, 0.0, 0.0])
+    pts = rng.normal(size=(4, 5, 3)).astype(np.float32)
+    out = np.asarray(camera.transform_points(t, pts))  # [4, 4] against [H, W, 3], strict rank promotion
+    ref = pts @ t[:3, :3].T + t[:3, 3]
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
