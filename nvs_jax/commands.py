@@ -1,0 +1,489 @@
+"""``nvs-jax train / evaluate / render / report``: the shared trainer and scoring from the command line.
+
+    nvs-jax train MODEL --data DIR --workdir W [--preset P] [key=value ...]
+    nvs-jax evaluate MODEL --workdir W --data DIR [--split test] [--checkpoint best|latest|STEP]
+    nvs-jax render MODEL --workdir W --input IMAGE_OR_VIEW --path spiral|orbit|FILE --out OUT.gif
+    nvs-jax report RESULTS... --out report.md
+
+Errors a user can act on (unknown model, preset or config key; data of the wrong family; a work dir
+holding another model or config) print one line and return 2. A non-finite loss returns 1 after the
+trainer saved what is needed to debug it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["register", "train_command", "evaluate_command", "render_command", "report_command",
+           "trajectory", "UsageError"]
+
+
+class UsageError(ValueError):
+    """A command-line argument that cannot work (message says which and why)."""
+
+
+def _user_errors():
+    from nvs_jax import models, train
+    from nvs_jax.data.dataset import DatasetError
+
+    return (UsageError, DatasetError, models.UnknownModelError, train.ConfigError, train.WorkdirError,
+            train.DataFamilyError)
+
+
+def _guarded(fn):
+    """Run a command; a user error prints ``nvs-jax CMD: error: ...`` and returns 2 (no traceback)."""
+
+    def run(args) -> int:
+        from nvs_jax import train
+
+        try:
+            return int(fn(args) or 0)
+        except _user_errors() as e:
+            print(f"nvs-jax {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        except train.NonFiniteError as e:
+            print(f"nvs-jax {args.command}: {e}", file=sys.stderr)
+            return 1
+
+    run.__name__ = fn.__name__
+    return run
+
+
+def _splits(data: Path) -> list[str]:
+    meta = data / "meta.json"
+    if meta.exists():
+        try:
+            return list(json.loads(meta.read_text()).get("splits", []))
+        except json.JSONDecodeError:
+            return []
+    return []
+
+
+# --------------------------------------------------------------------------------------------------
+# train
+
+
+def train_command(args) -> int:
+    from nvs_jax import models, train
+    from nvs_jax.data import load_dataset
+
+    train.maybe_initialize_distributed()
+    spec = models.get(args.model)
+    workdir = Path(args.workdir)
+    overrides = train.parse_overrides(args.overrides)
+    stored = train.read_workdir_config(workdir)
+    if stored is not None and stored.get("model") != spec.name:
+        raise train.WorkdirError(f"{workdir} holds a run of model {stored.get('model')!r}, not {spec.name!r}; "
+                                 "use another --workdir")
+    if stored is not None and args.preset in (None, stored.get("preset")):
+        # Resuming: start from the stored config, so earlier overrides need not be repeated.
+        preset = stored.get("preset")
+        train_cfg, model_cfg = train.config_from_dict(spec, stored)
+        train_cfg, model_cfg = train.apply_overrides(spec, train_cfg, model_cfg, overrides)
+    else:
+        preset = args.preset or "cpu"
+        train_cfg, model_cfg = train.resolve_config(spec, preset, overrides)
+    size = train_cfg.image_size or None
+    data = Path(args.data)
+    train_ds = load_dataset(data, "train", image_size=size)
+    train.check_data(spec, train_ds, str(data))
+    val_ds = load_dataset(data, args.val_split, image_size=size) if args.val_split in _splits(data) else None
+    if jax_process_index() == 0:
+        print(f"training {spec.name} ({preset}) on {data} ({len(train_ds)} items) into {workdir}", file=sys.stderr)
+    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset=preset, data_path=data)
+    step = int(result.state.step)
+    if jax_process_index() == 0:
+        verb = "resumed at step %d, " % result.start_step if result.start_step else ""
+        print(f"{verb}finished at step {step} ({result.steps_per_second:.2f} steps/s); checkpoints in "
+              f"{workdir / 'checkpoints'}", file=sys.stderr)
+    return 0
+
+
+def jax_process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
+# --------------------------------------------------------------------------------------------------
+# evaluate
+
+METRIC_ORDER = ("psnr", "ssim", "psnr_vis", "psnr_invis", "ssim_vis", "ssim_invis", "abs_rel", "rmse", "delta1",
+                "abs_rel_med", "rmse_med", "delta1_med")
+
+
+def _eval_batch_size(train_cfg, mesh) -> int:
+    b = train_cfg.batch_size
+    return int(math.ceil(b / mesh.size) * mesh.size)
+
+
+def evaluate_command(args) -> int:
+    from nvs_jax import train
+    from nvs_jax.data import get_batch, load_dataset
+
+    spec, train_cfg, model_cfg, stored = train.load_run(args.workdir, args.model)
+    ds = load_dataset(args.data, args.split, image_size=train_cfg.image_size or None)
+    train.check_data(spec, ds, str(args.data))
+    mesh = train.make_mesh(0)
+    bs = _eval_batch_size(train_cfg, mesh)
+    which = args.checkpoint if args.checkpoint in ("best", "latest") else _int_arg(args.checkpoint, "--checkpoint")
+    state = train.restore_state(spec, train_cfg, model_cfg, args.workdir,
+                                get_batch(ds, np.zeros(bs, np.int64)), mesh, which)
+    eval_fn = train.make_eval_step(spec, model_cfg, mesh)
+    per, pred, batch = train.evaluate_dataset(eval_fn, state, ds, bs, mesh, limit=args.limit, keep_predictions=8)
+    out = Path(args.out) if args.out else Path(args.workdir) / f"eval_{args.split}"
+    out.mkdir(parents=True, exist_ok=True)
+    names = [k for k in METRIC_ORDER if k in per] + sorted(k for k in per if k not in METRIC_ORDER and k != "index")
+    summary = {
+        "model": spec.name, "preset": stored.get("preset"), "step": int(state.step), "checkpoint": str(which),
+        "split": args.split, "data": str(Path(args.data).absolute()), "family": ds.family,
+        "workdir": str(Path(args.workdir).absolute()), "num_examples": int(per["index"].size),
+        "metrics": {k: _stats(per[k]) for k in names}, "samples": "samples.png", "per_example": "per_example.csv",
+        "model_config": stored.get("model_config"), "train": stored.get("train"),
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=1) + "\n")
+    with open(out / "per_example.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        extra = ["src", "tgt"] if ds.pairs is not None else []
+        w.writerow(["index"] + extra + names)
+        for r, idx in enumerate(per["index"]):
+            pair = ds.pairs[idx].tolist() if ds.pairs is not None else []
+            w.writerow([int(idx)] + pair + [_fmt(per[k][r]) for k in names])
+    train.save_png(out / "samples.png", train.image_grid(train.visual_rows(batch, pred)))
+    means = ", ".join(f"{k} {summary['metrics'][k]['mean']:.4g}" for k in names[:6]
+                      if summary["metrics"][k]["mean"] is not None)
+    print(f"{spec.name} step {summary['step']} on {args.split} ({summary['num_examples']} examples): {means}")
+    print(f"wrote {out / 'metrics.json'} and {out / 'per_example.csv'}")
+    return 0
+
+
+def _fmt(v: float) -> str:
+    return "nan" if not np.isfinite(v) else f"{float(v):.6g}"
+
+
+def _stats(v: np.ndarray) -> dict:
+    """Mean / std / median over the finite values (NaN marks an empty mask; +inf an exact PSNR)."""
+    finite = v[np.isfinite(v)]
+    if finite.size == 0:
+        return {"mean": None, "std": None, "median": None, "count": 0}
+    return {"mean": float(finite.mean()), "std": float(finite.std()), "median": float(np.median(finite)),
+            "count": int(finite.size)}
+
+
+def _int_arg(text: str, name: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise UsageError(f"{name} must be best, latest or a step number, got {text!r}") from None
+
+
+# --------------------------------------------------------------------------------------------------
+# render
+
+
+def trajectory(kind: str, frames: int, *, radius: float, focus: float, max_angle_deg: float) -> np.ndarray:
+    """``[frames, 4, 4]`` target-from-source transforms of a camera path around the input view (OpenCV).
+
+    ``spiral``: the camera sways left-right by ±``radius`` and up-down by ±``radius / 2`` (a figure of
+    eight) while moving forward by up to ``radius``, always looking at the point ``focus`` ahead of the
+    input camera (the swaying trajectories of SynSin's "animating still images"). ``orbit``: the camera
+    swings left and right by up to ``max_angle_deg`` on a circle around that point (a turntable-like
+    novel-view sequence). Both start at the input view (identity) and loop back to it.
+    """
+    from nvs_jax import camera
+
+    if frames < 1:
+        raise UsageError(f"--frames must be >= 1, got {frames}")
+    if focus <= 0:
+        raise UsageError(f"--focus must be positive, got {focus}")
+    t = np.arange(frames) / frames
+    target = np.array([0.0, 0.0, focus])
+    up = np.array([0.0, -1.0, 0.0])  # OpenCV: image up is -y
+    poses = []
+    for ti in t:
+        if kind == "spiral":
+            w = 2 * np.pi * ti
+            eye = radius * np.array([np.sin(w), 0.5 * np.sin(2 * w), 0.5 * (1 - np.cos(w))])
+        elif kind == "orbit":
+            a = np.deg2rad(max_angle_deg) * np.sin(2 * np.pi * ti)
+            eye = target + focus * np.array([-np.sin(a), 0.0, -np.cos(a)])
+        else:
+            raise UsageError(f"--path must be spiral, orbit or a file, got {kind!r}")
+        c2w = camera.look_at(eye, target, up)  # this camera in the input camera's frame
+        poses.append(camera.invert_pose(c2w))
+    return np.stack(poses).astype(np.float32)
+
+
+def _read_path_file(path: Path) -> np.ndarray:
+    try:
+        if path.suffix == ".npy":
+            arr = np.load(path, allow_pickle=False)
+        else:
+            raw = json.loads(path.read_text())
+            arr = np.asarray(raw["tgt_from_src"] if isinstance(raw, dict) else raw, dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"{path}: expected [N, 4, 4] tgt_from_src transforms (.npy, or .json with a list or "
+                         f"a 'tgt_from_src' key): {e}") from None
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4) or not np.all(np.isfinite(arr)):
+        raise UsageError(f"{path}: expected finite [N, 4, 4] transforms, got shape {arr.shape}")
+    return arr.astype(np.float32)
+
+
+def _input_view(args, stored_data: dict, image_size):
+    """(image [H, W, 3], intrinsics [3, 3], c2w [4, 4], median depth or None) of ``--input``."""
+    from nvs_jax.data import load_dataset
+
+    src = args.input
+    if Path(src).is_file():
+        import imageio.v3 as iio
+        from PIL import Image
+
+        img = iio.imread(src)
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, -1)
+        img = img[..., :3]
+        h, w = image_size
+        img = np.asarray(Image.fromarray(img).resize((w, h), Image.BICUBIC), np.float32) / 255.0
+        k = np.asarray(stored_data["intrinsics"], np.float32)
+        return np.clip(img, 0, 1), k, np.eye(4, dtype=np.float32), stored_data.get("median_depth")
+    split, _, idx = src.rpartition(":")
+    split = split or "test"
+    try:
+        frame = int(idx)
+    except ValueError:
+        raise UsageError(f"--input {src!r} is neither an image file nor a view SPLIT:INDEX") from None
+    if args.data is None:
+        raise UsageError("--input SPLIT:INDEX needs --data DIR")
+    ds = load_dataset(args.data, split, image_size=image_size)
+    if not 0 <= frame < ds.images.shape[0]:
+        raise UsageError(f"--input {src!r}: split {split!r} has frames 0..{ds.images.shape[0] - 1}")
+    med = None
+    if ds.depths is not None and np.any(ds.depths[frame] > 0):
+        med = float(np.median(ds.depths[frame][ds.depths[frame] > 0]))
+    return ds.images[frame], ds.intrinsics[frame], ds.c2w[frame], med
+
+
+def render_command(args) -> int:
+    import jax
+
+    from nvs_jax import train
+    from nvs_jax.data.dataset import read_json
+
+    spec, train_cfg, model_cfg, stored = train.load_run(args.workdir, args.model)
+    out = Path(args.out)
+    if out.suffix.lower() not in (".gif", ".mp4"):
+        raise UsageError(f"--out must end in .gif or .mp4, got {out.name!r}")
+    if out.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise UsageError("writing .mp4 needs the imageio-ffmpeg package; write a .gif instead") from None
+    if not spec.needs_pairs:
+        raise UsageError(f"render drives models conditioned on a source view; {spec.name!r} is not one yet")
+    data = read_json(Path(args.workdir) / train.DATA_FILE)
+    size = tuple(data["image_size"])
+    image, k, c2w_src, med = _input_view(args, data, size)
+    focus = args.focus or med or data.get("median_depth") or 2.0
+    if Path(args.path).suffix in (".npy", ".json"):
+        tgt_from_src = _read_path_file(Path(args.path))
+    else:
+        tgt_from_src = trajectory(args.path, args.frames, radius=args.radius, focus=focus,
+                                  max_angle_deg=args.max_angle)
+    n = tgt_from_src.shape[0]
+    mesh = train.make_mesh(0)
+    bs = _eval_batch_size(train_cfg, mesh)
+    c2w_tgt = (c2w_src.astype(np.float64) @ np.linalg.inv(tgt_from_src.astype(np.float64))).astype(np.float32)
+
+    def batch_of(idx):
+        m = idx.size
+        return {"src_image": np.repeat(image[None], m, 0).astype(np.float32),
+                "intrinsics": np.repeat(k[None], m, 0).astype(np.float32),
+                "src_c2w": np.repeat(c2w_src[None], m, 0).astype(np.float32),
+                "tgt_c2w": c2w_tgt[idx], "tgt_from_src": tgt_from_src[idx], "index": idx.astype(np.int32)}
+
+    which = args.checkpoint if args.checkpoint in ("best", "latest") else _int_arg(args.checkpoint, "--checkpoint")
+    state = train.restore_state(spec, train_cfg, model_cfg, args.workdir, batch_of(np.zeros(bs, np.int64)), mesh,
+                                which)
+    predict = train.make_predict(spec, model_cfg, mesh)
+    frames = []
+    for idx, count in train.padded_batches(n, bs):
+        pred = predict(state, train.put_batch(batch_of(idx), mesh))
+        frames.append(np.asarray(jax.device_get(pred["image"]))[:count])
+    video = (np.clip(np.concatenate(frames), 0, 1) * 255 + 0.5).astype(np.uint8)
+    import imageio.v3 as iio
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".gif":
+        iio.imwrite(out, video, extension=".gif", duration=1000.0 / args.fps, loop=0)
+    else:
+        iio.imwrite(out, video, fps=args.fps)
+    print(f"wrote {n} frames to {out}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# report
+
+
+def _load_result(path: Path) -> tuple[dict, Path]:
+    f = path / "metrics.json" if path.is_dir() else path
+    if not f.is_file():
+        raise UsageError(f"{path}: no metrics.json (run nvs-jax evaluate first)")
+    try:
+        d = json.loads(f.read_text())
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{f}: not valid JSON ({e})") from None
+    if "metrics" not in d or "model" not in d:
+        raise UsageError(f"{f}: not an nvs-jax evaluate result (needs 'model' and 'metrics')")
+    return d, f.parent
+
+
+def report_command(args) -> int:
+    out = Path(args.out)
+    if out.suffix.lower() != ".md":
+        raise UsageError(f"--out must be a .md file, got {out.name!r}")
+    results = [_load_result(Path(p)) for p in args.results]
+    columns = [k for k in METRIC_ORDER if any(k in d["metrics"] for d, _ in results)]
+    columns += sorted({k for d, _ in results for k in d["metrics"]} - set(columns))
+    rows = []
+    for d, folder in results:
+        row = {"model": d["model"], "preset": d.get("preset"), "step": d.get("step"), "split": d.get("split"),
+               "examples": d.get("num_examples"), "result": str(folder)}
+        for c in columns:
+            m = d["metrics"].get(c)
+            row[c] = None if m is None else m.get("mean")
+            row[c + "_std"] = None if m is None else m.get("std")
+        rows.append(row)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    higher = {"psnr", "ssim", "psnr_vis", "psnr_invis", "ssim_vis", "ssim_invis", "delta1", "delta1_med"}
+    best = {}
+    for c in columns:
+        vals = [r[c] for r in rows if r[c] is not None]
+        if vals:
+            best[c] = max(vals) if c in higher else min(vals)
+    lines = ["# nvs-jax results", "",
+             "Mean ± standard deviation over the examples of each split; best value of each column in bold "
+             "(↑ higher is better, ↓ lower is better).", "",
+             "| model | preset | step | split | n | " + " | ".join(f"{c} {'↑' if c in higher else '↓'}"
+                                                          for c in columns) + " |",
+             "|" + "---|" * (5 + len(columns))]
+    for r in rows:
+        cells = []
+        for c in columns:
+            if r[c] is None:
+                cells.append("–")
+                continue
+            cell = f"{r[c]:.4g} ± {r[c + '_std']:.2g}"
+            cells.append(f"**{cell}**" if math.isclose(r[c], best[c]) else cell)
+        lines.append(f"| {r['model']} | {r['preset']} | {r['step']} | {r['split']} | {r['examples']} | "
+                     + " | ".join(cells) + " |")
+    plot = out.with_name(out.stem + "_metrics.png")
+    _plot(rows, [c for c in ("psnr", "ssim") if c in columns], plot)
+    lines += ["", f"![metrics]({plot.name})", "", "## Samples", ""]
+    for r, (d, folder) in zip(rows, results):
+        sample = folder / d.get("samples", "samples.png")
+        if sample.is_file():
+            rel = os.path.relpath(sample, out.parent)
+            lines += [f"### {r['model']} ({r['preset']}, step {r['step']}, {r['split']})", "",
+                      "Rows: input / prediction / target (/ depth).", "", f"![{r['model']}]({rel})", ""]
+    out.write_text("\n".join(lines) + "\n")
+    table = {"columns": columns, "rows": rows, "higher_is_better": sorted(higher & set(columns))}
+    out.with_suffix(".json").write_text(json.dumps(table, indent=1) + "\n")
+    print(f"wrote {out}, {out.with_suffix('.json')} and {plot}")
+    return 0
+
+
+def _plot(rows, metrics, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, max(len(metrics), 1), figsize=(4 * max(len(metrics), 1), 3), squeeze=False)
+    labels = [f"{r['model']}\n{r['preset']}" for r in rows]
+    for ax, m in zip(axes[0], metrics):
+        vals = [np.nan if r[m] is None else r[m] for r in rows]
+        errs = [0 if r[m + "_std"] is None else r[m + "_std"] for r in rows]
+        ax.bar(range(len(rows)), vals, yerr=errs, color="tab:blue", capsize=3)
+        ax.set_xticks(range(len(rows)), labels, fontsize=8)
+        ax.set_title(m)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------------
+# argparse
+
+
+def _collect_overrides(parser) -> None:
+    """Let ``key=value`` overrides come after options too (``train M --preset smoke steps=10``).
+
+    argparse binds positionals in the first run of them only and reports later ones as unrecognised; this
+    parser moves every leftover ``key=value`` into ``overrides``.
+    """
+    parse = parser.parse_known_args
+
+    def parse_known_args(args=None, namespace=None):
+        ns, extras = parse(args, namespace)
+        late = [a for a in extras if "=" in a and not a.startswith("-")]
+        ns.overrides = list(getattr(ns, "overrides", None) or []) + late
+        return ns, [a for a in extras if a not in late]
+
+    parser.parse_known_args = parse_known_args
+
+
+def register(subparsers) -> None:
+    """Add ``train``, ``evaluate``, ``render`` and ``report`` to an argparse ``subparsers`` object."""
+    t = subparsers.add_parser("train", help="train a model (resumes from the work dir's latest checkpoint)",
+                              description="Train MODEL on the train split of DIR (validation on its val split "
+                              "picks the best checkpoint). key=value overrides set fields of the train or "
+                              "model config; an unknown key lists the valid ones.")
+    t.add_argument("model", help="registered model name (im2im, ...)")
+    t.add_argument("--data", required=True, help="dataset directory")
+    t.add_argument("--workdir", required=True, help="checkpoints, logs and the resolved config go here")
+    t.add_argument("--preset", default=None, help="smoke, cpu or paper (default: the work dir's, else cpu)")
+    t.add_argument("--val-split", default="val", help="split used for validation (default val, if present)")
+    t.add_argument("overrides", nargs="*", metavar="key=value")
+    t.set_defaults(func=_guarded(train_command))
+    _collect_overrides(t)
+
+    e = subparsers.add_parser("evaluate", help="score a trained model: metrics JSON + per-example CSV")
+    e.add_argument("model")
+    e.add_argument("--workdir", required=True)
+    e.add_argument("--data", required=True)
+    e.add_argument("--split", default="test")
+    e.add_argument("--checkpoint", default="best", help="best (default; latest if none), latest or a step")
+    e.add_argument("--limit", type=int, default=None, help="score only the first N examples")
+    e.add_argument("--out", default=None, help="output directory (default WORKDIR/eval_SPLIT)")
+    e.set_defaults(func=_guarded(evaluate_command))
+
+    r = subparsers.add_parser("render", help="animate a camera path from one input view (GIF or MP4)")
+    r.add_argument("model")
+    r.add_argument("--workdir", required=True)
+    r.add_argument("--input", required=True, help="an image file, or SPLIT:INDEX of a frame of --data")
+    r.add_argument("--data", default=None, help="dataset directory (for --input SPLIT:INDEX)")
+    r.add_argument("--path", default="spiral", help="spiral, orbit, or a .npy/.json file of [N, 4, 4] "
+                   "tgt_from_src transforms (OpenCV)")
+    r.add_argument("--out", required=True, help="OUT.gif or OUT.mp4 (mp4 needs imageio-ffmpeg)")
+    r.add_argument("--frames", type=int, default=30)
+    r.add_argument("--fps", type=float, default=10.0)
+    r.add_argument("--radius", type=float, default=0.15, help="spiral radius in scene units")
+    r.add_argument("--max-angle", type=float, default=15.0, help="orbit half-angle in degrees")
+    r.add_argument("--focus", type=float, default=None,
+                   help="distance of the point the camera looks at (default: the median depth)")
+    r.add_argument("--checkpoint", default="best")
+    r.set_defaults(func=_guarded(render_command))
+
+    p = subparsers.add_parser("report", help="one comparison table (markdown + JSON) across evaluations")
+    p.add_argument("results", nargs="+", help="metrics.json files of nvs-jax evaluate, or their directories")
+    p.add_argument("--out", required=True, help="report.md (report.json and report_metrics.png beside it)")
+    p.set_defaults(func=_guarded(report_command))
+
