@@ -192,7 +192,11 @@ class SynSinGenerator(nn.Module):
                                 points_per_pixel=c.points_per_pixel, gamma=c.gamma, compositor=c.compositor)
 
         res = jax.vmap(one)(pts, feats, intrinsics)
-        return res.features, res.depth, res.alpha
+        # the composite depth is Σ w_i T_i z_i (weights sum to the coverage alpha); divided by alpha it
+        # is the expected depth of the surface seen, which is what is scored against ground truth
+        covered = res.alpha > 1e-4
+        depth = jnp.where(covered, res.depth / jnp.where(covered, res.alpha, 1.0), 0.0)
+        return res.features, depth, res.alpha
 
     def _render_voxels(self, feats, tgt_from_src, intrinsics, train):
         """Vox baselines: lift F into a grid in the source camera frame, resample it onto the target
@@ -292,10 +296,24 @@ def predict(cfg: SynSinConfig, state: train.TrainState, batch) -> dict:
     return {"image": out["image"], "depth": out["depth"]}
 
 
+def _split_halves(outs, b: int):
+    """Per-scale, per-layer activations of D(concat[real, fake]) -> (real part, fake part)."""
+    real = [[a[:b] for a in scale] for scale in outs]
+    fake = [[a[b:] for a in scale] for scale in outs]
+    return real, fake
+
+
+def _tree_norm(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in leaves)) if leaves else jnp.zeros(())
+
+
 def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key):
-    """One generator and one discriminator Adam step (Sec. 3.4)."""
+    """One generator and one discriminator Adam step (Sec. 3.4). Real and generated images go through
+    the discriminators as one batch, so each network is traced once per loss."""
     gen, disc = _nets(cfg)
     real = batch["tgt_image"] * 2.0 - 1.0
+    b = real.shape[0]
 
     def d_apply(params, stats, x):
         out, upd = disc.apply({"params": params, "batch_stats": stats}, x, train=True, mutable=["batch_stats"])
@@ -305,8 +323,8 @@ def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key):
         out, g_upd = gen.apply({"params": g_params, "batch_stats": state.batch_stats["g"]}, *_gen_inputs(batch),
                                train=True, rngs={"noise": key}, mutable=["batch_stats"])
         fake = out["image"] * 2.0 - 1.0
-        fake_out, _ = d_apply(state.params["d"], state.batch_stats["d"], fake)
-        real_out, _ = d_apply(state.params["d"], state.batch_stats["d"], real)
+        both, _ = d_apply(state.params["d"], state.batch_stats["d"], jnp.concatenate([real, fake]))
+        real_out, fake_out = _split_halves(both, b)
         l1 = jnp.mean(jnp.abs(out["image"] - batch["tgt_image"]))
         gan = _hinge_g(fake_out)
         fm = _feature_matching(real_out, fake_out)
@@ -328,14 +346,15 @@ def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key):
         (loss_g, (terms, g_stats, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
 
         def d_loss(d_params):
-            real_out, stats = d_apply(d_params, state.batch_stats["d"], real)
-            fake_out, stats = d_apply(d_params, stats, fake)
-            return _hinge_d(real_out, fake_out), stats
+            both, stats = d_apply(d_params, state.batch_stats["d"], jnp.concatenate([real, fake]))
+            return _hinge_d(*_split_halves(both, b)), stats
 
         (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
+        # per sub-network gradient norms: which of f, d, g the loss reaches
+        parts = {f"grad_norm/g_{k}": _tree_norm(v) for k, v in g_grads.items() if k in ("f", "d", "g", "occlusion")}
     state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, _optimizers(cfg),
                                          batch_stats={"g": g_stats, "d": d_stats})
-    return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms}
+    return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms, **parts}
 
 
 # --------------------------------------------------------------------------------------------------

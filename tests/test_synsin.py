@@ -24,59 +24,36 @@ def batch(room):
 
 @pytest.mark.parametrize("variant", sorted(synsin.VARIANTS))
 def test_variant_trains_on_a_fixed_batch(variant, batch):
+    """A few smoke steps on one batch lower the L1 loss (each step reports L1 before its update), all
+    outputs stay finite, and the loss reaches f and d through the renderer, exactly where a path exists
+    (the voxel baselines and the ground-truth-depth variant do not use d)."""
     cfg = synsin.variant_config(variant, "smoke", lr_g=3e-3)
     state = synsin.init(cfg, batch, key=jax.random.PRNGKey(0))
-    predict = jax.jit(lambda s, b: synsin.predict(cfg, s, b))
-    before = predict(state, batch)
-    assert before["image"].shape == (2, 32, 32, 3) and before["depth"].shape == (2, 32, 32)
-    assert np.all(np.isfinite(np.asarray(before["image"]))) and np.all(np.isfinite(np.asarray(before["depth"])))
-    assert 0.0 <= float(before["image"].min()) and float(before["image"].max()) <= 1.0
     step = jax.jit(lambda s, b, k: synsin.train_step(cfg, s, b, key=k))
+    l1, first = [], None
     for i in range(6):
         state, metrics = step(state, batch, jax.random.PRNGKey(10 + i))
         assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
-    after = predict(state, batch)
-    l1 = lambda p: float(jnp.mean(jnp.abs(p["image"] - batch["tgt_image"])))  # noqa: E731
-    assert l1(after) < l1(before), (variant, l1(before), l1(after))
-
-
-def _l1_grads(cfg, state, batch):
-    gen, _ = synsin._nets(cfg)
-
-    def loss(params):
-        with jax.numpy_dtype_promotion("standard"):
-            out = gen.apply({"params": params, "batch_stats": state.batch_stats["g"]}, *synsin._gen_inputs(batch),
-                            train=False)
-        return jnp.mean(jnp.abs(out["image"] - batch["tgt_image"]))
-
-    return jax.grad(loss)(state.params["g"])
-
-
-@pytest.mark.parametrize("variant", ["synsin", "vox_ours"])
-def test_gradients_reach_f_and_d_through_the_renderer(variant, batch):
-    cfg = synsin.variant_config(variant, "smoke")
-    state = synsin.init(cfg, batch, key=jax.random.PRNGKey(1))
-    grads = _l1_grads(cfg, state, batch)
-    norms = {k: float(jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(v)))) for k, v in grads.items()}
-    assert all(np.isfinite(n) for n in norms.values()), norms
-    assert norms["f"] > 0 and norms["g"] > 0
-    if variant == "synsin":  # the depth regressor is trained only through the splatted point positions
-        assert norms["d"] > 0
-    else:  # the voxel baseline ignores d: no path from the image to it
-        assert norms["d"] == 0
-
-
-def test_gt_depth_variant_uses_the_given_depth(batch):
-    cfg = synsin.variant_config("gt_depth", "smoke")
-    state = synsin.init(cfg, batch, key=jax.random.PRNGKey(2))
-    out = synsin.predict(cfg, state, batch)
-    # with the true source depth, the target view's rendered depth matches the target's depth where covered
-    gt = np.asarray(batch["tgt_depth"])
-    d = np.asarray(out["depth"])
-    covered = d > 0
-    assert covered.mean() > 0.5
-    rel = np.abs(d[covered] - gt[covered]) / gt[covered]
-    assert np.median(rel) < 0.05
+        first = first or {k: float(v) for k, v in metrics.items()}
+        l1.append(float(metrics["loss/l1"]))
+    assert np.mean(l1[-2:]) < l1[0], (variant, l1)
+    assert first["grad_norm/g_g"] > 0
+    if cfg.use_features:
+        assert first["grad_norm/g_f"] > 0
+    # d is reached only through the splatted point positions (or its own depth loss)
+    reaches_d = cfg.renderer == "points" and (cfg.depth_source == "predicted" or cfg.depth_supervision > 0)
+    assert (first["grad_norm/g_d"] > 0) == reaches_d, (variant, first["grad_norm/g_d"])
+    if variant in ("gt_depth", "vox_unet"):  # one prediction per renderer
+        pred = jax.jit(lambda st, b: synsin.predict(cfg, st, b))(state, batch)
+        assert pred["image"].shape == (2, 32, 32, 3) and pred["depth"].shape == (2, 32, 32)
+        assert np.all(np.isfinite(np.asarray(pred["image"]))) and np.all(np.isfinite(np.asarray(pred["depth"])))
+        assert 0.0 <= float(pred["image"].min()) and float(pred["image"].max()) <= 1.0
+    if variant == "gt_depth":
+        # with the true source depth, the rendered target depth is the target's true depth where covered
+        gt, d = np.asarray(batch["tgt_depth"]), np.asarray(pred["depth"])
+        covered = d > 0
+        assert covered.mean() > 0.5
+        assert np.median(np.abs(d[covered] - gt[covered]) / gt[covered]) < 0.02
 
 
 def test_registry_and_presets():
@@ -103,7 +80,7 @@ def test_registry_and_presets():
 def test_fit_evaluate_and_reload(room, tmp_path):
     path, ds = room
     spec = models.get("synsin")
-    train_cfg, model_cfg = train.resolve_config(spec, "smoke", {"steps": "2", "progress": "false"})
+    train_cfg, model_cfg = train.resolve_config(spec, "smoke", {"steps": "2", "progress": "false", "tensorboard": "false"})
     workdir = tmp_path / "run"
     result = train.fit(spec, ds, workdir, train_cfg, model_cfg, val_ds=load_dataset(path, "val"), preset="smoke",
                        data_path=path)
@@ -111,8 +88,9 @@ def test_fit_evaluate_and_reload(room, tmp_path):
     example = get_batch(ds, np.arange(train_cfg.batch_size))
     restored = train.restore_state(spec, train_cfg, model_cfg, workdir, example, mesh, which="latest")
     b = train.put_batch(example, mesh)
-    a = synsin.predict(model_cfg, result.state, b)
-    r = synsin.predict(model_cfg, restored, b)
+    predict = jax.jit(lambda st, bb: synsin.predict(model_cfg, st, bb))
+    a = predict(result.state, b)
+    r = predict(restored, b)
     np.testing.assert_array_equal(np.asarray(a["image"]), np.asarray(r["image"]))
     np.testing.assert_array_equal(np.asarray(a["depth"]), np.asarray(r["depth"]))
     eval_fn = train.make_eval_step(spec, model_cfg, mesh)

@@ -1,0 +1,152 @@
+"""SynSin's Table 1 on nvs_jax's `room` data: every variant and baseline, same data, seeds and schedule.
+
+    .venv/bin/python experiments/synsin/run.py                  # cpu preset, all models (see --help)
+    .venv/bin/python experiments/synsin/run.py --steps 50 --models synsin,im2im --out /tmp/quick
+
+Trains each model with the ``cpu`` preset (64², batch 4) on the train rooms, scores it on the held-out
+test rooms with the shared metric code (PSNR / SSIM on Both, Vis, InVis with masks from
+`nvs_jax.render.warp.visibility_mask` and the input's ground-truth depth; depth error of the rendered
+target depth), and writes ``results.json``, ``results.md`` (with the paper's Matterport rows beside
+ours) and ``grid.png`` (input, target, every model) into ``--out``. Work directories go under
+``--workdirs`` (checkpoints; a rerun resumes them and skips finished models).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+# (name in the registry, label in the table, the paper's Matterport row: PSNR Both/InVis/Vis, SSIM Both/InVis/Vis)
+MODELS = [
+    ("synsin_small_footprint", "SynSin (small ft)", (21.14, 20.19, 21.84, 0.71, 0.70, 0.69)),
+    ("synsin_hard_z", "SynSin (hard z)", (21.08, 20.23, 21.70, 0.70, 0.70, 0.67)),
+    ("synsin_rgb", "SynSin (rgb)", (20.64, 19.87, 21.21, 0.67, 0.69, 0.65)),
+    ("synsin", "SynSin", (20.91, 19.80, 21.62, 0.71, 0.71, 0.70)),
+    ("synsin_gt_depth", "SynSin (w/ GT)", (22.65, 19.64, 26.19, 0.78, 0.71, 0.82)),
+    ("synsin_depth_supervised", "SynSin (sup. by GT)", (21.59, 20.32, 22.46, 0.72, 0.71, 0.71)),
+    ("im2im", "Im2Im", (15.87, 16.20, 15.97, 0.53, 0.60, 0.48)),
+    ("synsin_vox_unet", "Vox w/ UNet", (18.52, 17.85, 19.05, 0.57, 0.57, 0.57)),
+    ("synsin_vox_ours", "Vox w/ ours", (20.62, 19.64, 21.22, 0.70, 0.69, 0.68)),
+]
+
+
+def _mean(per: dict, key: str):
+    v = per.get(key)
+    if v is None:
+        return None
+    v = np.asarray(v, np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None
+
+
+def run_model(name, data, workdir, steps, seed, progress):
+    from nvs_jax import models, train
+    from nvs_jax.data import get_batch, load_dataset
+
+    spec = models.get(name)
+    overrides = {"steps": str(steps), "seed": str(seed), "progress": str(progress).lower()}
+    train_cfg, model_cfg = train.resolve_config(spec, "cpu", overrides)
+    train_ds = load_dataset(data, "train")
+    val_ds = load_dataset(data, "val")
+    t0 = time.perf_counter()
+    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset="cpu", data_path=data)
+    train_time = time.perf_counter() - t0
+    mesh = train.make_mesh(train_cfg.num_devices)
+    test_ds = load_dataset(data, "test")
+    eval_fn = train.make_eval_step(spec, model_cfg, mesh)
+    state = train.restore_state(spec, train_cfg, model_cfg, workdir, get_batch(test_ds, np.arange(train_cfg.batch_size)),
+                                mesh, which="latest")
+    per, pred, batch = train.evaluate_dataset(eval_fn, state, test_ds, train_cfg.batch_size, mesh, keep_predictions=4)
+    out = {k: _mean(per, k) for k in per if k != "index"}
+    out.update(model=name, steps=int(steps), train_time_s=train_time, resumed_from=int(result.start_step),
+               steps_per_second=float(result.steps_per_second), test_pairs=int(len(test_ds)),
+               content_loss=bool(getattr(model_cfg, "uses_content_loss", False)))
+    return out, pred["image"], batch
+
+
+def _fmt(x, digits=2):
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def write_report(out_dir: Path, rows: list[dict], images: dict, batch, args) -> None:
+    from nvs_jax.data.sheets import save_png
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "results.json").write_text(json.dumps({"args": vars(args), "results": rows}, indent=1))
+    lines = [
+        "| model | PSNR Both | PSNR InVis | PSNR Vis | SSIM Both | SSIM InVis | SSIM Vis | depth AbsRel | "
+        "train time | step time | paper (Matterport) PSNR B/I/V, SSIM B/I/V |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    paper = {m: (label, p) for m, label, p in MODELS}
+    for r in rows:
+        label, p = paper[r["model"]]
+        step = 1.0 / r["steps_per_second"] if r.get("steps_per_second") else None
+        lines.append(
+            f"| {label} | {_fmt(r.get('psnr'))} | {_fmt(r.get('psnr_invis'))} | {_fmt(r.get('psnr_vis'))} | "
+            f"{_fmt(r.get('ssim'), 3)} | {_fmt(r.get('ssim_invis'), 3)} | {_fmt(r.get('ssim_vis'), 3)} | "
+            f"{_fmt(r.get('abs_rel'), 3)} | {r['train_time_s'] / 60:.1f} min | {_fmt(step, 3)} s | "
+            f"{p[0]:.2f} / {p[1]:.2f} / {p[2]:.2f}, {p[3]:.2f} / {p[4]:.2f} / {p[5]:.2f} |")
+    (out_dir / "results.md").write_text("\n".join(lines) + "\n")
+    # grid: rows = test pairs; columns = input, target, each model
+    names = [r["model"] for r in rows if r["model"] in images]
+    cols = [batch["src_image"], batch["tgt_image"]] + [images[n] for n in names]
+    n, h, w = batch["src_image"].shape[:3]
+    pad = 2
+    grid = np.ones((n * (h + pad) + pad, len(cols) * (w + pad) + pad, 3), np.float32)
+    for c, col in enumerate(cols):
+        for r in range(n):
+            grid[pad + r * (h + pad):pad + r * (h + pad) + h, pad + c * (w + pad):pad + c * (w + pad) + w] = col[r]
+    save_png(out_dir / "grid.png", np.repeat(np.repeat(grid, 2, 0), 2, 1))
+    (out_dir / "grid_columns.txt").write_text("input, target, " + ", ".join(paper[m][0] for m in names) + "\n")
+    print("\n".join(lines))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default="out/data/room_synsin", help="room dataset (generated when missing)")
+    p.add_argument("--scenes", type=int, default=40, help="rooms to generate when --data is missing")
+    p.add_argument("--views", type=int, default=8, help="pairs per room to generate when --data is missing")
+    p.add_argument("--out", default=str(HERE / "results"), help="where results.json / .md / grid.png go")
+    p.add_argument("--workdirs", default="out/synsin_runs", help="one work dir per model (checkpoints)")
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--models", default=",".join(m for m, _, _ in MODELS))
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+
+    from nvs_jax.data import generate
+
+    data = Path(args.data)
+    if not (data / "meta.json").exists():
+        generate("room", data, size=64, scenes=args.scenes, views=args.views, seed=args.seed,
+                 progress=not args.no_progress)
+    known = {m for m, _, _ in MODELS}
+    chosen = [m for m in args.models.split(",") if m]
+    for m in chosen:
+        if m not in known:
+            raise SystemExit(f"unknown model {m!r}; choose from {sorted(known)}")
+    out_dir = Path(args.out)
+    partial = out_dir / "partial.json"
+    done = json.loads(partial.read_text()) if partial.exists() else {}
+    rows, images, batch = [], {}, None
+    for m in chosen:
+        print(f"== {m}", flush=True)
+        row, img, batch = run_model(m, data, Path(args.workdirs) / m, args.steps, args.seed, not args.no_progress)
+        done[m] = row
+        images[m] = img
+        out_dir.mkdir(parents=True, exist_ok=True)
+        partial.write_text(json.dumps(done, indent=1))
+        rows.append(row)
+    write_report(out_dir, rows, images, batch, args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
