@@ -139,6 +139,11 @@ def main(argv=None) -> int:
     for m in chosen:
         print(f"== {m}", flush=True)
         row, img, batch = run_model(m, data, Path(args.workdirs) / m, args.steps, args.seed, not args.no_progress)
+        prev = done.get(m)
+        if row["resumed_from"] >= args.steps and prev and prev.get("steps") == args.steps:
+            # nothing was left to train (a rerun to re-score): keep the timing of the run that trained it
+            for k in ("train_time_s", "steps_per_second", "resumed_from"):
+                row[k] = prev[k]
         done[m] = row
         images[m] = img
         out_dir.mkdir(parents=True, exist_ok=True)
