@@ -105,6 +105,12 @@ class SynSinConfig:
     b2: float = 0.9
 
     def __post_init__(self):
+        # configs read back from config.json carry lists; frozen configs must stay hashable (jit statics)
+        def to_tuple(v):
+            return tuple(to_tuple(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+        for name in ("f_blocks", "g_blocks", "depth_features", "occlusion_features"):
+            object.__setattr__(self, name, to_tuple(getattr(self, name)))
         if self.renderer not in ("points", "voxels"):
             raise ValueError(f"renderer must be 'points' or 'voxels', got {self.renderer!r}")
         if self.nets not in ("resnet", "unet"):
@@ -282,7 +288,7 @@ def init(cfg: SynSinConfig, batch, *, key) -> train.TrainState:
     # jitted: an eager init would run the whole forward pass op by op
     with jax.numpy_dtype_promotion("standard"):
         vg = jax.jit(lambda k, n, *a: gen.init({"params": k, "noise": n}, *a, train=False))(kg, kn, *_gen_inputs(batch))
-        vd = jax.jit(lambda k, x: disc.init(k, x, train=False))(kd, batch["tgt_image"] * 2.0 - 1.0)
+        vd = jax.jit(lambda k, x: disc.init(k, x, train=False))(kd, batch["src_image"] * 2.0 - 1.0)  # same shape as a target
     return train.create_state({"g": vg["params"], "d": vd["params"]}, _optimizers(cfg),
                               batch_stats={"g": vg.get("batch_stats", {}), "d": vd.get("batch_stats", {})})
 
