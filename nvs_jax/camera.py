@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "check_image_size",
     "check_intrinsics",
     "check_pose",
     "intrinsics_from_fov",
@@ -115,7 +116,8 @@ def _check_last(x, size: int, name: str) -> None:
         raise ValueError(f"{name} must have shape [..., {size}], got {shape}")
 
 
-def _check_image_size(image_size) -> tuple[int, int]:
+def check_image_size(image_size) -> tuple[int, int]:
+    """(H, W) as ints from ``image_size``; ``ValueError`` naming it unless two positive integers."""
     try:
         h, w = (int(s) for s in image_size)
     except (TypeError, ValueError):
@@ -143,7 +145,7 @@ def intrinsics_from_fov(fov_y_deg: float, image_size: Sequence[int], fov_x_deg: 
     fy = (H / 2) / tan(fov_y / 2); square pixels unless ``fov_x_deg`` is given. The centre of an
     H x W image is at ((W - 1) / 2, (H - 1) / 2) because pixel centres are integers.
     """
-    h, w = _check_image_size(image_size)
+    h, w = check_image_size(image_size)
     if not (0.0 < float(fov_y_deg) < 180.0):
         raise ValueError(f"fov_y_deg must be in (0, 180), got {fov_y_deg}")
     fy = 0.5 * h / np.tan(np.deg2rad(fov_y_deg) / 2.0)
@@ -230,7 +232,7 @@ def unproject(uv, depth, intrinsics):
 
 def pixel_grid(image_size: Sequence[int], dtype=jnp.float32):
     """[H, W, 2] pixel centres (u = j, v = i) of an H x W image."""
-    h, w = _check_image_size(image_size)
+    h, w = check_image_size(image_size)
     v, u = jnp.meshgrid(jnp.arange(h, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
     return jnp.stack([u, v], axis=-1)
 

@@ -379,7 +379,8 @@ VARIANTS = {
 }
 
 # CPU sizes: the paper's structure (8 ResNet blocks in f and in g, two down / two up in g, a U-Net d,
-# two discriminator scales) with narrower layers; K from `splat.choose_points_per_pixel` on room data.
+# two discriminator scales) with narrower layers. K = 16: `splat.choose_points_per_pixel` on 8 room pairs
+# at 64² (r = 1 px) finds it equal to the exhaustive K (max error 0; K = 8 is off by 0.056).
 _CPU = dict(feature_dim=32,
             f_blocks=((16, "id"), (16, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id")),
             g_blocks=((32, "id"), (32, "id"), (64, "down"), (64, "down"), (64, "up"), (64, "up"), (32, "id"), (32, "id")),

@@ -156,12 +156,7 @@ def _check_inputs(points, features, intrinsics, image_size, radius, points_per_p
     for name, x in (("points", points), ("features", features)):
         if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
             raise ValueError(f"{name} must be floating point, got {jnp.result_type(x)}")
-    try:
-        h, w = (int(s) for s in image_size)
-    except (TypeError, ValueError):
-        raise ValueError(f"image_size must be (H, W), got {image_size!r}") from None
-    if h <= 0 or w <= 0:
-        raise ValueError(f"image_size must be positive, got {(h, w)}")
+    h, w = camera.check_image_size(image_size)
     radius = float(radius)
     if not (math.isfinite(radius) and radius > 0):
         raise ValueError(f"radius must be a positive number of pixels, got {radius}")

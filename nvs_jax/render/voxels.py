@@ -183,16 +183,6 @@ def _float_dtype(x, name: str):
     return dtype
 
 
-def _check_image_size(image_size) -> tuple[int, int]:
-    try:
-        h, w = (int(s) for s in image_size)
-    except (TypeError, ValueError):
-        raise ValueError(f"image_size must be (H, W), got {image_size!r}") from None
-    if h <= 0 or w <= 0:
-        raise ValueError(f"image_size must be positive, got {(h, w)}")
-    return h, w
-
-
 def _check_near_far(near, far) -> None:
     if isinstance(near, jax.core.Tracer) or isinstance(far, jax.core.Tracer):
         return
@@ -396,7 +386,7 @@ def ray_grid_bounds(grid: VoxelGrid, intrinsics, c2w, *, image_size: Sequence[in
     _check_grid(grid)
     camera.check_intrinsics(intrinsics)
     camera.check_pose(c2w, "c2w")
-    image_size = _check_image_size(image_size)
+    image_size = camera.check_image_size(image_size)
     _check_near_far(near, far)
     dtype = jnp.result_type(float)
     a, b = _rays(grid, intrinsics, c2w, image_size, dtype)
@@ -456,7 +446,7 @@ def occupied_samples(occupancy, grid: VoxelGrid, intrinsics, c2w, *, image_size:
     occupancy = _check_occupancy(occupancy, grid)
     camera.check_intrinsics(intrinsics)
     camera.check_pose(c2w, "c2w")
-    image_size = _check_image_size(image_size)
+    image_size = camera.check_image_size(image_size)
     num_depth = _check_positive_int(num_depth, "num_depth")
     _check_near_far(near, far)
     coords, _ = _frustum_coords(grid, intrinsics, c2w, image_size, num_depth, near, far, clip_to_grid,
@@ -507,7 +497,7 @@ def sample_frustum(volume, grid: VoxelGrid, intrinsics, c2w, *, image_size: Sequ
     dtype = _float_dtype(volume, "volume")
     camera.check_intrinsics(intrinsics)
     camera.check_pose(c2w, "c2w")
-    h, w = _check_image_size(image_size)
+    h, w = camera.check_image_size(image_size)
     num_depth = _check_positive_int(num_depth, "num_depth")
     _check_near_far(near, far)
     if max_samples is not None:

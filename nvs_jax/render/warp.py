@@ -71,16 +71,6 @@ def _check_near(near) -> None:
         raise ValueError(f"near must be > 0, got {near}")
 
 
-def _image_size(image_size) -> tuple[int, int]:
-    try:
-        h, w = (int(s) for s in image_size)
-    except (TypeError, ValueError):
-        raise ValueError(f"image_size must be (H, W), got {image_size!r}") from None
-    if h <= 0 or w <= 0:
-        raise ValueError(f"image_size must be positive, got {(h, w)}")
-    return h, w
-
-
 def _wider(a, b):
     """The wider of two float dtypes, spelled out because strict promotion has no bf16 / f32 path."""
     return a if jnp.finfo(a).bits >= jnp.finfo(b).bits else b
@@ -458,7 +448,7 @@ def splat_depth_zbuffer(depth_src, intrinsics, tgt_from_src, image_size: Sequenc
         camera.check_intrinsics(tgt_intrinsics, "tgt_intrinsics")
     _check_transform(tgt_from_src, "tgt_from_src")
     _check_near(near)
-    h, w = _image_size(image_size)
+    h, w = camera.check_image_size(image_size)
     depth_src = jnp.asarray(depth_src)
     dtype = depth_src.dtype
     k_src = jnp.asarray(intrinsics, dtype)
