@@ -17,7 +17,7 @@ for family in object room category; do
   $NVS inspect "$OUT/data/$family" --split train --out "$OUT/contact_sheet_$family.png" > "$OUT/summary_$family.json"
 done
 
-# A short run: the cpu preset's networks for a few hundred steps (the full cpu schedule is 3000 steps).
+# A short run: the cpu preset's networks for a few hundred steps (the full cpu schedule is 1,000 steps).
 STEPS="${NVS_DEMO_STEPS:-150}"
 for model in synsin im2im; do
   $NVS train "$model" --data "$OUT/data/room" --workdir "$OUT/runs/$model" --preset cpu steps="$STEPS" tensorboard=false

@@ -409,7 +409,8 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinCo
 _TRAIN = {
     "smoke": dict(steps=3, batch_size=2, log_every=1, image_every=2, ckpt_every=2, eval_every=2, eval_batches=1,
                   keep=2),
-    "cpu": dict(steps=3000, batch_size=4, log_every=25, image_every=500, ckpt_every=500, eval_every=500,
+    # 1,000 steps of about 0.6 s (64², batch 4, an idle 2-core machine): 10-16 min per variant
+    "cpu": dict(steps=1000, batch_size=4, log_every=25, image_every=250, ckpt_every=250, eval_every=250,
                 eval_batches=4),
     "paper": dict(steps=50000, batch_size=32, image_size=256, log_every=100, image_every=2000, ckpt_every=2000,
                   eval_every=2000, eval_batches=16),

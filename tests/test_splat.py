@@ -155,6 +155,46 @@ def test_selection_methods_and_key_pair_path_agree(monkeypatch):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b)[:-1], atol=1e-5)
 
 
+def test_tiles_selection_matches_reference_and_sort():
+    # Small tiles and capacities force tiles whose candidate lists span several work items (the exact
+    # combination of items), every compositor, gamma = 0, K = 1 and exhaustive, falloff != radius.
+    pts, feat = scene(40, 3, seed=11)
+    n = pts.shape[0]
+    cases = [  # compositor, gamma, K, radius, falloff, tile, capacity
+        ("alpha", 1.0, 16, 2.5, None, 4, 3), ("alpha", 0.0, 4, 2.0, None, 4, 2),
+        ("wsum", 2.0, 4, 1.3, 2.0, 3, 5), ("norm_wsum", 0.5, n, 4.0, None, 8, 64),
+        ("alpha", 0.5, 1, 0.5, None, 2, 1), ("alpha", 2.0, n, 6.0, 7.0, 5, 4),
+    ]
+    for compositor, gamma, k, r, m, t, cap in cases:
+        kw = dict(image_size=(H, W), radius=r, falloff=m, points_per_pixel=k, gamma=gamma, compositor=compositor)
+        res = splat_points(pts, feat, K_OFF, selection="tiles", tile_size=t, tile_capacity=cap, **kw)
+        ref = reference_splat(pts, feat, K_OFF, (H, W), radius=r, falloff=m, k=k, gamma=gamma,
+                              compositor=compositor)
+        assert np.any(ref[2] > 0)
+        assert_matches(res, ref)
+
+    # Gradients equal those of the slot-table path, with a dropped (NaN) point and a multi-item tile.
+    bad = pts.copy()
+    bad[3, 1] = np.nan
+    cot = np.random.default_rng(12).standard_normal((H, W, 3)).astype(np.float32)
+
+    def loss(p, f, selection, **extra):
+        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=6, compositor="alpha",
+                         selection=selection, **extra)
+        return jnp.sum(o.features * cot) + jnp.sum(o.depth) + jnp.sum(o.alpha)
+
+    g_tiles = jax.grad(loss, argnums=(0, 1))(bad, feat, "tiles", tile_size=4, tile_capacity=3)
+    g_sort = jax.grad(loss, argnums=(0, 1))(bad, feat, "sort")
+    for a, b in zip(g_tiles, g_sort):
+        a = np.asarray(a)
+        assert np.all(np.isfinite(a)) and np.all(a[3] == 0.0)
+        np.testing.assert_allclose(a, np.asarray(b), atol=2e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="transmittance_tol"):
+        splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", transmittance_tol=0.1)
+    with pytest.raises(ValueError, match="tile_capacity"):
+        splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", tile_capacity=0)
+
+
 def test_synsin_clamp_and_transmittance_tol():
     pts, feat = scene(24, 3, seed=4)
     pts[0] = _on_pixel(5.0, 4.0, 1.0)  # nearest point, on a pixel centre: the clamp is active there

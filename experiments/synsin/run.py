@@ -36,6 +36,10 @@ MODELS = [
 ]
 
 
+TRAIN_ORDER = ["synsin", "im2im", "synsin_rgb", "synsin_hard_z", "synsin_small_footprint", "synsin_gt_depth",
+               "synsin_depth_supervised", "synsin_vox_unet", "synsin_vox_ours"]
+
+
 def _mean(per: dict, key: str):
     v = per.get(key)
     if v is None:
@@ -45,12 +49,13 @@ def _mean(per: dict, key: str):
     return float(v.mean()) if v.size else None
 
 
-def run_model(name, data, workdir, steps, seed, progress):
+def run_model(name, data, workdir, steps, seed, progress, batch_size):
     from nvs_jax import models, train
     from nvs_jax.data import get_batch, load_dataset
 
     spec = models.get(name)
-    overrides = {"steps": str(steps), "seed": str(seed), "progress": str(progress).lower()}
+    overrides = {"steps": str(steps), "seed": str(seed), "progress": str(progress).lower(),
+                 "batch_size": str(batch_size)}
     train_cfg, model_cfg = train.resolve_config(spec, "cpu", overrides)
     train_ds = load_dataset(data, "train")
     val_ds = load_dataset(data, "val")
@@ -115,9 +120,11 @@ def main(argv=None) -> int:
     p.add_argument("--views", type=int, default=8, help="pairs per room to generate when --data is missing")
     p.add_argument("--out", default=str(HERE / "results"), help="where results.json / .md / grid.png go")
     p.add_argument("--workdirs", default="out/synsin_runs", help="one work dir per model (checkpoints)")
-    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--steps", type=int, default=1000, help="steps per model (the cpu preset's 1,000)")
+    p.add_argument("--batch-size", type=int, default=4, help="the same batch for every model")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--models", default=",".join(m for m, _, _ in MODELS))
+    # trained in this order (the main comparison first), reported in the table's
+    p.add_argument("--models", default=",".join(TRAIN_ORDER))
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
@@ -138,7 +145,8 @@ def main(argv=None) -> int:
     rows, images, batch = [], {}, None
     for m in chosen:
         print(f"== {m}", flush=True)
-        row, img, batch = run_model(m, data, Path(args.workdirs) / m, args.steps, args.seed, not args.no_progress)
+        row, img, batch = run_model(m, data, Path(args.workdirs) / m, args.steps, args.seed, not args.no_progress,
+                                  args.batch_size)
         prev = done.get(m)
         if row["resumed_from"] >= args.steps and prev and prev.get("steps") == args.steps:
             # nothing was left to train (a rerun to re-score): keep the timing of the run that trained it
@@ -149,6 +157,8 @@ def main(argv=None) -> int:
         out_dir.mkdir(parents=True, exist_ok=True)
         partial.write_text(json.dumps(done, indent=1))
         rows.append(row)
+    table_order = [m for m, _, _ in MODELS]
+    rows.sort(key=lambda r: table_order.index(r["model"]))
     write_report(out_dir, rows, images, batch, args)
     return 0
 

@@ -31,6 +31,12 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
    recompute u, v, d, rho through a ``jax.custom_vjp`` influence kernel, and composite with a
    running product (a scan of multiplications: exact gradients where 1 - w = 0).
 
+``selection="tiles"`` replaces 2-4 by a tiled pass in the manner of tile-based rasterisers: (point,
+tile) pairs sorted once by (tile, z-rank), each tile's z-ordered candidate list composited densely
+against the tile's pixels in fixed-size work items (an overflowing tile takes several items, combined
+exactly, so no point is ever dropped), and the features gathered once per candidate and tile rather
+than once per covered pixel.
+
 Optionally, ``transmittance_tol`` stops alpha compositing once the transmittance before a point
 falls below the tolerance, and `choose_points_per_pixel` picks the smallest K whose image matches
 the exhaustive K within a stated tolerance.
@@ -60,7 +66,7 @@ __all__ = [
 COMPOSITORS = ("alpha", "wsum", "norm_wsum")
 SYNSIN_CLAMP = 1e-3  # SynSin's released code clamps d^2 / r^2 from below by this value
 _NORM_EPS = 1e-4
-_SELECTIONS = ("auto", "scan", "sort", "peel")
+_SELECTIONS = ("auto", "scan", "sort", "peel", "tiles")
 # Points per step of the ranking scan: about _SCAN_WORK / window, so that the Q x Q x window^2 tests
 # per step stay the same size at every radius (8 points at r = 4) and small radii take few steps.
 _SCAN_WORK = 72
@@ -142,7 +148,7 @@ _influence.defvjp(_influence_fwd, _influence_bwd)
 
 
 def _check_inputs(points, features, intrinsics, image_size, radius, points_per_pixel, gamma, falloff,
-                  compositor, near, transmittance_tol, selection):
+                  compositor, near, transmittance_tol, selection, tile_size=8, tile_capacity=64):
     p_shape, f_shape = np.shape(points), np.shape(features)
     if len(p_shape) != 2 or p_shape[1] != 3:
         raise ValueError(f"points must have shape [N, 3] (unbatched; vmap for a batch), got {p_shape}")
@@ -179,6 +185,12 @@ def _check_inputs(points, features, intrinsics, image_size, radius, points_per_p
             raise ValueError(f"transmittance_tol must be in [0, 1), got {transmittance_tol}")
     if selection not in _SELECTIONS:
         raise ValueError(f"selection must be one of {_SELECTIONS}, got {selection!r}")
+    for name, x in (("tile_size", tile_size), ("tile_capacity", tile_capacity)):
+        if isinstance(x, bool) or int(x) != x or x < 1:
+            raise ValueError(f"{name} must be a positive integer, got {x!r}")
+    if selection == "tiles" and transmittance_tol is not None:
+        raise ValueError("transmittance_tol needs the per-pixel slot table: use it with selection "
+                         "'scan', 'sort' or 'peel', not 'tiles'")
     return (h, w), radius, int(points_per_pixel), gamma, falloff, near, transmittance_tol
 
 
@@ -189,7 +201,8 @@ def _check_inputs(points, features, intrinsics, image_size, radius, points_per_p
 def splat_points(points, features, intrinsics, *, image_size: Sequence[int], radius: float = 4.0,
                  points_per_pixel: int = 8, gamma: float = 1.0, falloff: float | None = None,
                  compositor: str = "alpha", near: float = 1e-2, synsin_clamp: bool = False,
-                 transmittance_tol: float | None = None, selection: str = "auto") -> SplatResult:
+                 transmittance_tol: float | None = None, selection: str = "auto", tile_size: int = 4,
+                 tile_capacity: int = 32) -> SplatResult:
     """Render a camera-frame point cloud of features (SynSin Eq. 1-2). Unbatched: vmap for a batch.
 
     Args:
@@ -209,8 +222,12 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
       transmittance_tol: alpha compositing only: a point whose transmittance prod_{l<k} (1 - w_l)
         is below this value contributes nothing (and neither do the points behind it).
       selection: how the K nearest are found: ``"scan"``, ``"sort"``, ``"peel"`` (K scatter-min
-        rounds) or ``"auto"`` (peel for K <= 4, else scan on CPU and sort elsewhere). The result
-        does not depend on it.
+        rounds), ``"tiles"`` (selection and compositing tile by tile, no [H W, K] slot table; the
+        fastest for large K and C on CPU; not with ``transmittance_tol``) or ``"auto"`` (peel for
+        K <= 4, else scan on CPU and sort elsewhere). The result does not depend on it.
+      tile_size, tile_capacity: ``"tiles"`` only: tiles of tile_size^2 pixels, processed in work
+        items of tile_capacity candidate points (a tile with more gets several items: nothing is
+        dropped). They change the speed, never the result.
 
     Returns:
       SplatResult(features [H, W, C], depth [H, W], alpha [H, W]); uncovered pixels are all zero.
@@ -222,19 +239,20 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
     """
     image_size, radius, k, gamma, falloff, near, tol = _check_inputs(
         points, features, intrinsics, image_size, radius, points_per_pixel, gamma, falloff, compositor,
-        near, transmittance_tol, selection)
+        near, transmittance_tol, selection, tile_size, tile_capacity)
     return _splat(points, features, intrinsics, image_size=image_size, radius=radius, points_per_pixel=k,
                   gamma=gamma, falloff=falloff, compositor=compositor, near=near,
-                  synsin_clamp=bool(synsin_clamp), transmittance_tol=tol, selection=selection)
+                  synsin_clamp=bool(synsin_clamp), transmittance_tol=tol, selection=selection,
+                  tile_size=int(tile_size), tile_capacity=int(tile_capacity))
 
 
 _STATIC = ("image_size", "radius", "points_per_pixel", "gamma", "falloff", "compositor", "near",
-           "synsin_clamp", "transmittance_tol", "selection")
+           "synsin_clamp", "transmittance_tol", "selection", "tile_size", "tile_capacity")
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel, gamma, falloff,
-           compositor, near, synsin_clamp, transmittance_tol, selection):
+           compositor, near, synsin_clamp, transmittance_tol, selection, tile_size, tile_capacity):
     h, w = image_size
     n, c = features.shape
     geo_dtype = jnp.promote_types(points.dtype, jnp.float32)
@@ -278,6 +296,16 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     hw = h * w
     pixel = jnp.where(covered, ii * w + jj, hw).reshape(-1)  # [F], hw = no pixel
     rank_s = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], covered.shape).reshape(-1)
+
+    if selection == "tiles":  # selection and compositing at once, with no slot table
+        dummy = jnp.array([[0.0, 0.0, 1.0]], geo_dtype)
+        pts_pad = jnp.concatenate([jnp.where(valid[:, None], pts, dummy), dummy], axis=0)
+        feat_pad = jnp.concatenate([features, jnp.zeros((1, c), features.dtype)], axis=0).astype(geo_dtype)
+        out_f, out_z, coverage = _composite_tiles(
+            u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, image_size=image_size, k=k, radius=radius,
+            falloff=falloff, gamma=gamma, compositor=compositor, clamp=synsin_clamp, tile=tile_size,
+            capacity=tile_capacity)
+        return SplatResult(out_f.astype(features.dtype), out_z, coverage)
 
     # 3. Select the K nearest per pixel -> table [HW, K] of sorted indices (n = empty).
     if selection == "auto":  # GPUs sort fast (radix sort) but pay per sequential step; CPUs the reverse
@@ -440,6 +468,176 @@ def _select_peel(pixel, rank_s, hw: int, n: int, k: int):
         cols.append(best[:hw])
         prev = best
     return jnp.stack(cols, axis=-1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Tiled composite: no per-pixel slot table
+
+
+def _segmented_exclusive_product(x, start):
+    """Exclusive running product of x [W, Q] along W within segments that begin where start [W] is
+    True. Multiplications only (exact gradients where a factor is 0)."""
+
+    def combine(a, b):
+        fa, va = a
+        fb, vb = b
+        return fa | fb, jnp.where(fb[:, None], vb, va * vb)
+
+    _, incl = jax.lax.associative_scan(combine, (start, x))
+    prev = jnp.concatenate([jnp.ones_like(incl[:1]), incl[:-1]], axis=0)
+    return jnp.where(start[:, None], jnp.ones_like(x), prev)
+
+
+def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image_size, k, radius, falloff,
+                     gamma, compositor, clamp, tile, capacity):
+    """Selection and compositing at once, tile by tile, with no [H W, K] slot table.
+
+    The image is cut into ``tile`` x ``tile`` pixel tiles. Every (point, tile) pair whose footprint
+    can reach a pixel centre of the tile is listed; one sort of packed (tile, z-rank) keys groups the
+    lists by tile in z order. A tile's list is cut into work items of ``capacity`` candidates (a tile
+    with more candidates gets several consecutive items, so nothing is ever dropped; the number of
+    items is bounded statically by tiles + pairs / capacity). Each item is processed densely: a scan
+    over its candidates, front to back, keeps the running per-pixel count (the K-nearest rule, with
+    the counts of the tile's earlier items as the start) and the running transmittance, and emits
+    each candidate's compositing weight; the features are then one batched matmul per item
+    [tile^2, capacity] x [capacity, C], which reads each candidate's feature row once per tile
+    instead of once per covered pixel. Items of a tile combine exactly: alpha compositing is
+    associative, out = sum_c (prod_{c' < c} T_c') out_c.
+
+    Returns features [H, W, C], depth [H, W], coverage [H, W].
+    """
+    h, w = image_size
+    n = u_s.shape[0]
+    c = feat_pad.shape[1]
+    geo = u_s.dtype
+    t = tile
+    nty, ntx = -(-h // t), -(-w // t)
+    nt = nty * ntx
+    q = t * t
+
+    # (point, tile) pairs: the tiles overlapped by the point's pixel window, clipped to the image, and
+    # whose pixel-centre rectangle is within the radius of the point.
+    x_lo = jnp.maximum(jnp.ceil(u_s - radius), 0.0).astype(jnp.int32)
+    x_hi = jnp.minimum(jnp.floor(u_s + radius), w - 1.0).astype(jnp.int32)
+    y_lo = jnp.maximum(jnp.ceil(v_s - radius), 0.0).astype(jnp.int32)
+    y_hi = jnp.minimum(jnp.floor(v_s + radius), h - 1.0).astype(jnp.int32)
+    ok = valid_s & (x_lo <= x_hi) & (y_lo <= y_hi)
+    win = window_size(radius)
+    m = (win - 1 + t - 1) // t + 1  # most tiles a window of `win` pixels spans per axis
+    off = jnp.arange(m, dtype=jnp.int32)
+    tx = (x_lo // t)[:, None, None] + off[None, None, :]  # [N, 1, m]
+    ty = (y_lo // t)[:, None, None] + off[None, :, None]  # [N, m, 1]
+    ex = jnp.maximum(jnp.maximum((tx * t).astype(geo) - u_s[:, None, None],
+                                 u_s[:, None, None] - jnp.minimum(tx * t + t - 1, w - 1).astype(geo)), 0.0)
+    ey = jnp.maximum(jnp.maximum((ty * t).astype(geo) - v_s[:, None, None],
+                                 v_s[:, None, None] - jnp.minimum(ty * t + t - 1, h - 1).astype(geo)), 0.0)
+    pair_ok = (ok[:, None, None] & (tx <= (x_hi // t)[:, None, None]) & (ty <= (y_hi // t)[:, None, None])
+               & (ex * ex + ey * ey <= radius * radius))
+    tile_id = jnp.where(pair_ok, ty * ntx + tx, nt).reshape(-1)
+    rank = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], pair_ok.shape).reshape(-1)
+    n_pairs = tile_id.shape[0]
+    if (nt + 1) * n <= _PACKED_KEY_LIMIT:
+        key = jnp.sort(tile_id.astype(jnp.uint32) * jnp.uint32(n) + rank.astype(jnp.uint32))
+        tile_sorted = (key // jnp.uint32(n)).astype(jnp.int32)
+        rank_sorted = (key % jnp.uint32(n)).astype(jnp.int32)
+    else:
+        tile_sorted, rank_sorted = jax.lax.sort((tile_id, rank), num_keys=2)
+
+    # Work items: ceil(count / capacity) consecutive items per tile; a static bound on their number.
+    first = jnp.searchsorted(tile_sorted, jnp.arange(nt + 1, dtype=jnp.int32), side="left").astype(jnp.int32)
+    count = first[1:] - first[:-1]  # [nt]
+    chunks = (count + capacity - 1) // capacity
+    ends = jnp.cumsum(chunks)
+    n_items = nt + -(-n_pairs // capacity)
+    item = jnp.arange(n_items, dtype=jnp.int32)
+    item_tile = jnp.searchsorted(ends, item, side="right").astype(jnp.int32)  # nt = unused item
+    used = item_tile < nt
+    item_tile_c = jnp.minimum(item_tile, nt - 1)
+    chunk = item - (ends[item_tile_c] - chunks[item_tile_c])
+    start = used & (chunk == 0)
+    pos = first[item_tile_c][:, None] + chunk[:, None] * capacity + jnp.arange(capacity, dtype=jnp.int32)[None]
+    in_list = used[:, None] & (pos < first[item_tile_c + 1][:, None])
+    cand = jnp.where(in_list, rank_sorted[jnp.minimum(pos, n_pairs - 1)], n)  # [I, P] z-rank, n = none
+    order_pad = jnp.concatenate([order, jnp.full((1,), n, jnp.int32)])
+    src = jax.lax.stop_gradient(order_pad[cand])  # original point index, n = the padding row
+
+    # Pixel centres of each item's tile.
+    a = jnp.arange(q, dtype=jnp.int32)
+    pix_i = (item_tile_c // ntx)[:, None] * t + (a // t)[None]  # [I, Q]
+    pix_j = (item_tile_c % ntx)[:, None] * t + (a % t)[None]
+    in_img = used[:, None] & (pix_i < h) & (pix_j < w)
+    fi, fj = pix_i.astype(geo), pix_j.astype(geo)
+
+    # Candidate geometry, differentiable through the points.
+    uv, z = camera.project(pts_pad[src], kmat)  # [I, P, 2], [I, P]
+    u, v = uv[..., 0], uv[..., 1]
+    exists = in_list
+
+    # The counts of a tile's earlier items start each item's K-nearest rule (no gradient).
+    us, vs = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
+    if k < n:
+        cov_all = ((us[:, None, :] - fj[:, :, None]) ** 2 + (vs[:, None, :] - fi[:, :, None]) ** 2 <= radius * radius)
+        cnt = jnp.sum(cov_all & exists[:, None, :] & in_img[:, :, None], axis=-1, dtype=jnp.int32)  # [I, Q]
+        csum = jnp.cumsum(cnt, axis=0) - cnt
+        base = csum[jnp.maximum(item - chunk, 0)]  # the tile's first item
+        count0 = jnp.where(used[:, None], csum - base, 0)
+    else:
+        count0 = jnp.zeros((n_items, q), jnp.int32)
+    hard = gamma == 0.0
+    alpha_comp = compositor == "alpha"
+
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def step(carry, x):
+        cnt, trans, zacc = carry
+        u_p, v_p, us_p, vs_p, z_p, e_p = x  # [I] each
+        du, dv = u_p[:, None] - fj, v_p[:, None] - fi
+        dus, dvs = us_p[:, None] - fj, vs_p[:, None] - fi
+        cov = (dus * dus + dvs * dvs <= radius * radius) & e_p[:, None] & in_img
+        keep = cov & (cnt < k)
+        if hard:
+            wgt = keep.astype(geo)
+        else:
+            rho = _influence(du, dv, radius, falloff, clamp)
+            rho = jnp.where(keep, rho, jnp.zeros_like(rho))
+            if gamma == 1.0:
+                wgt = rho
+            else:
+                pos_ = rho > 0
+                wgt = jnp.where(pos_, jnp.where(pos_, rho, jnp.ones_like(rho)) ** gamma, jnp.zeros_like(rho))
+        contrib = wgt * trans if alpha_comp else wgt
+        return (cnt + cov.astype(jnp.int32), trans * (1.0 - wgt), zacc + contrib * z_p[:, None]), contrib
+
+    init = (count0, jnp.ones((n_items, q), geo), jnp.zeros((n_items, q), geo))
+    xs = tuple(jnp.moveaxis(x, 1, 0) for x in (u, v, us, vs, z, exists))
+    (_, trans, zacc), contrib = jax.lax.scan(step, init, xs)  # contrib [P, I, Q]
+
+    fc = feat_pad[src]  # [I, P, C]
+    out_item = jnp.einsum("piq,ipc->iqc", contrib, fc)
+    wsum_item = jnp.sum(contrib, axis=0) if compositor == "norm_wsum" else None
+
+    # Combine the items of each tile.
+    prev = _segmented_exclusive_product(trans, start)  # transmittance of the tile's earlier items
+    total = prev * trans
+    if alpha_comp:
+        out_item = out_item * prev[:, :, None]
+        zacc = zacc * prev
+    seg = jnp.where(used, item_tile, nt)
+    out_t = jax.ops.segment_sum(out_item, seg, num_segments=nt + 1, indices_are_sorted=True)[:nt]
+    z_t = jax.ops.segment_sum(zacc, seg, num_segments=nt + 1, indices_are_sorted=True)[:nt]
+    last = jnp.maximum(ends - 1, 0)
+    cov_t = jnp.where((chunks > 0)[:, None], 1.0 - total[last], jnp.zeros((nt, q), geo))
+    if compositor == "norm_wsum":
+        ws = jax.ops.segment_sum(wsum_item, seg, num_segments=nt + 1, indices_are_sorted=True)[:nt]
+        norm = jnp.maximum(ws, _NORM_EPS)
+        out_t = out_t / norm[:, :, None]
+        z_t = z_t / norm
+
+    def to_image(x):  # [nt, Q, ...] -> [H, W, ...]
+        x = x.reshape((nty, ntx, t, t) + x.shape[2:])
+        x = jnp.moveaxis(x, 2, 1).reshape((nty * t, ntx * t) + x.shape[4:])
+        return x[:h, :w]
+
+    return to_image(out_t), to_image(z_t), to_image(cov_t)
 
 
 # --------------------------------------------------------------------------------------------------
