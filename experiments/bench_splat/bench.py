@@ -231,9 +231,10 @@ def section_scaling(quick):
     print("SynSin configuration", flush=True)
     pts, feat, kmat = uniform_cloud(65536, (256, 256), 64)
     paper = dict(radius=4.0, points_per_pixel=128, gamma=1.0, compositor="alpha")
-    row = measure(pts, feat, kmat, (256, 256), reps=3, **paper)
-    row["sweep"] = "paper"
-    rows.append(row)
+    for sel in ("auto", "scan"):  # auto = the tiled path on CPU at this K; scan = the slot table
+        row = measure(pts, feat, kmat, (256, 256), reps=3, selection=sel, **paper)
+        row["sweep"] = "paper"
+        rows.append(row)
     if not quick:
         pb = np.stack([uniform_cloud(65536, (256, 256), 64, seed=s)[0] for s in range(6)])
         fb = np.stack([uniform_cloud(65536, (256, 256), 64, seed=s)[1] for s in range(6)])
@@ -273,33 +274,39 @@ def section_pareto(quick, size=256):
             for p, f in clouds]
     rows = []
     ks = [1, 2, 4, 8, 16, 32, 64, 128]
-    settings = [(k, None) for k in ks] + [(16, 1e-2), (16, 1e-3), (128, 1e-2)]
+    # "auto" keeps the slot table for these RGB clouds (C = 3); "tiles" forces the tiled path
+    settings = ([(k, None, "auto") for k in ks] + [(64, None, "tiles"), (128, None, "tiles")]
+                + [(16, 1e-2, "auto"), (16, 1e-3, "auto"), (128, 1e-2, "auto")])
     if quick:
-        settings = [(k, None) for k in (1, 4, 16, 64)] + [(16, 1e-2)]
+        settings = [(k, None, "auto") for k in (1, 4, 16, 64)] + [(64, None, "tiles"), (16, 1e-2, "auto")]
     pts0, f0 = clouds[0]
-    for k, tol in settings:
-        opts = dict(radius=radius, points_per_pixel=k, transmittance_tol=tol)
+    for k, tol, sel in settings:
+        opts = dict(radius=radius, points_per_pixel=k, transmittance_tol=tol, selection=sel)
         fwd, fwdbwd = make_fns(kmat, image_size, **opts)
         t_b = time_fn(fwdbwd, pts0, f0, reps=2)[0]
         errs = []
         for (p, f), ref in zip(clouds, refs):
             out = fwd(p, f)
             errs.append(np.abs(np.asarray(out.features) - np.asarray(ref.features)))
-        row = dict(k=k, transmittance_tol=tol, fwdbwd_s=t_b, max_err=float(max(e.max() for e in errs)),
+        row = dict(k=k, transmittance_tol=tol, selection=sel, fwdbwd_s=t_b, max_err=float(max(e.max() for e in errs)),
                    mean_err=float(np.mean([e.mean() for e in errs])))
         print("  ", row, flush=True)
         rows.append(row)
     t_exh = time_fn(make_fns(kmat, image_size, radius=radius, points_per_pixel=k_exh)[1], pts0, f0, reps=2)[0]
+    t_exh_tiles = time_fn(make_fns(kmat, image_size, radius=radius, points_per_pixel=k_exh, selection="tiles")[1],
+                          pts0, f0, reps=2)[0]
     chosen = {}
     for tol in (1e-2, 1e-3):
         k, errors = choose_points_per_pixel(clouds, kmat, image_size=image_size, candidates=ks, exhaustive=k_exh,
                                             tol=tol, radius=radius)
-        t_k = next(r["fwdbwd_s"] for r in rows if r["k"] == k and r["transmittance_tol"] is None) \
-            if any(r["k"] == k and r["transmittance_tol"] is None for r in rows) else None
+        same = [r["fwdbwd_s"] for r in rows if r["k"] == k and r["transmittance_tol"] is None
+                and r["selection"] == "auto"]
+        t_k = same[0] if same else None
         chosen[str(tol)] = dict(k=k, errors={str(a): b for a, b in errors.items()}, fwdbwd_s=t_k)
         print(f"  choose_points_per_pixel(tol={tol}) -> K = {k}", flush=True)
     return dict(source=source, n_points=[int(p.shape[0]) for p, _ in clouds], radius=radius,
-                image=list(image_size), exhaustive_k=k_exh, exhaustive_fwdbwd_s=t_exh, rows=rows, chosen=chosen)
+                image=list(image_size), exhaustive_k=k_exh, exhaustive_fwdbwd_s=t_exh,
+                exhaustive_fwdbwd_tiles_s=t_exh_tiles, rows=rows, chosen=chosen)
 
 
 def section_baselines(quick):
@@ -344,18 +351,26 @@ def section_baselines(quick):
 
 
 def section_selection(quick):
-    """Which exact selection wins at which K (the paper's r = 4 at 256^2, 65,536 points, C = 16)."""
+    """Which exact selection wins at which K (the paper's r = 4 at 256^2, 65,536 points, C = 16 and
+    C = 64), forward and forward+backward; the tiled path with two tile sizes."""
     rows = []
-    pts, feat, kmat = uniform_cloud(65536, (256, 256), 16)
-    for k in ([4, 16] if quick else [2, 4, 16, 64]):
-        for sel in ("scan", "sort", "peel"):
-            if (sel == "peel" and k > 16) or (sel == "sort" and k != 4):
-                continue  # both grow with K or stay slow; enough points to show the trend
-            fwd = jax.jit(lambda p, f, k=k, sel=sel: splat_points(p, f, kmat, image_size=(256, 256), radius=4.0,
-                                                                  points_per_pixel=k, selection=sel))
-            t = time_fn(fwd, pts, feat, reps=3)[0]
-            rows.append(dict(k=k, selection=sel, fwd_s=t))
-            print("  ", rows[-1], flush=True)
+    clouds = {c: uniform_cloud(65536, (256, 256), c) for c in (16, 64)}
+    tiles = {"tiles": dict(tile_size=4, tile_capacity=32), "tiles8": dict(tile_size=8, tile_capacity=64)}
+    for c in (16, 64):
+        pts, feat, kmat = clouds[c]
+        for k in ([4, 16, 128] if quick else [2, 4, 16, 64, 128]):
+            for sel in ("scan", "sort", "peel", "tiles", "tiles8"):
+                if (sel == "peel" and k > 16) or (sel == "sort" and (k != 4 or c != 16)):
+                    continue  # both grow with K or stay slow; enough points to show the trend
+                if sel == "tiles8" and (quick or k not in (16, 128)):
+                    continue
+                opts = dict(tiles.get(sel, {}), selection="tiles" if sel in tiles else sel)
+                fwd, fwdbwd = make_fns(kmat, (256, 256), radius=4.0, points_per_pixel=k, **opts)
+                row = dict(k=k, c=c, selection=sel, **{k_: v for k_, v in opts.items() if k_ != "selection"})
+                row["fwd_s"] = time_fn(fwd, pts, feat, reps=3)[0]
+                row["fwdbwd_s"] = time_fn(fwdbwd, pts, feat, reps=3)[0]
+                rows.append(row)
+                print("  ", rows[-1], flush=True)
     return rows
 
 
@@ -369,55 +384,58 @@ def plots(res, out_dir):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = res["scaling"]
-    fig, axes = plt.subplots(1, 5, figsize=(22, 4))
-    labels = {"n": "points N", "size": "image side (N = H W)", "radius": "radius r (px)", "k": "K", "c": "C"}
-    for ax, axis in zip(axes, labels):
-        sel = [r for r in rows if r.get("sweep") == axis]
-        xs = [r["image"][0] if axis == "size" else r[{"n": "n", "radius": "radius", "k": "points_per_pixel",
-                                                       "c": "c"}[axis]] for r in sel]
-        ax.plot(xs, [r["fwd_s"] for r in sel], "o-", label="forward")
-        ax.plot(xs, [r["fwdbwd_s"] for r in sel], "s-", label="forward+backward")
-        ax.set_xlabel(labels[axis])
-        ax.set_ylabel("seconds (median)")
-        if axis in ("n", "size", "k", "c"):
-            ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend()
-    fig.suptitle(f"splat_points on {res['device']} (base: 256^2, N = 65,536, r = 4, K = 16, C = 16)")
-    fig.tight_layout()
-    fig.savefig(out_dir / "scaling.png", dpi=110)
-    plt.close(fig)
+    rows = res.get("scaling") or []
+    if rows:
+        fig, axes = plt.subplots(1, 5, figsize=(22, 4))
+        labels = {"n": "points N", "size": "image side (N = H W)", "radius": "radius r (px)", "k": "K", "c": "C"}
+        for ax, axis in zip(axes, labels):
+            sel = [r for r in rows if r.get("sweep") == axis]
+            xs = [r["image"][0] if axis == "size" else r[{"n": "n", "radius": "radius", "k": "points_per_pixel",
+                                                           "c": "c"}[axis]] for r in sel]
+            ax.plot(xs, [r["fwd_s"] for r in sel], "o-", label="forward")
+            ax.plot(xs, [r["fwdbwd_s"] for r in sel], "s-", label="forward+backward")
+            ax.set_xlabel(labels[axis])
+            ax.set_ylabel("seconds (median)")
+            if axis in ("n", "size", "k", "c"):
+                ax.set_xscale("log", base=2)
+            ax.set_yscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+        axes[0].legend()
+        fig.suptitle(f"splat_points on {res['device']} (base: 256^2, N = 65,536, r = 4, K = 16, C = 16)")
+        fig.tight_layout()
+        fig.savefig(out_dir / "scaling.png", dpi=110)
+        plt.close(fig)
 
-    fig, axes = plt.subplots(1, 5, figsize=(22, 4))
-    for ax, axis in zip(axes, labels):
-        sel = [r for r in rows if r.get("sweep") == axis and r.get("fwd_mem")]
-        xs = [r["image"][0] if axis == "size" else r[{"n": "n", "radius": "radius", "k": "points_per_pixel",
-                                                       "c": "c"}[axis]] for r in sel]
-        ax.plot(xs, [r["fwd_mem"] / 2 ** 20 for r in sel], "o-", label="forward")
-        ax.plot(xs, [r["fwdbwd_mem"] / 2 ** 20 for r in sel], "s-", label="forward+backward")
-        ax.set_xlabel(labels[axis])
-        ax.set_ylabel("peak MiB (XLA buffer plan)")
-        if axis in ("n", "size", "k", "c"):
-            ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(out_dir / "memory.png", dpi=110)
-    plt.close(fig)
+        fig, axes = plt.subplots(1, 5, figsize=(22, 4))
+        for ax, axis in zip(axes, labels):
+            sel = [r for r in rows if r.get("sweep") == axis and r.get("fwd_mem")]
+            xs = [r["image"][0] if axis == "size" else r[{"n": "n", "radius": "radius", "k": "points_per_pixel",
+                                                           "c": "c"}[axis]] for r in sel]
+            ax.plot(xs, [r["fwd_mem"] / 2 ** 20 for r in sel], "o-", label="forward")
+            ax.plot(xs, [r["fwdbwd_mem"] / 2 ** 20 for r in sel], "s-", label="forward+backward")
+            ax.set_xlabel(labels[axis])
+            ax.set_ylabel("peak MiB (XLA buffer plan)")
+            if axis in ("n", "size", "k", "c"):
+                ax.set_xscale("log", base=2)
+            ax.set_yscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+        axes[0].legend()
+        fig.tight_layout()
+        fig.savefig(out_dir / "memory.png", dpi=110)
+        plt.close(fig)
 
     par = res.get("pareto", {})
     if par.get("rows"):
         fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
         for ax, err in zip(axes, ("max_err", "mean_err")):
-            for tol, marker in ((None, "o"), (1e-2, "s"), (1e-3, "^")):
-                sel = [r for r in par["rows"] if r["transmittance_tol"] == tol]
+            for tol, how, marker in ((None, "auto", "o"), (None, "tiles", "D"), (1e-2, "auto", "s"),
+                                     (1e-3, "auto", "^")):
+                sel = [r for r in par["rows"] if r["transmittance_tol"] == tol and r.get("selection", "auto") == how]
                 if not sel:
                     continue
-                ax.plot([r["fwdbwd_s"] for r in sel], [max(r[err], 1e-9) for r in sel], marker + "-",
-                        label="no early stop" if tol is None else f"transmittance_tol={tol}")
+                label = ("default selection" if how == "auto" else "selection='tiles'") \
+                    if tol is None else f"transmittance_tol={tol}"
+                ax.plot([r["fwdbwd_s"] for r in sel], [max(r[err], 1e-9) for r in sel], marker + "-", label=label)
                 for r in sel:
                     ax.annotate(f"K={r['k']}", (r["fwdbwd_s"], max(r[err], 1e-9)), fontsize=7,
                                 textcoords="offset points", xytext=(3, 3))
@@ -446,8 +464,9 @@ def section_gpu():
     pb = np.stack([uniform_cloud(65536, (256, 256), 64, seed=s)[0] for s in range(6)])
     fb = np.stack([uniform_cloud(65536, (256, 256), 64, seed=s)[1] for s in range(6)])
     rows.append(measure(pb, fb, kmat, (256, 256), batch=6, reps=10, **paper))
+    rows.append(measure(pts, feat, kmat, (256, 256), reps=10, selection="tiles", **paper))
     for k in (1, 4, 16, 64):
-        for sel in ("sort", "scan"):
+        for sel in ("sort", "scan", "tiles"):
             rows.append(measure(pts, feat, kmat, (256, 256), reps=10, radius=4.0, points_per_pixel=k, selection=sel))
     res["scaling"] = rows
     res["baselines"] = section_baselines(quick=True)
@@ -459,6 +478,8 @@ def main():
     ap.add_argument("--quick", action="store_true", help="smaller sweeps (a few minutes)")
     ap.add_argument("--gpu", action="store_true", help="accelerator variant; writes results_gpu.json")
     ap.add_argument("--out", type=Path, default=HERE, help="output folder (default: this folder)")
+    ap.add_argument("--only", default="", help="comma-separated sections to rerun (baselines, selection, "
+                    "scaling, pareto); the others are kept from the existing results.json")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
@@ -473,18 +494,26 @@ def main():
         res["wall_s"] = time.perf_counter() - t0
         (args.out / "results_gpu.json").write_text(json.dumps(res, indent=1))
         return
-    res = dict(meta)
-    print("== baselines", flush=True)
-    res["baselines"] = section_baselines(args.quick)
-    print("== selection", flush=True)
-    res["selection"] = section_selection(args.quick)
-    print("== scaling", flush=True)
-    res["scaling"] = section_scaling(args.quick)
-    print("== pareto", flush=True)
-    res["pareto"] = section_pareto(args.quick)
+    sections = {"baselines": section_baselines, "selection": section_selection, "scaling": section_scaling,
+                "pareto": section_pareto}
+    only = [x for x in args.only.split(",") if x] if args.only else list(sections)
+    unknown = sorted(set(only) - set(sections))
+    if unknown:
+        raise SystemExit(f"--only: unknown section(s) {unknown}; choose from {sorted(sections)}")
+    path = args.out / "results.json"
+    res = json.loads(path.read_text()) if args.only and path.exists() else {}
+    res.update(meta)
+    for name in only:
+        print(f"== {name}", flush=True)
+        t = time.perf_counter()
+        res[name] = sections[name](args.quick)
+        res.setdefault("section_meta", {})[name] = dict(started=meta["started"], wall_s=time.perf_counter() - t,
+                                                        load_avg_end=list(os.getloadavg()))
     res["load_avg_end"] = list(os.getloadavg())
     res["wall_s"] = time.perf_counter() - t0
-    (args.out / "results.json").write_text(json.dumps(res, indent=1))
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, path)
     plots(res, args.out)
     print(f"done in {res['wall_s']:.0f} s -> {args.out}", flush=True)
 

@@ -24,9 +24,9 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
 3. *Select* (no gradient). Points are ranked by z once; a fragment's key is (pixel, z-rank) and
    each pixel keeps its K smallest keys. Three exact ways, chosen by ``selection``: ``"scan"``
    ranks fragments with a running per-pixel count over z-ordered chunks of points (no sort; the
-   CPU default), ``"sort"`` sorts all fragment keys once (the default on accelerators), ``"peel"``
-   takes K rounds of a per-pixel scatter-min (cheapest for small K). K = 1 and gamma = 0 are one
-   scatter-min.
+   CPU default unless K >= 64 and C >= 16), ``"sort"`` sorts all fragment keys once (the default on
+   accelerators), ``"peel"`` takes K rounds of a per-pixel scatter-min (cheapest for small K).
+   K = 1 and gamma = 0 are one scatter-min.
 4. *Composite* (differentiable). The kept [H*W, K] slot table is used to gather the points again,
    recompute u, v, d, rho through a ``jax.custom_vjp`` influence kernel, and composite with a
    running product (a scan of multiplications: exact gradients where 1 - w = 0).
@@ -35,7 +35,8 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
 tile) pairs sorted once by (tile, z-rank), each tile's z-ordered candidate list composited densely
 against the tile's pixels in fixed-size work items (an overflowing tile takes several items, combined
 exactly, so no point is ever dropped), and the features gathered once per candidate and tile rather
-than once per covered pixel.
+than once per covered pixel. Its cost hardly depends on K, so it is the CPU default for K >= 64 with
+C >= 16.
 
 Optionally, ``transmittance_tol`` stops alpha compositing once the transmittance before a point
 falls below the tolerance, and `choose_points_per_pixel` picks the smallest K whose image matches
@@ -73,6 +74,11 @@ _SCAN_WORK = 72
 # "auto" peels for K up to this many rounds: each round is one scatter-min over all fragments,
 # and on a CPU the ranking scan beats peeling from K = 4 on (see experiments/bench_splat).
 _PEEL_MAX_K = 2
+# From this K and C on, "auto" on CPU takes the tiled path: the slot table's H W K feature rows cost
+# more than the tiles' dense per-tile products (experiments/bench_splat, 256^2, r = 4: the tiles win
+# at K >= 64 with C = 16 or 64, and lose at K <= 16 and with C = 3).
+_TILES_MIN_K = 64
+_TILES_MIN_C = 16
 # Below this many gathered floats (H W K C) the composite is one gather + einsum; above, a scan over
 # the K slot columns that never holds the [HW, K, C] gather.
 _GATHER_SCAN_MIN = 2 ** 14
@@ -223,8 +229,9 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
         is below this value contributes nothing (and neither do the points behind it).
       selection: how the K nearest are found: ``"scan"``, ``"sort"``, ``"peel"`` (K scatter-min
         rounds), ``"tiles"`` (selection and compositing tile by tile, no [H W, K] slot table; the
-        fastest for large K and C on CPU; not with ``transmittance_tol``) or ``"auto"`` (peel for
-        K <= 4, else scan on CPU and sort elsewhere). The result does not depend on it.
+        fastest for large K on CPU; not with ``transmittance_tol``) or ``"auto"`` (peel for K <= 2;
+        on CPU tiles for K >= 64 and C >= 16, else scan; sort elsewhere). The result does not depend
+        on it.
       tile_size, tile_capacity: ``"tiles"`` only: tiles of tile_size^2 pixels, processed in work
         items of tile_capacity candidate points (a tile with more gets several items: nothing is
         dropped). They change the speed, never the result.
@@ -297,6 +304,9 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     pixel = jnp.where(covered, ii * w + jj, hw).reshape(-1)  # [F], hw = no pixel
     rank_s = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], covered.shape).reshape(-1)
 
+    if (selection == "auto" and jax.default_backend() == "cpu" and k >= _TILES_MIN_K and c >= _TILES_MIN_C
+            and transmittance_tol is None):
+        selection = "tiles"
     if selection == "tiles":  # selection and compositing at once, with no slot table
         dummy = jnp.array([[0.0, 0.0, 1.0]], geo_dtype)
         pts_pad = jnp.concatenate([jnp.where(valid[:, None], pts, dummy), dummy], axis=0)
