@@ -307,10 +307,13 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     if (selection == "auto" and jax.default_backend() == "cpu" and k >= _TILES_MIN_K and c >= _TILES_MIN_C
             and transmittance_tol is None):
         selection = "tiles"
+    # Points and features gathered by the composite; row n is an empty slot. Culled rows are replaced
+    # (so they get zero gradient).
+    dummy = jnp.array([[0.0, 0.0, 1.0]], geo_dtype)
+    pts_pad = jnp.concatenate([jnp.where(valid[:, None], pts, dummy), dummy], axis=0)
+    feat_pad = jnp.concatenate([features, jnp.zeros((1, c), features.dtype)], axis=0).astype(geo_dtype)
+
     if selection == "tiles":  # selection and compositing at once, with no slot table
-        dummy = jnp.array([[0.0, 0.0, 1.0]], geo_dtype)
-        pts_pad = jnp.concatenate([jnp.where(valid[:, None], pts, dummy), dummy], axis=0)
-        feat_pad = jnp.concatenate([features, jnp.zeros((1, c), features.dtype)], axis=0).astype(geo_dtype)
         out_f, out_z, coverage = _composite_tiles(
             u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, image_size=image_size, k=k, radius=radius,
             falloff=falloff, gamma=gamma, compositor=compositor, clamp=synsin_clamp, tile=tile_size,
@@ -332,23 +335,11 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     src = order_pad[table]  # [HW, K] original point index, n = empty
 
     # 4. Differentiable recompute on the kept slots.
-    dummy = jnp.array([[0.0, 0.0, 1.0]], geo_dtype)
-    pts_safe = jnp.where(valid[:, None], pts, dummy)  # culled rows get zero gradient
-    pts_pad = jnp.concatenate([pts_safe, dummy], axis=0)
     uv, z = camera.project(pts_pad[src], kmat)  # [HW, K, 2], [HW, K]
     pix_i = jnp.arange(hw, dtype=jnp.int32) // w
     pix_j = jnp.arange(hw, dtype=jnp.int32) % w
-    if hard:
-        wgt = occupied.astype(geo_dtype)
-    else:
-        rho = _influence(uv[..., 0] - pix_j[:, None].astype(geo_dtype),
-                         uv[..., 1] - pix_i[:, None].astype(geo_dtype), radius, falloff, synsin_clamp)
-        rho = jnp.where(occupied, rho, jnp.zeros_like(rho))
-        if gamma == 1.0:
-            wgt = rho
-        else:  # rho^gamma with a zero (not infinite) derivative at rho = 0 for gamma < 1
-            pos = rho > 0
-            wgt = jnp.where(pos, jnp.where(pos, rho, jnp.ones_like(rho)) ** gamma, jnp.zeros_like(rho))
+    wgt = _weights(uv[..., 0] - pix_j[:, None].astype(geo_dtype), uv[..., 1] - pix_i[:, None].astype(geo_dtype),
+                   occupied, radius, falloff, synsin_clamp, gamma)
 
     trans, remaining = _transmittance(1.0 - wgt)
     coverage = 1.0 - remaining
@@ -363,11 +354,31 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     else:
         contrib = wgt / jnp.maximum(jnp.sum(wgt, axis=-1, keepdims=True), _NORM_EPS)
 
-    feat_pad = jnp.concatenate([features, jnp.zeros((1, c), features.dtype)], axis=0).astype(geo_dtype)
     out_f = _gather_composite(contrib, src, feat_pad)
     out_z = jnp.sum(contrib * jnp.where(occupied, z, jnp.zeros_like(z)), axis=-1)
     return SplatResult(out_f.reshape(h, w, c).astype(features.dtype), out_z.reshape(h, w),
                        coverage.reshape(h, w))
+
+
+def _weights(du, dv, keep, radius, falloff, clamp, gamma):
+    """Compositing weights w = rho^gamma where ``keep``, else 0 (gamma = 0: w = 1 where kept)."""
+    if gamma == 0.0:
+        return keep.astype(du.dtype)
+    rho = _influence(du, dv, radius, falloff, clamp)
+    rho = jnp.where(keep, rho, jnp.zeros_like(rho))
+    if gamma == 1.0:
+        return rho
+    pos = rho > 0  # rho^gamma with a zero (not infinite) derivative at rho = 0 for gamma < 1
+    return jnp.where(pos, jnp.where(pos, rho, jnp.ones_like(rho)) ** gamma, jnp.zeros_like(rho))
+
+
+def _sort_pairs(key, rank, n_keys: int, n: int):
+    """Sort (key, rank) pairs, key in [0, n_keys] and rank in [0, n): one packed uint32 sort when the
+    pair fits in 32 bits (much faster than a key pair), else a two-key sort. -> (key, rank) sorted."""
+    if (n_keys + 1) * n <= _PACKED_KEY_LIMIT:
+        packed = jnp.sort(key.astype(jnp.uint32) * jnp.uint32(n) + rank.astype(jnp.uint32))
+        return (packed // jnp.uint32(n)).astype(jnp.int32), (packed % jnp.uint32(n)).astype(jnp.int32)
+    return jax.lax.sort((key, rank), num_keys=2)
 
 
 def _gather_composite(contrib, src, feat_pad):
@@ -407,13 +418,7 @@ def _transmittance(one_minus):
 def _select_sort(pixel, rank_s, hw: int, n: int, k: int):
     """K smallest (pixel, z-rank) keys per pixel by one sort of all fragments. -> [HW, K]."""
     f = pixel.shape[0]
-    if (hw + 1) * n <= _PACKED_KEY_LIMIT:  # one packed uint32 key sorts much faster than a key pair
-        key = pixel.astype(jnp.uint32) * jnp.uint32(n) + rank_s.astype(jnp.uint32)
-        key = jnp.sort(key)
-        pix = (key // jnp.uint32(n)).astype(jnp.int32)
-        s = (key % jnp.uint32(n)).astype(jnp.int32)
-    else:
-        pix, s = jax.lax.sort((pixel, rank_s), num_keys=2)
+    pix, s = _sort_pairs(pixel, rank_s, hw, n)
     idx = jnp.arange(f, dtype=jnp.int32)
     first = jnp.full((hw + 1,), f, jnp.int32).at[pix].min(idx)  # where each pixel's run starts
     slot = idx - first[pix]
@@ -546,12 +551,7 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
     tile_id = jnp.where(pair_ok, ty * ntx + tx, nt).reshape(-1)
     rank = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], pair_ok.shape).reshape(-1)
     n_pairs = tile_id.shape[0]
-    if (nt + 1) * n <= _PACKED_KEY_LIMIT:
-        key = jnp.sort(tile_id.astype(jnp.uint32) * jnp.uint32(n) + rank.astype(jnp.uint32))
-        tile_sorted = (key // jnp.uint32(n)).astype(jnp.int32)
-        rank_sorted = (key % jnp.uint32(n)).astype(jnp.int32)
-    else:
-        tile_sorted, rank_sorted = jax.lax.sort((tile_id, rank), num_keys=2)
+    tile_sorted, rank_sorted = _sort_pairs(tile_id, rank, nt, n)
 
     # Work items: ceil(count / capacity) consecutive items per tile; a static bound on their number.
     first = jnp.searchsorted(tile_sorted, jnp.arange(nt + 1, dtype=jnp.int32), side="left").astype(jnp.int32)
@@ -593,7 +593,6 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
         count0 = jnp.where(used[:, None], csum - base, 0)
     else:
         count0 = jnp.zeros((n_items, q), jnp.int32)
-    hard = gamma == 0.0
     alpha_comp = compositor == "alpha"
 
     @functools.partial(jax.checkpoint, prevent_cse=False)
@@ -603,17 +602,7 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
         du, dv = u_p[:, None] - fj, v_p[:, None] - fi
         dus, dvs = us_p[:, None] - fj, vs_p[:, None] - fi
         cov = (dus * dus + dvs * dvs <= radius * radius) & e_p[:, None] & in_img
-        keep = cov & (cnt < k)
-        if hard:
-            wgt = keep.astype(geo)
-        else:
-            rho = _influence(du, dv, radius, falloff, clamp)
-            rho = jnp.where(keep, rho, jnp.zeros_like(rho))
-            if gamma == 1.0:
-                wgt = rho
-            else:
-                pos_ = rho > 0
-                wgt = jnp.where(pos_, jnp.where(pos_, rho, jnp.ones_like(rho)) ** gamma, jnp.zeros_like(rho))
+        wgt = _weights(du, dv, cov & (cnt < k), radius, falloff, clamp, gamma)
         contrib = wgt * trans if alpha_comp else wgt
         return (cnt + cov.astype(jnp.int32), trans * (1.0 - wgt), zacc + contrib * z_p[:, None]), contrib
 
