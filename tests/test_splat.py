@@ -189,6 +189,21 @@ def test_tiles_selection_matches_reference_and_sort():
         a = np.asarray(a)
         assert np.all(np.isfinite(a)) and np.all(a[3] == 0.0)
         np.testing.assert_allclose(a, np.asarray(b), atol=2e-5, rtol=1e-4)
+    # vmap equals a loop; one point, all points outside, bfloat16 features.
+    tiles = dict(image_size=(H, W), radius=2.0, points_per_pixel=4, selection="tiles", tile_size=4, tile_capacity=3)
+    batch = np.stack([pts[:20], pts[20:]]), np.stack([feat[:20], feat[20:]])
+    got = jax.vmap(lambda p, f: splat_points(p, f, K_OFF, **tiles))(*batch)
+    for b in range(2):
+        for x, y in zip(got, splat_points(batch[0][b], batch[1][b], K_OFF, **tiles)):
+            np.testing.assert_allclose(np.asarray(x[b]), np.asarray(y), atol=1e-6)
+    outside = pts.copy()
+    outside[:, 0] = outside[:, 2] * 5.0
+    for p, f in ((pts[:1], feat[:1]), (outside, feat), (pts, jnp.asarray(feat, jnp.bfloat16))):
+        res = splat_points(p, f, K_OFF, **tiles)
+        ref = reference_splat(p, np.asarray(f, np.float64), K_OFF, (H, W), radius=2.0, k=4)
+        atol = 1e-5 if f.dtype == np.float32 else 2e-2  # bfloat16 features: their own rounding
+        np.testing.assert_allclose(np.asarray(res.features, np.float64), ref[0], atol=atol)
+        np.testing.assert_allclose(np.asarray(res.alpha, np.float64), ref[2], atol=1e-5)
     with pytest.raises(ValueError, match="transmittance_tol"):
         splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", transmittance_tol=0.1)
     with pytest.raises(ValueError, match="tile_capacity"):
