@@ -75,6 +75,12 @@ def run_model(name, data, workdir, steps, seed, progress, batch_size):
     return out, pred["image"], batch
 
 
+def _write(path: Path, text: str) -> None:
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    atomic_write_bytes(path, text.encode())
+
+
 def _fmt(x, digits=2):
     return "—" if x is None else f"{x:.{digits}f}"
 
@@ -83,7 +89,7 @@ def write_report(out_dir: Path, rows: list[dict], images: dict, batch, args) -> 
     from nvs_jax.data.sheets import save_png
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "results.json").write_text(json.dumps({"args": vars(args), "results": rows}, indent=1))
+    _write(out_dir / "results.json", json.dumps({"args": vars(args), "results": rows}, indent=1))
     lines = [
         "| model | PSNR Both | PSNR InVis | PSNR Vis | SSIM Both | SSIM InVis | SSIM Vis | depth AbsRel | "
         "train time | step time | paper (Matterport) PSNR B/I/V, SSIM B/I/V |",
@@ -98,7 +104,7 @@ def write_report(out_dir: Path, rows: list[dict], images: dict, batch, args) -> 
             f"{_fmt(r.get('ssim'), 3)} | {_fmt(r.get('ssim_invis'), 3)} | {_fmt(r.get('ssim_vis'), 3)} | "
             f"{_fmt(r.get('abs_rel'), 3)} | {r['train_time_s'] / 60:.1f} min | {_fmt(step, 3)} s | "
             f"{p[0]:.2f} / {p[1]:.2f} / {p[2]:.2f}, {p[3]:.2f} / {p[4]:.2f} / {p[5]:.2f} |")
-    (out_dir / "results.md").write_text("\n".join(lines) + "\n")
+    _write(out_dir / "results.md", "\n".join(lines) + "\n")
     # grid: rows = test pairs; columns = input, target, each model
     names = [r["model"] for r in rows if r["model"] in images]
     cols = [batch["src_image"], batch["tgt_image"]] + [images[n] for n in names]
@@ -109,7 +115,7 @@ def write_report(out_dir: Path, rows: list[dict], images: dict, batch, args) -> 
         for r in range(n):
             grid[pad + r * (h + pad):pad + r * (h + pad) + h, pad + c * (w + pad):pad + c * (w + pad) + w] = col[r]
     save_png(out_dir / "grid.png", np.repeat(np.repeat(grid, 2, 0), 2, 1))
-    (out_dir / "grid_columns.txt").write_text("input, target, " + ", ".join(paper[m][0] for m in names) + "\n")
+    _write(out_dir / "grid_columns.txt", "input, target, " + ", ".join(paper[m][0] for m in names) + "\n")
     print("\n".join(lines))
 
 
@@ -155,7 +161,7 @@ def main(argv=None) -> int:
         done[m] = row
         images[m] = img
         out_dir.mkdir(parents=True, exist_ok=True)
-        partial.write_text(json.dumps(done, indent=1))
+        _write(partial, json.dumps(done, indent=1))
         rows.append(row)
     table_order = [m for m, _, _ in MODELS]
     rows.sort(key=lambda r: table_order.index(r["model"]))
