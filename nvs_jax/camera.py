@@ -170,21 +170,21 @@ def intrinsics_from_file(fl_x: float, fl_y: float, cx: float, cy: float) -> np.n
     return intrinsics_from_params(fl_x, fl_y, cx - 0.5, cy - 0.5)
 
 
-def scale_intrinsics(intrinsics, scale_x: float, scale_y: float | None = None) -> np.ndarray:
+def scale_intrinsics(intrinsics, scale_x: float, scale_y: float | None = None):
     """Intrinsics of the same camera after resizing the image by ``scale`` (new size / old size).
 
     Pixel edges scale, pixel centres do not: u_new + 0.5 = s (u_old + 0.5), so fx' = s fx and
-    cx' = s (cx + 0.5) - 0.5.
+    cx' = s (cx + 0.5) - 0.5, i.e. K' = A K with A = [[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2],
+    [0, 0, 1]]. NumPy input is checked and gives float32 NumPy; a jax array (also inside ``jit``,
+    batched [..., 3, 3]) gives a jax array of its dtype.
     """
     scale_y = scale_x if scale_y is None else scale_y
+    a = np.array([[scale_x, 0.0, (scale_x - 1.0) / 2], [0.0, scale_y, (scale_y - 1.0) / 2], [0.0, 0.0, 1.0]])
+    if isinstance(intrinsics, jax.Array):
+        return jnp.asarray(a, intrinsics.dtype) @ intrinsics
     k = np.array(intrinsics, dtype=np.float64)
     check_intrinsics(k)
-    k[..., 0, 0] *= scale_x
-    k[..., 0, 1] *= scale_x
-    k[..., 1, 1] *= scale_y
-    k[..., 0, 2] = scale_x * (k[..., 0, 2] + 0.5) - 0.5
-    k[..., 1, 2] = scale_y * (k[..., 1, 2] + 0.5) - 0.5
-    return k.astype(np.float32)
+    return (a @ k).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------------

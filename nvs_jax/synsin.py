@@ -45,7 +45,8 @@ from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, UNet
 from nvs_jax.render import voxels
 from nvs_jax.render.splat import splat_points
 
-__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "init", "train_step", "predict", "variant_config"]
+__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "init", "train_step", "predict", "variant_config",
+           "render_points", "render_voxels"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,59 +179,67 @@ class SynSinGenerator(nn.Module):
         depth_pred = c.min_depth + (c.max_depth - c.min_depth) * nn.sigmoid(depth_logit)
         depth = depth_pred if c.depth_source == "predicted" else src_depth
         if c.renderer == "points":
-            rendered, tgt_depth, alpha = self._render_points(feats, depth, tgt_from_src, intrinsics)
+            rendered, tgt_depth, alpha = render_points(c, feats, depth, tgt_from_src, intrinsics)
         else:
-            rendered, tgt_depth, alpha = self._render_voxels(feats, tgt_from_src, intrinsics, train)
+            occlusion = UNet3D(c.occlusion_features, 1, name="occlusion")  # 3D occlusion net (appendix C)
+            rendered, tgt_depth, alpha = render_voxels(c, feats, tgt_from_src, intrinsics,
+                                                       lambda fr: occlusion(fr, train=train)[..., 0])
         out = self._g(rendered, train)
         return {"image": (jnp.tanh(out) + 1.0) * 0.5, "depth": tgt_depth, "alpha": alpha,
                 "src_depth": depth_pred}
 
-    def _render_points(self, feats, depth, tgt_from_src, intrinsics):
-        """P = unproject(D) moved by T, rendered with the soft z-buffer (Sec. 3.2, Eq. 1-2)."""
-        c = self.cfg
-        b, h, w, ch = feats.shape
-        pts = camera.unproject_depth(depth, intrinsics)  # [B, H, W, 3] source camera frame
-        pts = camera.transform_points(tgt_from_src[:, None, None], pts)
-        radius = c.radius_256 * h / 256.0
 
-        def one(p, f, k):
-            return splat_points(p.reshape(-1, 3), f.reshape(-1, ch), k, image_size=(h, w), radius=radius,
-                                points_per_pixel=c.points_per_pixel, gamma=c.gamma, compositor=c.compositor)
 
-        res = jax.vmap(one)(pts, feats, intrinsics)
-        # the composite depth is Σ w_i T_i z_i (weights sum to the coverage alpha); divided by alpha it
-        # is the expected depth of the surface seen, which is what is scored against ground truth
-        covered = res.alpha > 1e-4
-        depth = jnp.where(covered, res.depth / jnp.where(covered, res.alpha, 1.0), 0.0)
-        return res.features, depth, res.alpha
+def render_points(c: SynSinConfig, feats, depth, tgt_from_src, intrinsics):
+    """P = unproject(D) moved by T, rendered with the soft z-buffer (Sec. 3.2, Eq. 1-2).
 
-    def _render_voxels(self, feats, tgt_from_src, intrinsics, train):
-        """Vox baselines: lift F into a grid in the source camera frame, resample it onto the target
-        frustum, weight the planes with a 3D occlusion net and a softmax over depth."""
-        c = self.cfg
-        b, h, w, ch = feats.shape  # features at 1 / voxel_scale of the image
-        k = jnp.asarray(intrinsics)
-        s = 1.0 / c.voxel_scale  # intrinsics of the low-resolution feature map (pixel edges scale)
-        k_low = k.at[:, 0, 0].multiply(s).at[:, 1, 1].multiply(s)
-        k_low = k_low.at[:, 0, 2].set(s * (k[:, 0, 2] + 0.5) - 0.5).at[:, 1, 2].set(s * (k[:, 1, 2] + 0.5) - 0.5)
-        grid = voxels.VoxelGrid(center=(0.0, 0.0, c.voxel_center_z), side=c.voxel_side,
-                                resolution=c.voxel_resolution)
-        eye = jnp.eye(4, dtype=feats.dtype)
-        volume, _ = jax.vmap(lambda f, kk: voxels.lift(f, kk, eye, grid))(feats, k_low)
-        src_from_tgt = camera.invert_pose(tgt_from_src)  # the target camera's pose in the source frame
-        near = max(c.min_depth, c.voxel_center_z - c.voxel_side / 2)
-        far = c.voxel_center_z + c.voxel_side / 2
+    feats [B, H, W, C], depth [B, H, W] (source view), tgt_from_src [B, 4, 4], intrinsics [B, 3, 3]
+    -> (features [B, H, W, C] for g, expected target depth [B, H, W], coverage alpha [B, H, W]).
+    """
+    b, h, w, ch = feats.shape
+    pts = camera.unproject_depth(depth, intrinsics)  # [B, H, W, 3] source camera frame
+    pts = camera.transform_points(tgt_from_src[:, None, None], pts)
+    radius = c.radius_256 * h / 256.0
 
-        def frustum(vol, kk, pose):
-            return voxels.sample_frustum(vol, grid, kk, pose, image_size=(h, w), num_depth=c.voxel_planes,
-                                         near=near, far=far)
+    def one(p, f, k):
+        return splat_points(p.reshape(-1, 3), f.reshape(-1, ch), k, image_size=(h, w), radius=radius,
+                            points_per_pixel=c.points_per_pixel, gamma=c.gamma, compositor=c.compositor)
 
-        fr, depths = jax.vmap(frustum)(volume, k_low, src_from_tgt)  # [B, D, h, w, C], [B, D]
-        logits = UNet3D(c.occlusion_features, 1, name="occlusion")(fr, train=train)[..., 0]
-        out, depth = jax.vmap(lambda f, l, z: voxels.composite_depth(f, l, z, mode="softmax"))(fr, logits, depths)
-        depth_full = jax.image.resize(depth, (b, h * c.voxel_scale, w * c.voxel_scale), "nearest")
-        alpha = jnp.ones_like(depth_full)
-        return out, depth_full, alpha
+    res = jax.vmap(one)(pts, feats, intrinsics)
+    # the composite depth is Σ w_i T_i z_i (weights sum to the coverage alpha); divided by alpha it
+    # is the expected depth of the surface seen, which is what is scored against ground truth
+    covered = res.alpha > 1e-4
+    depth = jnp.where(covered, res.depth / jnp.where(covered, res.alpha, 1.0), 0.0)
+    return res.features, depth, res.alpha
+
+
+def render_voxels(c: SynSinConfig, feats, tgt_from_src, intrinsics, occlusion):
+    """Vox baselines: lift F into a grid in the source camera frame, resample it onto the target
+    frustum, weight the planes with the occlusion logits and a softmax over depth.
+
+    feats [B, h, w, C] at 1 / voxel_scale of the image; ``occlusion`` maps the target frustum
+    [B, D, h, w, C] to logits [B, D, h, w] (the 3D occlusion network in the model).
+    -> (features [B, h, w, C], depth [B, H, W] at full resolution, alpha = 1).
+    """
+    b, h, w, ch = feats.shape
+    k_low = camera.scale_intrinsics(jnp.asarray(intrinsics), 1.0 / c.voxel_scale)
+    grid = voxels.VoxelGrid(center=(0.0, 0.0, c.voxel_center_z), side=c.voxel_side,
+                            resolution=c.voxel_resolution)
+    eye = jnp.eye(4, dtype=feats.dtype)
+    volume, _ = jax.vmap(lambda f, kk: voxels.lift(f, kk, eye, grid))(feats, k_low)
+    src_from_tgt = camera.invert_pose(tgt_from_src)  # the target camera's pose in the source frame
+    near = max(c.min_depth, c.voxel_center_z - c.voxel_side / 2)
+    far = c.voxel_center_z + c.voxel_side / 2
+
+    def frustum(vol, kk, pose):
+        return voxels.sample_frustum(vol, grid, kk, pose, image_size=(h, w), num_depth=c.voxel_planes,
+                                     near=near, far=far)
+
+    fr, depths = jax.vmap(frustum)(volume, k_low, src_from_tgt)  # [B, D, h, w, C], [B, D]
+    logits = occlusion(fr)
+    out, depth = jax.vmap(lambda f, l, z: voxels.composite_depth(f, l, z, mode="softmax"))(fr, logits, depths)
+    depth_full = jax.image.resize(depth, (b, h * c.voxel_scale, w * c.voxel_scale), "nearest")
+    return out, depth_full, jnp.ones_like(depth_full)
 
 
 # --------------------------------------------------------------------------------------------------
