@@ -154,7 +154,7 @@ _influence.defvjp(_influence_fwd, _influence_bwd)
 
 
 def _check_inputs(points, features, intrinsics, image_size, radius, points_per_pixel, gamma, falloff,
-                  compositor, near, transmittance_tol, selection, tile_size=8, tile_capacity=64):
+                  compositor, near, transmittance_tol, selection, tile_size, tile_capacity):
     p_shape, f_shape = np.shape(points), np.shape(features)
     if len(p_shape) != 2 or p_shape[1] != 3:
         raise ValueError(f"points must have shape [N, 3] (unbatched; vmap for a batch), got {p_shape}")
