@@ -119,6 +119,42 @@ def write_report(out_dir: Path, rows: list[dict], images: dict, batch, args) -> 
     print("\n".join(lines))
 
 
+def plot_curves(workdirs: Path, models: list[str], out: Path) -> None:
+    """``curves.png``: train L1 loss and validation PSNR against step, one line per model, read from
+    each work dir's ``metrics.jsonl``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    label = {m: lab for m, lab, _ in MODELS}
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for m in models:
+        path = Path(workdirs) / m / "metrics.jsonl"
+        if not path.exists():
+            continue
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        train = [(r["step"], r["loss/l1"]) for r in rows if "loss/l1" in r]
+        val = [(r["step"], r["val/psnr"]) for r in rows if "val/psnr" in r]
+        style = "--" if m in ("im2im", "synsin_vox_unet", "synsin_vox_ours") else "-"
+        if len(train) >= 5:  # a running mean over 5 logged values (125 steps): single batches are noisy
+            steps, loss = np.array(train).T
+            axes[0].plot(steps[4:], np.convolve(loss, np.ones(5) / 5, mode="valid"), style, lw=1.2, label=label[m])
+        if val:
+            axes[1].plot(*zip(*val), style + "o", lw=1.2, ms=3, label=label[m])
+    axes[0].set(xlabel="step", ylabel="train L1, running mean of 5 logs (125 steps)", yscale="log",
+                title="training loss")
+    axes[1].set(xlabel="step", ylabel="PSNR (dB), validation rooms", title="validation PSNR (Both)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[1].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    tmp = out / ".curves.tmp.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(out / "curves.png")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="out/data/room_synsin", help="room dataset (generated when missing)")
@@ -166,6 +202,7 @@ def main(argv=None) -> int:
     table_order = [m for m, _, _ in MODELS]
     rows.sort(key=lambda r: table_order.index(r["model"]))
     write_report(out_dir, rows, images, batch, args)
+    plot_curves(Path(args.workdirs), [r["model"] for r in rows], out_dir)
     return 0
 
 
