@@ -274,7 +274,7 @@ def section_pareto(quick, size=256):
             for p, f in clouds]
     rows = []
     ks = [1, 2, 4, 8, 16, 32, 64, 128]
-    # "auto" keeps the slot table for these RGB clouds (C = 3); "tiles" forces the tiled path
+    # "auto" is the slot table up to K = 64 and the tiled path above; "tiles" forces the tiled path
     settings = ([(k, None, "auto") for k in ks] + [(64, None, "tiles"), (128, None, "tiles")]
                 + [(16, 1e-2, "auto"), (16, 1e-3, "auto"), (128, 1e-2, "auto")])
     if quick:

@@ -24,7 +24,7 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
 3. *Select* (no gradient). Points are ranked by z once; a fragment's key is (pixel, z-rank) and
    each pixel keeps its K smallest keys. Three exact ways, chosen by ``selection``: ``"scan"``
    ranks fragments with a running per-pixel count over z-ordered chunks of points (no sort; the
-   CPU default unless K >= 64 and C >= 16), ``"sort"`` sorts all fragment keys once (the default on
+   CPU default up to K = 64), ``"sort"`` sorts all fragment keys once (the default on
    accelerators), ``"peel"`` takes K rounds of a per-pixel scatter-min (cheapest for small K).
    K = 1 and gamma = 0 are one scatter-min.
 4. *Composite* (differentiable). The kept [H*W, K] slot table is used to gather the points again,
@@ -35,8 +35,7 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
 tile) pairs sorted once by (tile, z-rank), each tile's z-ordered candidate list composited densely
 against the tile's pixels in fixed-size work items (an overflowing tile takes several items, combined
 exactly, so no point is ever dropped), and the features gathered once per candidate and tile rather
-than once per covered pixel. Its cost hardly depends on K, so it is the CPU default for K >= 64 with
-C >= 16.
+than once per covered pixel. Its cost hardly depends on K, so it is the CPU default for K > 64.
 
 Optionally, ``transmittance_tol`` stops alpha compositing once the transmittance before a point
 falls below the tolerance, and `choose_points_per_pixel` picks the smallest K whose image matches
@@ -74,11 +73,11 @@ _SCAN_WORK = 72
 # "auto" peels for K up to this many rounds: each round is one scatter-min over all fragments,
 # and on a CPU the ranking scan beats peeling from K = 4 on (see experiments/bench_splat).
 _PEEL_MAX_K = 2
-# From this K and C on, "auto" on CPU takes the tiled path: the slot table's H W K feature rows cost
-# more than the tiles' dense per-tile products (experiments/bench_splat, 256^2, r = 4: the tiles win
-# at K >= 64 with C = 16 or 64, and lose at K <= 16 and with C = 3).
-_TILES_MIN_K = 64
-_TILES_MIN_C = 16
+# From this K on, "auto" on CPU takes the tiled path: the slot table's H W K feature rows cost more
+# than the tiles' dense per-tile products, whose cost hardly depends on K (experiments/bench_splat,
+# 256^2, 65,536 points, r = 4, idle 2 cores: even with the slot table at K = 64, 1.6-1.9x faster at
+# K = 128 for C = 3, 16 and 64, 2-4x slower at K <= 16).
+_TILES_MIN_K = 65
 # Below this many gathered floats (H W K C) the composite is one gather + einsum; above, a scan over
 # the K slot columns that never holds the [HW, K, C] gather.
 _GATHER_SCAN_MIN = 2 ** 14
@@ -230,7 +229,7 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
       selection: how the K nearest are found: ``"scan"``, ``"sort"``, ``"peel"`` (K scatter-min
         rounds), ``"tiles"`` (selection and compositing tile by tile, no [H W, K] slot table; the
         fastest for large K on CPU; not with ``transmittance_tol``) or ``"auto"`` (peel for K <= 2;
-        on CPU tiles for K >= 64 and C >= 16, else scan; sort elsewhere). The result does not depend
+        on CPU tiles for K > 64, else scan; sort elsewhere). The result does not depend
         on it.
       tile_size, tile_capacity: ``"tiles"`` only: tiles of tile_size^2 pixels, processed in work
         items of tile_capacity candidate points (a tile with more gets several items: nothing is
@@ -304,8 +303,7 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     pixel = jnp.where(covered, ii * w + jj, hw).reshape(-1)  # [F], hw = no pixel
     rank_s = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], covered.shape).reshape(-1)
 
-    if (selection == "auto" and jax.default_backend() == "cpu" and k >= _TILES_MIN_K and c >= _TILES_MIN_C
-            and transmittance_tol is None):
+    if selection == "auto" and jax.default_backend() == "cpu" and k >= _TILES_MIN_K and transmittance_tol is None:
         selection = "tiles"
     # Points and features gathered by the composite; row n is an empty slot. Culled rows are replaced
     # (so they get zero gradient).
