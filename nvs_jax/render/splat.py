@@ -76,7 +76,7 @@ _PEEL_MAX_K = 2
 # From this K on, "auto" on CPU takes the tiled path: the slot table's H W K feature rows cost more
 # than the tiles' dense per-tile products, whose cost hardly depends on K (experiments/bench_splat,
 # 256^2, 65,536 points, r = 4, idle 2 cores: even with the slot table at K = 64, 1.6-1.9x faster at
-# K = 128 for C = 3, 16 and 64, 2-4x slower at K <= 16).
+# K = 128 for C = 3, 16 and 64, 2.5-5x slower at K <= 16).
 _TILES_MIN_K = 65
 # Below this many gathered floats (H W K C) the composite is one gather + einsum; above, a scan over
 # the K slot columns that never holds the [HW, K, C] gather.
