@@ -385,43 +385,29 @@ def plots(res, out_dir):
     import matplotlib.pyplot as plt
 
     rows = res.get("scaling") or []
-    if rows:
+    labels = {"n": "points N", "size": "image side (N = H W)", "radius": "radius r (px)", "k": "K", "c": "C"}
+    x_key = {"n": "n", "radius": "radius", "k": "points_per_pixel", "c": "c"}
+    figures = (("scaling.png", "_s", 1.0, "seconds (median)",
+                f"splat_points on {res['device']} (base: 256^2, N = 65,536, r = 4, K = 16, C = 16)"),
+               ("memory.png", "_mem", 2.0 ** -20, "peak MiB (XLA buffer plan)", None))
+    for name, suffix, scale, ylabel, title in figures if rows else ():
         fig, axes = plt.subplots(1, 5, figsize=(22, 4))
-        labels = {"n": "points N", "size": "image side (N = H W)", "radius": "radius r (px)", "k": "K", "c": "C"}
         for ax, axis in zip(axes, labels):
-            sel = [r for r in rows if r.get("sweep") == axis]
-            xs = [r["image"][0] if axis == "size" else r[{"n": "n", "radius": "radius", "k": "points_per_pixel",
-                                                           "c": "c"}[axis]] for r in sel]
-            ax.plot(xs, [r["fwd_s"] for r in sel], "o-", label="forward")
-            ax.plot(xs, [r["fwdbwd_s"] for r in sel], "s-", label="forward+backward")
+            sel = [r for r in rows if r.get("sweep") == axis and r.get("fwd" + suffix)]
+            xs = [r["image"][0] if axis == "size" else r[x_key[axis]] for r in sel]
+            ax.plot(xs, [r["fwd" + suffix] * scale for r in sel], "o-", label="forward")
+            ax.plot(xs, [r["fwdbwd" + suffix] * scale for r in sel], "s-", label="forward+backward")
             ax.set_xlabel(labels[axis])
-            ax.set_ylabel("seconds (median)")
-            if axis in ("n", "size", "k", "c"):
+            ax.set_ylabel(ylabel)
+            if axis != "radius":
                 ax.set_xscale("log", base=2)
             ax.set_yscale("log")
             ax.grid(True, which="both", alpha=0.3)
         axes[0].legend()
-        fig.suptitle(f"splat_points on {res['device']} (base: 256^2, N = 65,536, r = 4, K = 16, C = 16)")
+        if title:
+            fig.suptitle(title)
         fig.tight_layout()
-        fig.savefig(out_dir / "scaling.png", dpi=110)
-        plt.close(fig)
-
-        fig, axes = plt.subplots(1, 5, figsize=(22, 4))
-        for ax, axis in zip(axes, labels):
-            sel = [r for r in rows if r.get("sweep") == axis and r.get("fwd_mem")]
-            xs = [r["image"][0] if axis == "size" else r[{"n": "n", "radius": "radius", "k": "points_per_pixel",
-                                                           "c": "c"}[axis]] for r in sel]
-            ax.plot(xs, [r["fwd_mem"] / 2 ** 20 for r in sel], "o-", label="forward")
-            ax.plot(xs, [r["fwdbwd_mem"] / 2 ** 20 for r in sel], "s-", label="forward+backward")
-            ax.set_xlabel(labels[axis])
-            ax.set_ylabel("peak MiB (XLA buffer plan)")
-            if axis in ("n", "size", "k", "c"):
-                ax.set_xscale("log", base=2)
-            ax.set_yscale("log")
-            ax.grid(True, which="both", alpha=0.3)
-        axes[0].legend()
-        fig.tight_layout()
-        fig.savefig(out_dir / "memory.png", dpi=110)
+        fig.savefig(out_dir / name, dpi=110)
         plt.close(fig)
 
     par = res.get("pareto", {})

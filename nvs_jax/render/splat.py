@@ -285,23 +285,9 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     inf = jnp.array(jnp.inf, geo_dtype)
     order = jnp.argsort(jnp.where(valid, z0, inf), stable=True).astype(jnp.int32)  # [N] sorted -> orig
 
-    # 2. Fragments: sorted point s x window pixel.
-    win = window_size(radius)
     u_s = jnp.where(valid[order], u0[order], 0.0)
     v_s = jnp.where(valid[order], v0[order], 0.0)
     valid_s = valid[order]
-    j0 = jnp.ceil(u_s - radius).astype(jnp.int32)
-    i0 = jnp.ceil(v_s - radius).astype(jnp.int32)
-    offs = jnp.arange(win, dtype=jnp.int32)
-    jj = j0[:, None, None] + offs[None, None, :]  # [N, 1, win]
-    ii = i0[:, None, None] + offs[None, :, None]  # [N, win, 1]
-    du = u_s[:, None, None] - jj.astype(geo_dtype)
-    dv = v_s[:, None, None] - ii.astype(geo_dtype)
-    covered = (du * du + dv * dv <= radius * radius) & valid_s[:, None, None]
-    covered = covered & (jj >= 0) & (jj < w) & (ii >= 0) & (ii < h)
-    hw = h * w
-    pixel = jnp.where(covered, ii * w + jj, hw).reshape(-1)  # [F], hw = no pixel
-    rank_s = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], covered.shape).reshape(-1)
 
     if selection == "auto" and jax.default_backend() == "cpu" and k >= _TILES_MIN_K and transmittance_tol is None:
         selection = "tiles"
@@ -317,6 +303,21 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
             falloff=falloff, gamma=gamma, compositor=compositor, clamp=synsin_clamp, tile=tile_size,
             capacity=tile_capacity)
         return SplatResult(out_f.astype(features.dtype), out_z, coverage)
+
+    # 2. Fragments: sorted point s x window pixel.
+    win = window_size(radius)
+    j0 = jnp.ceil(u_s - radius).astype(jnp.int32)
+    i0 = jnp.ceil(v_s - radius).astype(jnp.int32)
+    offs = jnp.arange(win, dtype=jnp.int32)
+    jj = j0[:, None, None] + offs[None, None, :]  # [N, 1, win]
+    ii = i0[:, None, None] + offs[None, :, None]  # [N, win, 1]
+    du = u_s[:, None, None] - jj.astype(geo_dtype)
+    dv = v_s[:, None, None] - ii.astype(geo_dtype)
+    covered = (du * du + dv * dv <= radius * radius) & valid_s[:, None, None]
+    covered = covered & (jj >= 0) & (jj < w) & (ii >= 0) & (ii < h)
+    hw = h * w
+    pixel = jnp.where(covered, ii * w + jj, hw).reshape(-1)  # [F], hw = no pixel
+    rank_s = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None, None], covered.shape).reshape(-1)
 
     # 3. Select the K nearest per pixel -> table [HW, K] of sorted indices (n = empty).
     if selection == "auto":  # GPUs sort fast (radix sort) but pay per sequential step; CPUs the reverse
@@ -521,7 +522,6 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
     """
     h, w = image_size
     n = u_s.shape[0]
-    c = feat_pad.shape[1]
     geo = u_s.dtype
     t = tile
     nty, ntx = -(-h // t), -(-w // t)
@@ -579,13 +579,12 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
     # Candidate geometry, differentiable through the points.
     uv, z = camera.project(pts_pad[src], kmat)  # [I, P, 2], [I, P]
     u, v = uv[..., 0], uv[..., 1]
-    exists = in_list
 
     # The counts of a tile's earlier items start each item's K-nearest rule (no gradient).
     us, vs = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
     if k < n:
         cov_all = ((us[:, None, :] - fj[:, :, None]) ** 2 + (vs[:, None, :] - fi[:, :, None]) ** 2 <= radius * radius)
-        cnt = jnp.sum(cov_all & exists[:, None, :] & in_img[:, :, None], axis=-1, dtype=jnp.int32)  # [I, Q]
+        cnt = jnp.sum(cov_all & in_list[:, None, :] & in_img[:, :, None], axis=-1, dtype=jnp.int32)  # [I, Q]
         csum = jnp.cumsum(cnt, axis=0) - cnt
         base = csum[jnp.maximum(item - chunk, 0)]  # the tile's first item
         count0 = jnp.where(used[:, None], csum - base, 0)
@@ -605,7 +604,7 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
         return (cnt + cov.astype(jnp.int32), trans * (1.0 - wgt), zacc + contrib * z_p[:, None]), contrib
 
     init = (count0, jnp.ones((n_items, q), geo), jnp.zeros((n_items, q), geo))
-    xs = tuple(jnp.moveaxis(x, 1, 0) for x in (u, v, us, vs, z, exists))
+    xs = tuple(jnp.moveaxis(x, 1, 0) for x in (u, v, us, vs, z, in_list))
     (_, trans, zacc), contrib = jax.lax.scan(step, init, xs)  # contrib [P, I, Q]
 
     fc = feat_pad[src]  # [I, P, C]
