@@ -160,37 +160,43 @@ def test_tiles_selection_matches_reference_and_sort():
     # combination of items), every compositor, gamma = 0, K = 1 and exhaustive, falloff != radius.
     pts, feat = scene(40, 3, seed=11)
     n = pts.shape[0]
-    cases = [  # compositor, gamma, K, radius, falloff, tile, capacity
-        ("alpha", 1.0, 16, 2.5, None, 4, 3), ("alpha", 0.0, 4, 2.0, None, 4, 2),
-        ("wsum", 2.0, 4, 1.3, 2.0, 3, 5), ("norm_wsum", 0.5, n, 4.0, None, 8, 64),
-        ("alpha", 0.5, 1, 0.5, None, 2, 1), ("alpha", 2.0, n, 6.0, 7.0, 5, 4),
+    # Blocks of 1-3 items split a tile's items between blocks (the per-tile carries).
+    cases = [  # compositor, gamma, K, radius, falloff, tile, capacity, items per block
+        ("alpha", 1.0, 16, 2.5, None, 4, 3, 2), ("alpha", 0.0, 4, 2.0, None, 4, 2, 1024),
+        ("wsum", 2.0, 4, 1.3, 2.0, 3, 5, 3), ("norm_wsum", 0.5, n, 4.0, None, 8, 64, 1),
+        ("alpha", 0.5, 1, 0.5, None, 2, 1, 3), ("alpha", 2.0, n, 6.0, 7.0, 5, 4, 1),
     ]
-    for compositor, gamma, k, r, m, t, cap in cases:
+    for compositor, gamma, k, r, m, t, cap, blk in cases:
         kw = dict(image_size=(H, W), radius=r, falloff=m, points_per_pixel=k, gamma=gamma, compositor=compositor)
-        res = splat_points(pts, feat, K_OFF, selection="tiles", tile_size=t, tile_capacity=cap, **kw)
+        res = splat_points(pts, feat, K_OFF, selection="tiles", tile_size=t, tile_capacity=cap, tile_block=blk,
+                           **kw)
         ref = reference_splat(pts, feat, K_OFF, (H, W), radius=r, falloff=m, k=k, gamma=gamma,
                               compositor=compositor)
         assert np.any(ref[2] > 0)
         assert_matches(res, ref)
 
-    # Gradients equal those of the slot-table path, with a dropped (NaN) point and a multi-item tile.
+    # Gradients equal those of the slot-table path (the tiled backward is written by hand), with a
+    # dropped (NaN) point, multi-item tiles and tiles split between blocks, for every compositor.
     bad = pts.copy()
     bad[3, 1] = np.nan
     cot = np.random.default_rng(12).standard_normal((H, W, 3)).astype(np.float32)
 
-    def loss(p, f, selection, **extra):
-        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=6, compositor="alpha",
-                         selection=selection, **extra)
-        return jnp.sum(o.features * cot) + jnp.sum(o.depth) + jnp.sum(o.alpha)
+    def loss(p, f, selection, compositor, gamma, **extra):
+        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=6, compositor=compositor,
+                         gamma=gamma, selection=selection, **extra)
+        return jnp.sum(o.features * cot) + jnp.sum(o.depth * cot[..., 0]) + jnp.sum(o.alpha * cot[..., 1])
 
-    g_tiles = jax.grad(loss, argnums=(0, 1))(bad, feat, "tiles", tile_size=4, tile_capacity=3)
-    g_sort = jax.grad(loss, argnums=(0, 1))(bad, feat, "sort")
-    for a, b in zip(g_tiles, g_sort):
-        a = np.asarray(a)
-        assert np.all(np.isfinite(a)) and np.all(a[3] == 0.0)
-        np.testing.assert_allclose(a, np.asarray(b), atol=2e-5, rtol=1e-4)
+    for compositor, gamma, blk in (("alpha", 1.0, 2), ("alpha", 1.0, 1024), ("wsum", 2.0, 3), ("norm_wsum", 0.5, 1)):
+        g_tiles = jax.grad(loss, argnums=(0, 1))(bad, feat, "tiles", compositor, gamma, tile_size=4, tile_capacity=3,
+                                                 tile_block=blk)
+        g_sort = jax.grad(loss, argnums=(0, 1))(bad, feat, "sort", compositor, gamma)
+        for a, b in zip(g_tiles, g_sort):
+            a = np.asarray(a)
+            assert np.all(np.isfinite(a)) and np.all(a[3] == 0.0)
+            np.testing.assert_allclose(a, np.asarray(b), atol=2e-5, rtol=1e-4)
     # vmap equals a loop; one point, all points outside, bfloat16 features.
-    tiles = dict(image_size=(H, W), radius=2.0, points_per_pixel=4, selection="tiles", tile_size=4, tile_capacity=3)
+    tiles = dict(image_size=(H, W), radius=2.0, points_per_pixel=4, selection="tiles", tile_size=4, tile_capacity=3,
+                 tile_block=2)
     batch = np.stack([pts[:20], pts[20:]]), np.stack([feat[:20], feat[20:]])
     got = jax.vmap(lambda p, f: splat_points(p, f, K_OFF, **tiles))(*batch)
     for b in range(2):
@@ -206,8 +212,9 @@ def test_tiles_selection_matches_reference_and_sort():
         np.testing.assert_allclose(np.asarray(res.alpha, np.float64), ref[2], atol=1e-5)
     with pytest.raises(ValueError, match="transmittance_tol"):
         splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", transmittance_tol=0.1)
-    with pytest.raises(ValueError, match="tile_capacity"):
-        splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", tile_capacity=0)
+    for name in ("tile_capacity", "tile_block"):
+        with pytest.raises(ValueError, match=name):
+            splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", **{name: 0})
 
 
 def test_synsin_clamp_and_transmittance_tol():

@@ -153,7 +153,7 @@ _influence.defvjp(_influence_fwd, _influence_bwd)
 
 
 def _check_inputs(points, features, intrinsics, image_size, radius, points_per_pixel, gamma, falloff,
-                  compositor, near, transmittance_tol, selection, tile_size, tile_capacity):
+                  compositor, near, transmittance_tol, selection, tile_size, tile_capacity, tile_block):
     p_shape, f_shape = np.shape(points), np.shape(features)
     if len(p_shape) != 2 or p_shape[1] != 3:
         raise ValueError(f"points must have shape [N, 3] (unbatched; vmap for a batch), got {p_shape}")
@@ -190,7 +190,7 @@ def _check_inputs(points, features, intrinsics, image_size, radius, points_per_p
             raise ValueError(f"transmittance_tol must be in [0, 1), got {transmittance_tol}")
     if selection not in _SELECTIONS:
         raise ValueError(f"selection must be one of {_SELECTIONS}, got {selection!r}")
-    for name, x in (("tile_size", tile_size), ("tile_capacity", tile_capacity)):
+    for name, x in (("tile_size", tile_size), ("tile_capacity", tile_capacity), ("tile_block", tile_block)):
         if isinstance(x, bool) or int(x) != x or x < 1:
             raise ValueError(f"{name} must be a positive integer, got {x!r}")
     if selection == "tiles" and transmittance_tol is not None:
@@ -207,7 +207,7 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
                  points_per_pixel: int = 8, gamma: float = 1.0, falloff: float | None = None,
                  compositor: str = "alpha", near: float = 1e-2, synsin_clamp: bool = False,
                  transmittance_tol: float | None = None, selection: str = "auto", tile_size: int = 4,
-                 tile_capacity: int = 32) -> SplatResult:
+                 tile_capacity: int = 32, tile_block: int = 1024) -> SplatResult:
     """Render a camera-frame point cloud of features (SynSin Eq. 1-2). Unbatched: vmap for a batch.
 
     Args:
@@ -234,6 +234,8 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
       tile_size, tile_capacity: ``"tiles"`` only: tiles of tile_size^2 pixels, processed in work
         items of tile_capacity candidate points (a tile with more gets several items: nothing is
         dropped). They change the speed, never the result.
+      tile_block: ``"tiles"`` only: work items per block; blocks past the last item a cloud fills are
+        skipped (forward and backward). Speed only, never the result.
 
     Returns:
       SplatResult(features [H, W, C], depth [H, W], alpha [H, W]); uncovered pixels are all zero.
@@ -245,20 +247,20 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
     """
     image_size, radius, k, gamma, falloff, near, tol = _check_inputs(
         points, features, intrinsics, image_size, radius, points_per_pixel, gamma, falloff, compositor,
-        near, transmittance_tol, selection, tile_size, tile_capacity)
+        near, transmittance_tol, selection, tile_size, tile_capacity, tile_block)
     return _splat(points, features, intrinsics, image_size=image_size, radius=radius, points_per_pixel=k,
                   gamma=gamma, falloff=falloff, compositor=compositor, near=near,
                   synsin_clamp=bool(synsin_clamp), transmittance_tol=tol, selection=selection,
-                  tile_size=int(tile_size), tile_capacity=int(tile_capacity))
+                  tile_size=int(tile_size), tile_capacity=int(tile_capacity), tile_block=int(tile_block))
 
 
 _STATIC = ("image_size", "radius", "points_per_pixel", "gamma", "falloff", "compositor", "near",
-           "synsin_clamp", "transmittance_tol", "selection", "tile_size", "tile_capacity")
+           "synsin_clamp", "transmittance_tol", "selection", "tile_size", "tile_capacity", "tile_block")
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel, gamma, falloff,
-           compositor, near, synsin_clamp, transmittance_tol, selection, tile_size, tile_capacity):
+           compositor, near, synsin_clamp, transmittance_tol, selection, tile_size, tile_capacity, tile_block):
     h, w = image_size
     n, c = features.shape
     geo_dtype = jnp.promote_types(points.dtype, jnp.float32)
@@ -301,7 +303,7 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
         out_f, out_z, coverage = _composite_tiles(
             u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, image_size=image_size, k=k, radius=radius,
             falloff=falloff, gamma=gamma, compositor=compositor, clamp=synsin_clamp, tile=tile_size,
-            capacity=tile_capacity)
+            capacity=tile_capacity, block=tile_block)
         return SplatResult(out_f.astype(features.dtype), out_z, coverage)
 
     # 2. Fragments: sorted point s x window pixel.
@@ -503,7 +505,7 @@ def _segmented_exclusive_product(x, start):
 
 
 def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image_size, k, radius, falloff,
-                     gamma, compositor, clamp, tile, capacity):
+                     gamma, compositor, clamp, tile, capacity, block):
     """Selection and compositing at once, tile by tile, with no [H W, K] slot table.
 
     The image is cut into ``tile`` x ``tile`` pixel tiles. Every (point, tile) pair whose footprint
@@ -557,6 +559,9 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
     chunks = (count + capacity - 1) // capacity
     ends = jnp.cumsum(chunks)
     n_items = nt + -(-n_pairs // capacity)
+    ib = min(block, n_items)  # items run in nb blocks of ib (see _tile_composite)
+    nb = -(-n_items // ib)
+    n_items = nb * ib
     item = jnp.arange(n_items, dtype=jnp.int32)
     item_tile = jnp.searchsorted(ends, item, side="right").astype(jnp.int32)  # nt = unused item
     used = item_tile < nt
@@ -580,50 +585,43 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
     uv, z = camera.project(pts_pad[src], kmat)  # [I, P, 2], [I, P]
     u, v = uv[..., 0], uv[..., 1]
 
+    def blocked(x):  # [I, ...] -> [nb, ib, ...]
+        return x.reshape((nb, ib) + x.shape[1:])
+
+    # Items are handed to tiles in order, so the used ones are a prefix (ends[-1] of them): blocks
+    # past it are skipped, in the forward and in the backward pass.
+    block_used = jnp.arange(nb, dtype=jnp.int32) * ib < ends[-1]
+    pix_b = (blocked(fi), blocked(fj), blocked(in_img))
+
     # The counts of a tile's earlier items start each item's K-nearest rule (no gradient).
-    us, vs = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
     if k < n:
-        cov_all = ((us[:, None, :] - fj[:, :, None]) ** 2 + (vs[:, None, :] - fi[:, :, None]) ** 2 <= radius * radius)
-        cnt = jnp.sum(cov_all & in_list[:, None, :] & in_img[:, :, None], axis=-1, dtype=jnp.int32)  # [I, Q]
+        def count(fi_b, fj_b, img_b, list_b, u_b, v_b):
+            cov = (u_b[:, None, :] - fj_b[:, :, None]) ** 2 + (v_b[:, None, :] - fi_b[:, :, None]) ** 2 <= radius * radius
+            return jnp.sum(cov & list_b[:, None, :] & img_b[:, :, None], axis=-1, dtype=jnp.int32)  # [ib, Q]
+
+        def body(_, x):
+            return None, jax.lax.cond(x[0], count, lambda *a: jnp.zeros((ib, q), jnp.int32), *x[1:])
+
+        us, vs = jax.lax.stop_gradient(u), jax.lax.stop_gradient(v)
+        cnt = jax.lax.scan(body, None, (block_used,) + pix_b + (blocked(in_list), blocked(us), blocked(vs)))[1]
+        cnt = cnt.reshape(n_items, q)
         csum = jnp.cumsum(cnt, axis=0) - cnt
         base = csum[jnp.maximum(item - chunk, 0)]  # the tile's first item
         count0 = jnp.where(used[:, None], csum - base, 0)
     else:
         count0 = jnp.zeros((n_items, q), jnp.int32)
-    alpha_comp = compositor == "alpha"
 
-    @functools.partial(jax.checkpoint, prevent_cse=False)
-    def step(carry, x):
-        cnt, trans, zacc = carry
-        u_p, v_p, us_p, vs_p, z_p, e_p = x  # [I] each
-        du, dv = u_p[:, None] - fj, v_p[:, None] - fi
-        dus, dvs = us_p[:, None] - fj, vs_p[:, None] - fi
-        cov = (dus * dus + dvs * dvs <= radius * radius) & e_p[:, None] & in_img
-        wgt = _weights(du, dv, cov & (cnt < k), radius, falloff, clamp, gamma)
-        contrib = wgt * trans if alpha_comp else wgt
-        return (cnt + cov.astype(jnp.int32), trans * (1.0 - wgt), zacc + contrib * z_p[:, None]), contrib
-
-    init = (count0, jnp.ones((n_items, q), geo), jnp.zeros((n_items, q), geo))
-    xs = tuple(jnp.moveaxis(x, 1, 0) for x in (u, v, us, vs, z, in_list))
-    (_, trans, zacc), contrib = jax.lax.scan(step, init, xs)  # contrib [P, I, Q]
-
-    fc = feat_pad[src]  # [I, P, C]
-    out_item = jnp.einsum("piq,ipc->iqc", contrib, fc)
-    wsum_item = jnp.sum(contrib, axis=0) if compositor == "norm_wsum" else None
-
-    # Combine the items of each tile.
-    prev = _segmented_exclusive_product(trans, start)  # transmittance of the tile's earlier items
-    total = prev * trans
-    if alpha_comp:
-        out_item = out_item * prev[:, :, None]
-        zacc = zacc * prev
-    seg = jnp.where(used, item_tile, nt)
-    out_t = jax.ops.segment_sum(out_item, seg, num_segments=nt + 1, indices_are_sorted=True)[:nt]
-    z_t = jax.ops.segment_sum(zacc, seg, num_segments=nt + 1, indices_are_sorted=True)[:nt]
-    last = jnp.maximum(ends - 1, 0)
-    cov_t = jnp.where((chunks > 0)[:, None], 1.0 - total[last], jnp.zeros((nt, q), geo))
+    # A tile's items in one block form a segment: where it starts and ends inside the block.
+    tile_of = jnp.where(used, item_tile, nt)
+    pos_in_block = item % ib
+    seg_start = start | (pos_in_block == 0)
+    nxt = jnp.concatenate([tile_of[1:], jnp.full((1,), -1, jnp.int32)])
+    seg_last = (tile_of != nxt) | (pos_in_block == ib - 1)
+    plan = (block_used, pix_b, tuple(blocked(x) for x in (src, in_list, count0, tile_of, seg_start, seg_last)))
+    cfg = (nt, k, radius, falloff, gamma, clamp, compositor)
+    out_t, z_t, trans_t, ws = _tile_composite(blocked(u), blocked(v), blocked(z), feat_pad, plan, cfg)
+    cov_t = 1.0 - trans_t  # a tile no point reaches keeps transmittance 1
     if compositor == "norm_wsum":
-        ws = jax.ops.segment_sum(wsum_item, seg, num_segments=nt + 1, indices_are_sorted=True)[:nt]
         norm = jnp.maximum(ws, _NORM_EPS)
         out_t = out_t / norm[:, :, None]
         z_t = z_t / norm
@@ -634,6 +632,156 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
         return x[:h, :w]
 
     return to_image(out_t), to_image(z_t), to_image(cov_t)
+
+
+def _item_geometry(u_b, v_b, z_b, list_b, count0_b, fi, fj, img, *, k, radius, falloff, gamma, clamp, compositor):
+    """Front-to-back pass over the candidates of a block of work items (no features).
+
+    u_b, v_b, z_b, list_b: [ib, P] candidate projections, depths and presence; count0_b [ib, Q] the
+    covering candidates of the tile's earlier items (the K-nearest rule); fi, fj, img: [ib, Q] the
+    item's pixel centres and whether they are in the image. A checkpointed scan over P keeps the
+    running count and transmittance. Returns contrib [P, ib, Q] (the weight of candidate p in pixel
+    q, Eq. 2), the item's transmittance [ib, Q], its depth sum_p contrib z and weight sum_p contrib.
+    """
+
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def step(carry, x):
+        cnt, trans, zacc, wacc = carry
+        u_p, v_p, z_p, e_p = x  # [ib] each
+        du, dv = u_p[:, None] - fj, v_p[:, None] - fi
+        dus, dvs = jax.lax.stop_gradient(du), jax.lax.stop_gradient(dv)
+        cov = (dus * dus + dvs * dvs <= radius * radius) & e_p[:, None] & img
+        wgt = _weights(du, dv, cov & (cnt < k), radius, falloff, clamp, gamma)
+        contrib = wgt * trans if compositor == "alpha" else wgt
+        carry = (cnt + cov.astype(jnp.int32), trans * (1.0 - wgt), zacc + contrib * z_p[:, None], wacc + contrib)
+        return carry, contrib
+
+    zero = jnp.zeros(count0_b.shape, u_b.dtype)
+    init = (count0_b, jnp.ones_like(zero), zero, zero)
+    xs = tuple(jnp.moveaxis(x, 1, 0) for x in (u_b, v_b, z_b, list_b))
+    (_, trans, zacc, wacc), contrib = jax.lax.scan(step, init, xs)
+    return contrib, trans, zacc, wacc
+
+
+def _reverse_affine_scan(c, m):
+    """x_j = c_j + m_j x_{j+1} along axis 0 (x past the end is 0): an associative scan of affine maps,
+    multiplications and additions only."""
+
+    def combine(later, earlier):  # with reverse=True the first argument is the later element
+        c_l, m_l = later
+        c_e, m_e = earlier
+        return c_e + m_e * c_l, m_e * m_l
+
+    return jax.lax.associative_scan(combine, (c, m), reverse=True)[0]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def _tile_composite(u, v, z, feat_pad, plan, cfg):
+    """Composite every tile from its work items, block by block.
+
+    u, v, z: [nb, ib, P] candidate geometry (differentiable); feat_pad: [N + 1, C] features (row N
+    = empty); plan: (block_used [nb], (fi, fj, img) [nb, ib, Q], (src, in_list [nb, ib, P],
+    count0 [nb, ib, Q], tile [nb, ib], seg_start, seg_last [nb, ib])), static cfg.
+
+    Blocks run in order under a `lax.cond` that skips the unused ones. In each block the candidate
+    features are gathered, composited by one batched product [Q, P] x [P, C] per item, scaled by the
+    transmittance of the tile's earlier items (carried from block to block per tile, and a segmented
+    product inside the block) and added into the tile's output, which lives in the loop carry: no
+    per-item [I, Q, C] or [I, P, C] array is ever stored. The backward runs the blocks in reverse
+    with the adjoint of each tile's running transmittance in the carry (below).
+
+    Returns per tile [nt, Q, ...]: features, depth, transmittance (1 - coverage) and weight sum.
+    """
+    return _tile_composite_fwd(u, v, z, feat_pad, plan, cfg)[0]
+
+
+def _tile_composite_fwd(u, v, z, feat_pad, plan, cfg):
+    nt, k, radius, falloff, gamma, clamp, compositor = cfg
+    block_used, pix_b, (src, in_list, count0, tile, seg_start, seg_last) = plan
+    geom = functools.partial(_item_geometry, k=k, radius=radius, falloff=falloff, gamma=gamma, clamp=clamp,
+                             compositor=compositor)
+    ib, q = pix_b[0].shape[1:]
+    c = feat_pad.shape[1]
+    geo = u.dtype
+    alpha = compositor == "alpha"
+
+    def work(carry, x):
+        out, zs, ws, run = carry
+        u_b, v_b, z_b, (fi, fj, img), src_b, list_b, count0_b, tile_b, start_b, last_b = x
+        contrib, trans, zacc, wacc = geom(u_b, v_b, z_b, list_b, count0_b, fi, fj, img)
+        out_b = jnp.einsum("piq,ipc->iqc", contrib, feat_pad[src_b])
+        prev = run[tile_b] * _segmented_exclusive_product(trans, start_b)  # the tile's earlier items
+        if alpha:
+            out_b, zacc = out_b * prev[:, :, None], zacc * prev
+        out = out.at[tile_b].add(out_b, indices_are_sorted=True)
+        zs = zs.at[tile_b].add(zacc, indices_are_sorted=True)
+        ws = ws.at[tile_b].add(wacc, indices_are_sorted=True)
+        run = run.at[jnp.where(last_b, tile_b, nt + 1)].set(prev * trans, mode="drop")
+        return (out, zs, ws, run), prev
+
+    def skip(carry, x):
+        return carry, jnp.ones((ib, q), geo)
+
+    def body(carry, x):
+        return jax.lax.cond(x[0], work, skip, carry, x[1:])
+
+    zero = jnp.zeros((nt + 1, q), geo)
+    init = (jnp.zeros((nt + 1, q, c), feat_pad.dtype), zero, zero, jnp.ones_like(zero))
+    xs = (block_used, u, v, z, pix_b, src, in_list, count0, tile, seg_start, seg_last)
+    (out, zs, ws, run), prev = jax.lax.scan(body, init, xs)
+    return (out[:nt], zs[:nt], run[:nt], ws[:nt]), (u, v, z, feat_pad, plan, prev)
+
+
+def _tile_composite_bwd(cfg, res, g):
+    # Per tile, with P_j the transmittance before item j (P_{j+1} = P_j tau_j) and D the product
+    # g_out . features: d P_j = sum_p contrib D + g_z zacc_j (alpha), and the adjoint a_j of P_j
+    # obeys a_j = d P_j + tau_j a_{j+1}, a_{last+1} = g_trans, so d tau_j = a_{j+1} P_j. Blocks
+    # run in reverse; inside a block the recurrence is an associative scan of affine maps, and the
+    # adjoint at the tile's first item in the block is carried to the blocks before it.
+    nt, k, radius, falloff, gamma, clamp, compositor = cfg
+    u, v, z, feat_pad, plan, prev = res
+    block_used, pix_b, (src, in_list, count0, tile, seg_start, seg_last) = plan
+    g_out, g_z, g_trans, g_w = (jnp.concatenate([x, jnp.zeros_like(x[:1])]) for x in g)  # row nt: no tile
+    geom = functools.partial(_item_geometry, k=k, radius=radius, falloff=falloff, gamma=gamma, clamp=clamp,
+                             compositor=compositor)
+    alpha = compositor == "alpha"
+
+    def work(carry, x):
+        d_feat, adj = carry
+        u_b, v_b, z_b, (fi, fj, img), src_b, list_b, count0_b, tile_b, start_b, last_b, prev_b = x
+        (contrib, trans, zacc, _), vjp = jax.vjp(
+            lambda u_, v_, z_: geom(u_, v_, z_, list_b, count0_b, fi, fj, img), u_b, v_b, z_b)
+        fc = feat_pad[src_b]
+        g_out_b, g_z_b = g_out[tile_b], g_z[tile_b]
+        d = jnp.einsum("iqc,ipc->piq", g_out_b, fc)  # [P, ib, Q]
+        if alpha:
+            d_prev = jnp.sum(contrib * d, axis=0) + g_z_b * zacc
+            g_out_b, g_z_b, d = g_out_b * prev_b[:, :, None], g_z_b * prev_b, d * prev_b[None]
+        else:
+            d_prev = jnp.zeros_like(trans)
+        after = jnp.where(last_b[:, None], adj[tile_b], 0.0)  # a_{j+1} from later blocks
+        a = _reverse_affine_scan(d_prev + trans * after, jnp.where(last_b[:, None], 0.0, trans))
+        a_next = jnp.where(last_b[:, None], after, jnp.concatenate([a[1:], jnp.zeros_like(a[:1])]))
+        adj = adj.at[jnp.where(start_b, tile_b, nt + 1)].set(a, mode="drop")
+        d_u, d_v, d_z = vjp((d, a_next * prev_b, g_z_b, g_w[tile_b]))
+        d_fc = jnp.einsum("piq,iqc->ipc", contrib, g_out_b)
+        d_feat = d_feat.at[src_b].add(d_fc)
+        return (d_feat, adj), (d_u, d_v, d_z)
+
+    def skip(carry, x):
+        zero = jnp.zeros_like(x[0])
+        return carry, (zero, zero, zero)
+
+    def body(carry, x):
+        return jax.lax.cond(x[0], work, skip, carry, x[1:])
+
+    init = (jnp.zeros_like(feat_pad), g_trans)
+    xs = (block_used, u, v, z, pix_b, src, in_list, count0, tile, seg_start, seg_last, prev)
+    (d_feat, _), (d_u, d_v, d_z) = jax.lax.scan(body, init, xs, reverse=True)
+    return d_u, d_v, d_z, d_feat, None
+
+
+_tile_composite.defvjp(_tile_composite_fwd, _tile_composite_bwd)
 
 
 # --------------------------------------------------------------------------------------------------
