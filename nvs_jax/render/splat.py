@@ -207,7 +207,7 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
                  points_per_pixel: int = 8, gamma: float = 1.0, falloff: float | None = None,
                  compositor: str = "alpha", near: float = 1e-2, synsin_clamp: bool = False,
                  transmittance_tol: float | None = None, selection: str = "auto", tile_size: int = 4,
-                 tile_capacity: int = 32, tile_block: int = 1024) -> SplatResult:
+                 tile_capacity: int = 32, tile_block: int = 512) -> SplatResult:
     """Render a camera-frame point cloud of features (SynSin Eq. 1-2). Unbatched: vmap for a batch.
 
     Args:
@@ -697,38 +697,42 @@ def _tile_composite(u, v, z, feat_pad, plan, cfg):
 
 def _tile_composite_fwd(u, v, z, feat_pad, plan, cfg):
     nt, k, radius, falloff, gamma, clamp, compositor = cfg
-    block_used, pix_b, (src, in_list, count0, tile, seg_start, seg_last) = plan
     geom = functools.partial(_item_geometry, k=k, radius=radius, falloff=falloff, gamma=gamma, clamp=clamp,
                              compositor=compositor)
-    ib, q = pix_b[0].shape[1:]
-    c = feat_pad.shape[1]
+    ib, q = plan[1][0].shape[1:]
     geo = u.dtype
     alpha = compositor == "alpha"
 
-    def work(carry, x):
-        out, zs, ws, run = carry
-        u_b, v_b, z_b, (fi, fj, img), src_b, list_b, count0_b, tile_b, start_b, last_b = x
-        contrib, trans, zacc, wacc = geom(u_b, v_b, z_b, list_b, count0_b, fi, fj, img)
-        out_b = jnp.einsum("piq,ipc->iqc", contrib, feat_pad[src_b])
-        prev = run[tile_b] * _segmented_exclusive_product(trans, start_b)  # the tile's earlier items
-        if alpha:
-            out_b, zacc = out_b * prev[:, :, None], zacc * prev
-        out = out.at[tile_b].add(out_b, indices_are_sorted=True)
-        zs = zs.at[tile_b].add(zacc, indices_are_sorted=True)
-        ws = ws.at[tile_b].add(wacc, indices_are_sorted=True)
-        run = run.at[jnp.where(last_b, tile_b, nt + 1)].set(prev * trans, mode="drop")
-        return (out, zs, ws, run), prev
+    # Under vmap, one image after another (everything it uses is an argument): the conds stay real.
+    @jax.custom_batching.sequential_vmap
+    def run_blocks(feat_pad, xs):
+        def work(carry, x):
+            out, zs, ws, run = carry
+            u_b, v_b, z_b, (fi, fj, img), src_b, list_b, count0_b, tile_b, start_b, last_b = x
+            contrib, trans, zacc, wacc = geom(u_b, v_b, z_b, list_b, count0_b, fi, fj, img)
+            out_b = jnp.einsum("piq,ipc->iqc", contrib, feat_pad[src_b])
+            prev = run[tile_b] * _segmented_exclusive_product(trans, start_b)  # the tile's earlier items
+            if alpha:
+                out_b, zacc = out_b * prev[:, :, None], zacc * prev
+            out = out.at[tile_b].add(out_b, indices_are_sorted=True)
+            zs = zs.at[tile_b].add(zacc, indices_are_sorted=True)
+            ws = ws.at[tile_b].add(wacc, indices_are_sorted=True)
+            run = run.at[jnp.where(last_b, tile_b, nt + 1)].set(prev * trans, mode="drop")
+            return (out, zs, ws, run), prev
 
-    def skip(carry, x):
-        return carry, jnp.ones((ib, q), geo)
+        def skip(carry, x):
+            return carry, jnp.ones((ib, q), geo)
 
-    def body(carry, x):
-        return jax.lax.cond(x[0], work, skip, carry, x[1:])
+        def body(carry, x):
+            return jax.lax.cond(x[0], work, skip, carry, x[1:])
 
-    zero = jnp.zeros((nt + 1, q), geo)
-    init = (jnp.zeros((nt + 1, q, c), feat_pad.dtype), zero, zero, jnp.ones_like(zero))
-    xs = (block_used, u, v, z, pix_b, src, in_list, count0, tile, seg_start, seg_last)
-    (out, zs, ws, run), prev = jax.lax.scan(body, init, xs)
+        zero = jnp.zeros((nt + 1, q), geo)
+        init = (jnp.zeros((nt + 1, q, feat_pad.shape[1]), feat_pad.dtype), zero, zero, jnp.ones_like(zero))
+        return jax.lax.scan(body, init, xs)
+
+    block_used, pix_b, (src, in_list, count0, tile, seg_start, seg_last) = plan
+    (out, zs, ws, run), prev = run_blocks(
+        feat_pad, (block_used, u, v, z, pix_b, src, in_list, count0, tile, seg_start, seg_last))
     return (out[:nt], zs[:nt], run[:nt], ws[:nt]), (u, v, z, feat_pad, plan, prev)
 
 
@@ -739,45 +743,47 @@ def _tile_composite_bwd(cfg, res, g):
     # run in reverse; inside a block the recurrence is an associative scan of affine maps, and the
     # adjoint at the tile's first item in the block is carried to the blocks before it.
     nt, k, radius, falloff, gamma, clamp, compositor = cfg
-    u, v, z, feat_pad, plan, prev = res
-    block_used, pix_b, (src, in_list, count0, tile, seg_start, seg_last) = plan
-    g_out, g_z, g_trans, g_w = (jnp.concatenate([x, jnp.zeros_like(x[:1])]) for x in g)  # row nt: no tile
     geom = functools.partial(_item_geometry, k=k, radius=radius, falloff=falloff, gamma=gamma, clamp=clamp,
                              compositor=compositor)
     alpha = compositor == "alpha"
 
-    def work(carry, x):
-        d_feat, adj = carry
-        u_b, v_b, z_b, (fi, fj, img), src_b, list_b, count0_b, tile_b, start_b, last_b, prev_b = x
-        (contrib, trans, zacc, _), vjp = jax.vjp(
-            lambda u_, v_, z_: geom(u_, v_, z_, list_b, count0_b, fi, fj, img), u_b, v_b, z_b)
-        fc = feat_pad[src_b]
-        g_out_b, g_z_b = g_out[tile_b], g_z[tile_b]
-        d = jnp.einsum("iqc,ipc->piq", g_out_b, fc)  # [P, ib, Q]
-        if alpha:
-            d_prev = jnp.sum(contrib * d, axis=0) + g_z_b * zacc
-            g_out_b, g_z_b, d = g_out_b * prev_b[:, :, None], g_z_b * prev_b, d * prev_b[None]
-        else:
-            d_prev = jnp.zeros_like(trans)
-        after = jnp.where(last_b[:, None], adj[tile_b], 0.0)  # a_{j+1} from later blocks
-        a = _reverse_affine_scan(d_prev + trans * after, jnp.where(last_b[:, None], 0.0, trans))
-        a_next = jnp.where(last_b[:, None], after, jnp.concatenate([a[1:], jnp.zeros_like(a[:1])]))
-        adj = adj.at[jnp.where(start_b, tile_b, nt + 1)].set(a, mode="drop")
-        d_u, d_v, d_z = vjp((d, a_next * prev_b, g_z_b, g_w[tile_b]))
-        d_fc = jnp.einsum("piq,iqc->ipc", contrib, g_out_b)
-        d_feat = d_feat.at[src_b].add(d_fc)
-        return (d_feat, adj), (d_u, d_v, d_z)
+    @jax.custom_batching.sequential_vmap
+    def run_blocks(feat_pad, g, xs):
+        g_out, g_z, g_trans, g_w = (jnp.concatenate([x, jnp.zeros_like(x[:1])]) for x in g)  # row nt: no tile
 
-    def skip(carry, x):
-        zero = jnp.zeros_like(x[0])
-        return carry, (zero, zero, zero)
+        def work(carry, x):
+            d_feat, adj = carry
+            u_b, v_b, z_b, (fi, fj, img), src_b, list_b, count0_b, tile_b, start_b, last_b, prev_b = x
+            (contrib, trans, zacc, _), vjp = jax.vjp(
+                lambda u_, v_, z_: geom(u_, v_, z_, list_b, count0_b, fi, fj, img), u_b, v_b, z_b)
+            g_out_b, g_z_b = g_out[tile_b], g_z[tile_b]
+            d = jnp.einsum("iqc,ipc->piq", g_out_b, feat_pad[src_b])  # [P, ib, Q]
+            if alpha:
+                d_prev = jnp.sum(contrib * d, axis=0) + g_z_b * zacc
+                g_out_b, g_z_b, d = g_out_b * prev_b[:, :, None], g_z_b * prev_b, d * prev_b[None]
+            else:
+                d_prev = jnp.zeros_like(trans)
+            after = jnp.where(last_b[:, None], adj[tile_b], 0.0)  # a_{j+1} from later blocks
+            a = _reverse_affine_scan(d_prev + trans * after, jnp.where(last_b[:, None], 0.0, trans))
+            a_next = jnp.where(last_b[:, None], after, jnp.concatenate([a[1:], jnp.zeros_like(a[:1])]))
+            adj = adj.at[jnp.where(start_b, tile_b, nt + 1)].set(a, mode="drop")
+            d_u, d_v, d_z = vjp((d, a_next * prev_b, g_z_b, g_w[tile_b]))
+            d_feat = d_feat.at[src_b].add(jnp.einsum("piq,iqc->ipc", contrib, g_out_b))
+            return (d_feat, adj), (d_u, d_v, d_z)
 
-    def body(carry, x):
-        return jax.lax.cond(x[0], work, skip, carry, x[1:])
+        def skip(carry, x):
+            zero = jnp.zeros_like(x[0])
+            return carry, (zero, zero, zero)
 
-    init = (jnp.zeros_like(feat_pad), g_trans)
-    xs = (block_used, u, v, z, pix_b, src, in_list, count0, tile, seg_start, seg_last, prev)
-    (d_feat, _), (d_u, d_v, d_z) = jax.lax.scan(body, init, xs, reverse=True)
+        def body(carry, x):
+            return jax.lax.cond(x[0], work, skip, carry, x[1:])
+
+        return jax.lax.scan(body, (jnp.zeros_like(feat_pad), g_trans), xs, reverse=True)
+
+    u, v, z, feat_pad, plan, prev = res
+    block_used, pix_b, (src, in_list, count0, tile, seg_start, seg_last) = plan
+    (d_feat, _), (d_u, d_v, d_z) = run_blocks(
+        feat_pad, tuple(g), (block_used, u, v, z, pix_b, src, in_list, count0, tile, seg_start, seg_last, prev))
     return d_u, d_v, d_z, d_feat, None
 
 
