@@ -512,13 +512,15 @@ def _composite_tiles(u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, *, image
     can reach a pixel centre of the tile is listed; one sort of packed (tile, z-rank) keys groups the
     lists by tile in z order. A tile's list is cut into work items of ``capacity`` candidates (a tile
     with more candidates gets several consecutive items, so nothing is ever dropped; the number of
-    items is bounded statically by tiles + pairs / capacity). Each item is processed densely: a scan
-    over its candidates, front to back, keeps the running per-pixel count (the K-nearest rule, with
-    the counts of the tile's earlier items as the start) and the running transmittance, and emits
-    each candidate's compositing weight; the features are then one batched matmul per item
+    items is bounded statically by tiles + pairs / capacity). Items run in blocks of ``block``; the
+    used items are a prefix, and the blocks past it are skipped by a `lax.cond` (a cloud fills far
+    fewer pairs than the bound of m^2 tiles per point). Each item is processed densely: a scan over
+    its candidates, front to back, keeps the running per-pixel count (the K-nearest rule, started
+    from the counts of the tile's earlier items) and the running transmittance, and emits each
+    candidate's compositing weight; the features are one batched product per item
     [tile^2, capacity] x [capacity, C], which reads each candidate's feature row once per tile
-    instead of once per covered pixel. Items of a tile combine exactly: alpha compositing is
-    associative, out = sum_c (prod_{c' < c} T_c') out_c.
+    instead of once per covered pixel. Items of a tile combine exactly because alpha compositing is
+    associative: out = sum_c (prod_{c' < c} T_c') out_c (see `_tile_composite`).
 
     Returns features [H, W, C], depth [H, W], coverage [H, W].
     """
