@@ -358,7 +358,7 @@ def section_selection(quick):
     tiles = {"tiles": dict(tile_size=4, tile_capacity=32), "tiles8": dict(tile_size=8, tile_capacity=64)}
     for c in (16, 64):
         pts, feat, kmat = clouds[c]
-        for k in ([4, 16, 128] if quick else [2, 4, 16, 64, 128]):
+        for k in ([4, 16, 128] if quick else [2, 4, 16, 32, 64, 128]):
             for sel in ("scan", "sort", "peel", "tiles", "tiles8"):
                 if (sel == "peel" and k > 16) or (sel == "sort" and (k != 4 or c != 16)):
                     continue  # both grow with K or stay slow; enough points to show the trend

@@ -35,7 +35,10 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
 tile) pairs sorted once by (tile, z-rank), each tile's z-ordered candidate list composited densely
 against the tile's pixels in fixed-size work items (an overflowing tile takes several items, combined
 exactly, so no point is ever dropped), and the features gathered once per candidate and tile rather
-than once per covered pixel. Its cost hardly depends on K, so it is the CPU default for K > 64.
+than once per covered pixel. Work items run in blocks, and the blocks past the last item a cloud
+fills are skipped by a `lax.cond`; a hand-written VJP keeps each tile's output, its running
+transmittance and their adjoints in the loop carry, so nothing of size items x C is ever stored.
+Its cost hardly depends on K, so it is the CPU default for K > 32.
 
 Optionally, ``transmittance_tol`` stops alpha compositing once the transmittance before a point
 falls below the tolerance, and `choose_points_per_pixel` picks the smallest K whose image matches
@@ -75,9 +78,10 @@ _SCAN_WORK = 72
 _PEEL_MAX_K = 2
 # From this K on, "auto" on CPU takes the tiled path: the slot table's H W K feature rows cost more
 # than the tiles' dense per-tile products, whose cost hardly depends on K (experiments/bench_splat,
-# 256^2, 65,536 points, r = 4, idle 2 cores: even with the slot table at K = 64, 1.6-1.9x faster at
-# K = 128 for C = 3, 16 and 64, 2.5-5x slower at K <= 16).
-_TILES_MIN_K = 65
+# 256^2, 65,536 points, r = 4, idle 2 cores, forward+backward: at K = 64 1.4x (C = 16) and 1.75x
+# (C = 64) faster than the ranking scan, at K = 128 2.4x and 3.5x; at K = 32 a tie (0.8x, 1.1x);
+# at K <= 16 1.5-2.6x slower).
+_TILES_MIN_K = 33
 # Below this many gathered floats (H W K C) the composite is one gather + einsum; above, a scan over
 # the K slot columns that never holds the [HW, K, C] gather.
 _GATHER_SCAN_MIN = 2 ** 14
@@ -229,7 +233,7 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
       selection: how the K nearest are found: ``"scan"``, ``"sort"``, ``"peel"`` (K scatter-min
         rounds), ``"tiles"`` (selection and compositing tile by tile, no [H W, K] slot table; the
         fastest for large K on CPU; not with ``transmittance_tol``) or ``"auto"`` (peel for K <= 2;
-        on CPU tiles for K > 64, else scan; sort elsewhere). The result does not depend
+        on CPU tiles for K > 32, else scan; sort elsewhere). The result does not depend
         on it.
       tile_size, tile_capacity: ``"tiles"`` only: tiles of tile_size^2 pixels, processed in work
         items of tile_capacity candidate points (a tile with more gets several items: nothing is
