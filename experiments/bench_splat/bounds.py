@@ -15,8 +15,11 @@ forward+backward.
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
+import re
+import tempfile
 import time
 from pathlib import Path
 
@@ -94,11 +97,12 @@ def main():
     print(out)
 
 
-def tiles_bounds(pts, feat, kmat, uv, rng, t=4, cap=32, k=128):
+def tiles_bounds(pts, feat, kmat, uv, rng, t=4, cap=32, blk=512, k=128):
     q = t * t
     nt = (H // t) * (W // t)
     m = (S.window_size(R) - 1 + t - 1) // t + 1
     items_bound = nt + -(-N * m * m // cap)
+    blocks_static = -(-items_bound // blk)
     # (point, tile) pairs of this cloud: tiles whose pixel-centre rectangle is within R of the point
     pairs = np.zeros(nt, np.int64)
     for ty in range(H // t):
@@ -107,33 +111,101 @@ def tiles_bounds(pts, feat, kmat, uv, rng, t=4, cap=32, k=128):
             ey = np.maximum(np.maximum(ty * t - uv[:, 1], uv[:, 1] - (ty * t + t - 1)), 0)
             pairs[ty * (W // t) + tx] = np.count_nonzero(ex * ex + ey * ey <= R * R)
     items_used = int(np.sum(-(-pairs // cap)))
-    res = dict(tile=t, capacity=cap, items_static=int(items_bound), items_used=items_used,
-               pairs=int(pairs.sum()), pairs_per_point=float(pairs.sum() / N))
-    i = items_bound
-    a = jnp.asarray(rng.uniform(size=(i, q, cap)).astype(np.float32))  # weights [I, Q, P]
-    f = jnp.asarray(rng.uniform(size=(i, cap, C)).astype(np.float32))  # candidate rows [I, P, C]
-    g = jnp.asarray(rng.uniform(size=(i, q, C)).astype(np.float32))  # output cotangent [I, Q, C]
-    flops = 2.0 * i * q * cap * C
-    for name, fn, args in (("forward_product", lambda x, y: jnp.einsum("iqp,ipc->iqc", x, y), (a, f)),
-                           ("backward_d_weights", lambda x, y: jnp.einsum("iqc,ipc->iqp", x, y), (g, f)),
-                           ("backward_d_rows", lambda x, y: jnp.einsum("iqp,iqc->ipc", x, y), (a, g))):
-        tt = med(jax.jit(fn), *args)
-        res[f"{name}_s"] = tt
-        res[f"{name}_GFLOPs"] = flops / tt / 1e9
-    src = jnp.asarray(rng.integers(0, N, (i, cap)).astype(np.int32))
-    tt = med(jax.jit(lambda x, s_: x[s_]), jnp.asarray(feat), src)
-    res["gather_rows_s"] = tt
-    res["gather_rows_GBps"] = i * cap * C * 4 / tt / 1e9
-    kw = dict(image_size=(H, W), radius=R, points_per_pixel=k, selection="tiles", tile_size=t, tile_capacity=cap)
-    res["forward_s"] = med(jax.jit(lambda p, f_: S.splat_points(p, f_, kmat, **kw)), pts, feat, reps=3)
+    blocks_used = -(-items_used // blk)
+    res = dict(tile=t, capacity=cap, block=blk, items_static=int(items_bound), items_used=items_used,
+               blocks_static=int(blocks_static), blocks_run=int(blocks_used), items_run=int(blocks_used * blk),
+               pairs=int(pairs.sum()), pairs_per_point=float(pairs.sum() / N),
+               slot_fill=float(pairs.sum() / (items_used * cap)))
+    big = jnp.asarray(rng.uniform(size=(2048, 2048)).astype(np.float32))
+    res["large_matmul_GFLOPs"] = 2 * 2048 ** 3 / med(jax.jit(lambda x: x @ x), big) / 1e9
+    kw = dict(image_size=(H, W), radius=R, points_per_pixel=k, selection="tiles", tile_size=t, tile_capacity=cap,
+              tile_block=blk)
+    res["forward_s"] = med(jax.jit(lambda p, f_: S.splat_points(p, f_, kmat, **kw)), pts, feat, reps=5)
 
     def loss(p, f_):
         o = S.splat_points(p, f_, kmat, **kw)
         return jnp.sum(o.features * o.features) + jnp.sum(o.depth) + jnp.sum(o.alpha)
 
-    res["forward_backward_s"] = med(jax.jit(jax.value_and_grad(loss, argnums=(0, 1))), pts, feat, reps=3)
+    fwdbwd = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    res["forward_backward_s"] = med(fwdbwd, pts, feat, reps=5)
+    ops = op_breakdown(fwdbwd, pts, feat)
+    res["forward_backward_op_time"] = ops
+    # The three batched products per work item that runs (forward [Q, P] x [P, C]; backward
+    # d weights = g_out . rows^T and d rows = weights^T . g_out), as they run inside splat_points.
+    flops = 3 * 2.0 * res["items_run"] * q * cap * C
+    res["products_GFLOP"] = flops / 1e9
+    res["products_GFLOPs"] = flops / ops["product"] / 1e9
     print(res, flush=True)
     return res
+
+
+def _categories(hlo_text):
+    """Map each instruction of an optimised HLO module to what it does: sort, product (dot), gather,
+    scatter, control (while / conditional: their own time is loop overhead) or elementwise."""
+    comps, cur = {}, None
+    for line in hlo_text.splitlines():
+        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            cur = head.group(1)
+            comps[cur] = []
+        elif cur is not None:
+            comps[cur].append(line)
+    cats = {}
+    for body in comps.values():
+        for line in body:
+            mm = re.match(r"^\s*(?:ROOT )?%?([\w.\-]+) = \S+ (\w[\w\-]*)\(", line)
+            if not mm:
+                continue
+            name, op = mm.groups()
+            called = re.findall(r"(?:calls|to_apply)=%?([\w.\-]+)", line)
+            text = op + " " + " ".join(" ".join(comps.get(c, [])) for c in called)
+            if op in ("while", "conditional"):
+                cats[name] = "control"
+            elif "sort(" in text or op == "sort":
+                cats[name] = "sort"
+            elif " dot(" in text or op == "dot":
+                cats[name] = "product"
+            elif "scatter(" in text or op == "scatter":
+                cats[name] = "scatter"
+            elif "gather(" in text or op == "gather":
+                cats[name] = "gather"
+            else:
+                cats[name] = "elementwise"
+    return cats
+
+
+def op_breakdown(fn, *args, runs=2):
+    """Self time of each XLA op over ``runs`` calls (jax.profiler trace), summed by category, in
+    seconds per call. Ops on the two threads overlap, so the sum can exceed the wall time."""
+    cats = _categories(fn.lower(*args).compile().as_text())
+    jax.block_until_ready(fn(*args))
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d, create_perfetto_trace=True)
+        for _ in range(runs):
+            jax.block_until_ready(fn(*args))
+        jax.profiler.stop_trace()
+        trace = next(Path(d).rglob("perfetto_trace.json.gz"))
+        events = json.load(gzip.open(trace))
+    events = [e for e in (events["traceEvents"] if isinstance(events, dict) else events) if e.get("ph") == "X"]
+    by_thread = {}
+    for e in events:
+        by_thread.setdefault((e.get("pid"), e.get("tid")), []).append(e)
+    own = {}
+    for evs in by_thread.values():
+        evs.sort(key=lambda e: (e["ts"], -e["dur"]))
+        stack = []
+        for e in evs:
+            while stack and stack[-1]["ts"] + stack[-1]["dur"] <= e["ts"]:
+                stack.pop()
+            if stack:
+                own[stack[-1]["name"]] = own.get(stack[-1]["name"], 0.0) - e["dur"]
+            own[e["name"]] = own.get(e["name"], 0.0) + e["dur"]
+            stack.append(e)
+    out = {}
+    for name, us in own.items():
+        if name in cats:
+            out[cats[name]] = out.get(cats[name], 0.0) + us / runs / 1e6
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 if __name__ == "__main__":
