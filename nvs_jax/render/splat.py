@@ -24,7 +24,7 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
 3. *Select* (no gradient). Points are ranked by z once; a fragment's key is (pixel, z-rank) and
    each pixel keeps its K smallest keys. Three exact ways, chosen by ``selection``: ``"scan"``
    ranks fragments with a running per-pixel count over z-ordered chunks of points (no sort; the
-   CPU default up to K = 64), ``"sort"`` sorts all fragment keys once (the default on
+   CPU default up to K = 32), ``"sort"`` sorts all fragment keys once (the default on
    accelerators), ``"peel"`` takes K rounds of a per-pixel scatter-min (cheapest for small K).
    K = 1 and gamma = 0 are one scatter-min.
 4. *Composite* (differentiable). The kept [H*W, K] slot table is used to gather the points again,
