@@ -11,7 +11,8 @@ SynSin's voxel baselines, RGBD-GAN's DeepVoxels-based generators, HoloGAN-style 
 * `composite_depth` — per-plane logits -> visibility weights -> a feature image and a depth map
   (modes ``softmax``, ``sum`` and ``opacity``).
 * `transform_volume` — rigid resampling of a volume (rotate / translate its content).
-* `trilinear_sample` and `bilinear_sample` — the samplers underneath, zero padding outside the array.
+* `trilinear_sample` and `bilinear_sample` — the samplers underneath, zero padding outside the array
+  (from `nvs_jax.render.sampling`, shared with `warp`).
 
 Axis order of every volume in nvs_jax: ``volume[i, j, k, c]`` is channel c of the voxel whose centre is
 ``center - side/2 + (i + 1/2, j + 1/2, k + 1/2) * side / R`` along world (x, y, z); channels last.
@@ -39,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera
+from nvs_jax.render.sampling import bilinear_sample, trilinear_sample
 
 __all__ = [
     "VoxelGrid",
@@ -195,79 +197,6 @@ def _check_positive_int(x, name: str) -> int:
     if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x < 1:
         raise ValueError(f"{name} must be a positive int, got {x!r}")
     return int(x)
-
-
-# --------------------------------------------------------------------------------------------------
-# Samplers
-
-
-def _taps(coord, size: int):
-    """Floor / floor + 1 tap indices into an array padded by one zero on each side, and the weight of
-    the upper tap. Taps outside [0, size - 1] land on a padding zero: clipping to [-1, size] before the
-    +1 shift sends both taps of a coordinate far outside to the same zero."""
-    lo = jnp.floor(coord)
-    frac = coord - lo  # d frac / d coord = 1, also at integers
-    i0 = (jnp.clip(lo, -1, size) + 1).astype(jnp.int32)
-    i1 = (jnp.clip(lo + 1, -1, size) + 1).astype(jnp.int32)
-    return i0, i1, frac
-
-
-def bilinear_sample(image, uv):
-    """Sample ``image`` [H, W, C] at pixel coordinates ``uv`` [..., 2] -> [..., C].
-
-    u is the column and v the row; pixel (i, j) has its centre at (u = j, v = i). Taps outside the
-    image count as zero. Unbatched in ``image``, batched over the leading axes of ``uv``.
-    """
-    image = jnp.asarray(image)
-    if image.ndim != 3:
-        raise ValueError(f"image must have shape [H, W, C], got {image.shape}")
-    dtype = _float_dtype(image, "image")
-    uv = jnp.asarray(uv)
-    _check_last(uv, 2, "uv")
-    h, w, c = image.shape
-    flat = jnp.pad(image, ((1, 1), (1, 1), (0, 0))).reshape(-1, c)
-    c0, c1, fu = _taps(uv[..., 0], w)
-    r0, r1, fv = _taps(uv[..., 1], h)
-    fu = fu.astype(dtype)[..., None]
-    fv = fv.astype(dtype)[..., None]
-    stride = w + 2
-
-    def tap(r, col):
-        return flat.at[r * stride + col].get(mode="promise_in_bounds")
-
-    return ((1 - fv) * ((1 - fu) * tap(r0, c0) + fu * tap(r0, c1))
-            + fv * ((1 - fu) * tap(r1, c0) + fu * tap(r1, c1)))
-
-
-def trilinear_sample(volume, coords):
-    """Sample ``volume`` [R0, R1, R2, C] at index coordinates ``coords`` [..., 3] -> [..., C].
-
-    Voxel (i, j, k) has its centre at coordinate (i, j, k); taps outside the array count as zero, so
-    values fade to zero between coordinate -1/2 (the box face) and -1 and are exactly zero beyond.
-    Unbatched in ``volume``, batched over the leading axes of ``coords``.
-    """
-    volume = jnp.asarray(volume)
-    if volume.ndim != 4:
-        raise ValueError(f"volume must have shape [R0, R1, R2, C], got {volume.shape}")
-    dtype = _float_dtype(volume, "volume")
-    coords = jnp.asarray(coords)
-    _check_last(coords, 3, "coords")
-    s0, s1, s2, c = volume.shape
-    flat = jnp.pad(volume, ((1, 1), (1, 1), (1, 1), (0, 0))).reshape(-1, c)
-    x0, x1, fx = _taps(coords[..., 0], s0)
-    y0, y1, fy = _taps(coords[..., 1], s1)
-    z0, z1, fz = _taps(coords[..., 2], s2)
-    fx, fy, fz = (f.astype(dtype)[..., None] for f in (fx, fy, fz))
-    sx, sy = (s1 + 2) * (s2 + 2), s2 + 2
-
-    def tap(ix, iy, iz):
-        return flat.at[ix * sx + iy * sy + iz].get(mode="promise_in_bounds")
-
-    def plane(ix):
-        return ((1 - fy) * ((1 - fz) * tap(ix, y0, z0) + fz * tap(ix, y0, z1))
-                + fy * ((1 - fz) * tap(ix, y1, z0) + fz * tap(ix, y1, z1)))
-
-    return (1 - fx) * plane(x0) + fx * plane(x1)
 
 
 # --------------------------------------------------------------------------------------------------

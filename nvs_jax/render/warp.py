@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera
+from nvs_jax.render.sampling import bilinear_sample
 
 __all__ = [
     "bilinear_sample",
@@ -74,67 +75,6 @@ def _check_near(near) -> None:
 def _wider(a, b):
     """The wider of two float dtypes, spelled out because strict promotion has no bf16 / f32 path."""
     return a if jnp.finfo(a).bits >= jnp.finfo(b).bits else b
-
-
-# --------------------------------------------------------------------------------------------------
-# Bilinear sampling
-
-
-def bilinear_sample(image, uv):
-    """Sample ``image`` bilinearly at pixel coordinates ``uv`` with zero padding.
-
-    Unbatched in ``image`` (vmap it over a batch of images); ``uv`` may have any leading shape.
-
-    Pixel (row i, column j) has its centre at (u = j, v = i). The four taps are (floor(u), floor(v)) and
-    the pixels one step right and down of it -- floor and floor + 1, never floor and ceil -- so at an
-    integer coordinate the value is exactly that pixel and the derivative with respect to ``uv`` is
-    the forward difference to the next pixel rather than zero. A tap outside the array counts as 0
-    (like ``grid_sample(padding_mode="zeros", align_corners=True)``): the value fades to zero over the
-    last pixel, and any coordinate further than one pixel outside, or non-finite, gives 0 with a zero
-    gradient.
-
-    Args:
-      image: [H, W, C] floating point.
-      uv: [..., 2] pixel coordinates (u = column, v = row).
-
-    Returns:
-      [..., C] in ``image``'s dtype (computed in the wider of ``image``'s and ``uv``'s dtypes).
-    """
-    h, w, _ = _check_ndim(image, 3, "image", "H, W, C")
-    uv_shape = np.shape(uv)
-    if len(uv_shape) < 1 or uv_shape[-1] != 2:
-        raise ValueError(f"uv must have shape [..., 2], got {uv_shape}")
-    image = jnp.asarray(image)
-    uv = jnp.asarray(uv)
-    if not jnp.issubdtype(uv.dtype, jnp.floating):
-        raise ValueError(f"uv must be a floating-point array, got dtype {uv.dtype}")
-    dtype = _wider(image.dtype, uv.dtype)
-    img = image.astype(dtype)
-    u = uv[..., 0].astype(dtype)
-    v = uv[..., 1].astype(dtype)
-    # Clamping to one pixel beyond the border keeps floor and the int conversion defined; every tap of
-    # a clamped coordinate lies outside the image, so nothing is lost.
-    finite = jnp.isfinite(u) & jnp.isfinite(v)
-    u = jnp.where(finite, jnp.clip(u, -2.0, w + 1.0), -2.0)
-    v = jnp.where(finite, jnp.clip(v, -2.0, h + 1.0), -2.0)
-    u0 = jax.lax.stop_gradient(jnp.floor(u))
-    v0 = jax.lax.stop_gradient(jnp.floor(v))
-    fu = u - u0  # in [0, 1): weight of the right-hand taps
-    fv = v - v0
-    j0 = u0.astype(jnp.int32)
-    i0 = v0.astype(jnp.int32)
-    flat = img.reshape(h * w, img.shape[-1])
-
-    def tap(i, j):
-        inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
-        idx = jnp.clip(i, 0, h - 1) * w + jnp.clip(j, 0, w - 1)
-        return jnp.where(inside[..., None], flat[idx], 0.0)
-
-    out = (((1.0 - fu) * (1.0 - fv))[..., None] * tap(i0, j0)
-           + (fu * (1.0 - fv))[..., None] * tap(i0, j0 + 1)
-           + ((1.0 - fu) * fv)[..., None] * tap(i0 + 1, j0)
-           + (fu * fv)[..., None] * tap(i0 + 1, j0 + 1))
-    return out.astype(image.dtype)
 
 
 # --------------------------------------------------------------------------------------------------
