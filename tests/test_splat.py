@@ -202,6 +202,16 @@ def test_tiles_selection_matches_reference_and_sort():
     for b in range(2):
         for x, y in zip(got, splat_points(batch[0][b], batch[1][b], K_OFF, **tiles)):
             np.testing.assert_allclose(np.asarray(x[b]), np.asarray(y), atol=1e-6)
+    # ... and so do its gradients (under vmap the block loops run one image after another).
+
+    def one(p, f):
+        o = splat_points(p, f, K_OFF, **tiles)
+        return jnp.sum(o.features * cot) + jnp.sum(o.depth * cot[..., 0]) + jnp.sum(o.alpha * cot[..., 1])
+
+    g_batch = jax.grad(lambda p, f: jnp.sum(jax.vmap(one)(p, f)), argnums=(0, 1))(*batch)
+    for b in range(2):
+        for x, y in zip(g_batch, jax.grad(one, argnums=(0, 1))(batch[0][b], batch[1][b])):
+            np.testing.assert_allclose(np.asarray(x[b]), np.asarray(y), atol=1e-6)
     outside = pts.copy()
     outside[:, 0] = outside[:, 2] * 5.0
     for p, f in ((pts[:1], feat[:1]), (outside, feat), (pts, jnp.asarray(feat, jnp.bfloat16))):
