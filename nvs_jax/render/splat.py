@@ -647,7 +647,8 @@ def _item_geometry(u_b, v_b, z_b, list_b, count0_b, fi, fj, img, *, k, radius, f
     covering candidates of the tile's earlier items (the K-nearest rule); fi, fj, img: [ib, Q] the
     item's pixel centres and whether they are in the image. A checkpointed scan over P keeps the
     running count and transmittance. Returns contrib [P, ib, Q] (the weight of candidate p in pixel
-    q, Eq. 2), the item's transmittance [ib, Q], its depth sum_p contrib z and weight sum_p contrib.
+    q, Eq. 2), the item's transmittance [ib, Q], its depth sum_p contrib z and its weight sum_p
+    contrib (norm_wsum only; 0 otherwise).
     """
 
     @functools.partial(jax.checkpoint, prevent_cse=False)
@@ -659,7 +660,8 @@ def _item_geometry(u_b, v_b, z_b, list_b, count0_b, fi, fj, img, *, k, radius, f
         cov = (dus * dus + dvs * dvs <= radius * radius) & e_p[:, None] & img
         wgt = _weights(du, dv, cov & (cnt < k), radius, falloff, clamp, gamma)
         contrib = wgt * trans if compositor == "alpha" else wgt
-        carry = (cnt + cov.astype(jnp.int32), trans * (1.0 - wgt), zacc + contrib * z_p[:, None], wacc + contrib)
+        wacc = wacc + contrib if compositor == "norm_wsum" else wacc  # only norm_wsum divides by it
+        carry = (cnt + cov.astype(jnp.int32), trans * (1.0 - wgt), zacc + contrib * z_p[:, None], wacc)
         return carry, contrib
 
     zero = jnp.zeros(count0_b.shape, u_b.dtype)
@@ -679,6 +681,13 @@ def _reverse_affine_scan(c, m):
         return c_e + m_e * c_l, m_e * m_l
 
     return jax.lax.associative_scan(combine, (c, m), reverse=True)[0]
+
+
+def _geometry(cfg):
+    """`_item_geometry` with the static options of a `_tile_composite` cfg."""
+    _, k, radius, falloff, gamma, clamp, compositor = cfg
+    return functools.partial(_item_geometry, k=k, radius=radius, falloff=falloff, gamma=gamma, clamp=clamp,
+                             compositor=compositor)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
@@ -702,9 +711,8 @@ def _tile_composite(u, v, z, feat_pad, plan, cfg):
 
 
 def _tile_composite_fwd(u, v, z, feat_pad, plan, cfg):
-    nt, k, radius, falloff, gamma, clamp, compositor = cfg
-    geom = functools.partial(_item_geometry, k=k, radius=radius, falloff=falloff, gamma=gamma, clamp=clamp,
-                             compositor=compositor)
+    nt, *_, compositor = cfg
+    geom = _geometry(cfg)
     ib, q = plan[1][0].shape[1:]
     geo = u.dtype
     alpha = compositor == "alpha"
@@ -748,9 +756,8 @@ def _tile_composite_bwd(cfg, res, g):
     # obeys a_j = d P_j + tau_j a_{j+1}, a_{last+1} = g_trans, so d tau_j = a_{j+1} P_j. Blocks
     # run in reverse; inside a block the recurrence is an associative scan of affine maps, and the
     # adjoint at the tile's first item in the block is carried to the blocks before it.
-    nt, k, radius, falloff, gamma, clamp, compositor = cfg
-    geom = functools.partial(_item_geometry, k=k, radius=radius, falloff=falloff, gamma=gamma, clamp=clamp,
-                             compositor=compositor)
+    nt, *_, compositor = cfg
+    geom = _geometry(cfg)
     alpha = compositor == "alpha"
 
     @jax.custom_batching.sequential_vmap

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera
-from nvs_jax.render.sampling import bilinear_sample, trilinear_sample
+from nvs_jax.render.sampling import _check_last, _float_dtype, bilinear_sample, trilinear_sample
 
 __all__ = [
     "VoxelGrid",
@@ -144,12 +144,6 @@ jax.tree_util.register_static(VoxelGrid)
 # Validation
 
 
-def _check_last(x, size: int, name: str) -> None:
-    shape = np.shape(x)
-    if len(shape) < 1 or shape[-1] != size:
-        raise ValueError(f"{name} must have shape [..., {size}], got {shape}")
-
-
 def _lead(x, ndim: int):
     """Reshape a [k] vector to [1, ..., 1, k] with ``ndim`` axes (rank promotion is explicit here)."""
     return jnp.reshape(x, (1,) * (ndim - 1) + x.shape[-1:])
@@ -176,13 +170,6 @@ def _check_volume(volume, grid: VoxelGrid, name: str = "volume") -> None:
 def _geometry_dtype(dtype):
     """Coordinates are computed in at least float32 even for bfloat16 / float16 values."""
     return jnp.float64 if dtype == jnp.float64 else jnp.float32
-
-
-def _float_dtype(x, name: str):
-    dtype = jnp.asarray(x).dtype
-    if not jnp.issubdtype(dtype, jnp.floating):
-        raise ValueError(f"{name} must be a floating-point array, got dtype {dtype}")
-    return dtype
 
 
 def _check_near_far(near, far) -> None:

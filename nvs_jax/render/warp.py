@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera
-from nvs_jax.render.sampling import bilinear_sample
+from nvs_jax.render.sampling import _wider, bilinear_sample
 
 __all__ = [
     "bilinear_sample",
@@ -70,11 +70,6 @@ def _check_transform(t, name: str) -> None:
 def _check_near(near) -> None:
     if not isinstance(near, jax.core.Tracer) and not float(near) > 0.0:
         raise ValueError(f"near must be > 0, got {near}")
-
-
-def _wider(a, b):
-    """The wider of two float dtypes, spelled out because strict promotion has no bf16 / f32 path."""
-    return a if jnp.finfo(a).bits >= jnp.finfo(b).bits else b
 
 
 # --------------------------------------------------------------------------------------------------
