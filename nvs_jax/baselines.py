@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from nvs_jax import models, train
+from nvs_jax import evaluation, models, train
 
 __all__ = ["Im2ImConfig", "Im2Im", "pose_code", "IM2IM"]
 
@@ -93,7 +93,7 @@ def _net(cfg: Im2ImConfig) -> Im2Im:
     return Im2Im(features=cfg.features, pose_features=cfg.pose_features)
 
 
-def _optimizers(cfg: Im2ImConfig):
+def optimizers(cfg: Im2ImConfig):
     return {"g": optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)}
 
 
@@ -105,30 +105,36 @@ def _check_size(cfg: Im2ImConfig, image_shape) -> None:
                          f"(set image_size= or fewer features)")
 
 
-def init(cfg: Im2ImConfig, batch, *, key) -> train.TrainState:
-    """A fresh state for pair batches (``src_image`` [B, H, W, 3], ``tgt_from_src`` [B, 4, 4])."""
+def init(cfg: Im2ImConfig, batch, *, key):
+    """Parameters for pair batches (``src_image`` [B, H, W, 3], ``tgt_from_src`` [B, 4, 4]); no collections."""
     _check_size(cfg, batch["src_image"].shape)
     params = _net(cfg).init(key, batch["src_image"], pose_code(batch["tgt_from_src"]))["params"]
-    return train.create_state({"g": params}, _optimizers(cfg))
+    return {"g": params}, {}
 
 
-def predict(cfg: Im2ImConfig, state: train.TrainState, batch) -> dict:
+def predict(cfg: Im2ImConfig, state: train.TrainState, inputs) -> dict:
     """``{"image": [B, H, W, 3]}``; Im2Im predicts no depth."""
-    image = _net(cfg).apply({"params": state.params["g"]}, batch["src_image"], pose_code(batch["tgt_from_src"]))
+    image = _net(cfg).apply({"params": state.params["g"]}, inputs["src_image"], pose_code(inputs["tgt_from_src"]))
     return {"image": image}
 
 
-def train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key):
+def train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
     """One Adam step on the L1 photometric loss ``mean |I_pred - I_tgt|``."""
-    del key  # deterministic network
+    del key, fraction  # deterministic network, constant loss
 
     def loss_fn(params):
         pred = _net(cfg).apply({"params": params}, batch["src_image"], pose_code(batch["tgt_from_src"]))
         return jnp.mean(jnp.abs(pred - batch["tgt_image"]))
 
     l1, grads = jax.value_and_grad(loss_fn)(state.params["g"])
-    state, norms = train.apply_gradients(state, {"g": grads}, _optimizers(cfg))
+    state, norms = train.apply_gradients(state, {"g": grads}, optimizers)
     return state, {"loss": l1, "loss/l1": l1, **norms}
+
+
+def evaluator(cfg: Im2ImConfig) -> evaluation.Evaluator:
+    """SynSin's protocol (Both / Vis / InVis), so Im2Im sits in SynSin's table."""
+    del cfg
+    return evaluation.view_synthesis_evaluator(vis_masks=True)
 
 
 IM2IM = models.register(models.ModelSpec(
@@ -136,19 +142,20 @@ IM2IM = models.register(models.ModelSpec(
     family="room",
     config=Im2ImConfig,
     presets={
-        "smoke": (dict(steps=4, batch_size=2, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                       eval_batches=1, keep=2), Im2ImConfig(features=(8, 16), pose_features=8, lr=1e-3)),
-        "cpu": (dict(steps=2000, batch_size=8, log_every=50, image_every=500, ckpt_every=500, eval_every=500,
-                     eval_batches=4), Im2ImConfig(features=(16, 32, 64), pose_features=32, lr=1e-3)),
+        # The schedules SynSin trains with (same batch size and steps in one table).
+        "smoke": (train.schedule("room", "smoke"), Im2ImConfig(features=(8, 16), pose_features=8, lr=1e-3)),
+        "cpu": (train.schedule("room", "cpu"), Im2ImConfig(features=(16, 32, 64), pose_features=32, lr=1e-3)),
         # SynSin's setting: 256^2, batch 32, 50k iterations, Adam (0, 0.9) at 1e-4; Zhou et al.'s encoder
         # of six stride-2 stages.
-        "paper": (dict(steps=50000, batch_size=32, image_size=256, log_every=100, image_every=2000,
-                       ckpt_every=2000, eval_every=2000, eval_batches=16),
+        "paper": (train.schedule("room", "paper"),
                   Im2ImConfig(features=(16, 32, 64, 128, 256, 512), pose_features=128, lr=1e-4)),
     },
     init=init,
+    optimizers=optimizers,
     train_step=train_step,
     predict=predict,
+    inputs=("src_image", "tgt_from_src"),
+    evaluator=evaluator,
     needs_pairs=True,
     description="SynSin's Im2Im baseline: pose-conditioned encoder-decoder, L1 on room pairs",
 ))

@@ -12,7 +12,9 @@ trainer saved what is needed to debug it.
 
 from __future__ import annotations
 
+import argparse
 import csv
+import io
 import json
 import math
 import os
@@ -20,6 +22,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.visual import image_grid, save_png
 
 __all__ = ["register", "train_command", "evaluate_command", "render_command", "report_command",
            "trajectory", "UsageError"]
@@ -70,33 +75,50 @@ def _splits(data: Path) -> list[str]:
 # train
 
 
-def train_command(args) -> int:
-    from nvs_jax import models, train
-    from nvs_jax.data import load_dataset
+def _resolve_train_config(spec, args, workdir: Path):
+    """(preset, train_cfg, model_cfg) of a ``train`` command: the stored config when resuming (so earlier
+    overrides need not be repeated), else the preset's; every value validated."""
+    from nvs_jax import train
 
-    train.maybe_initialize_distributed()
-    spec = models.get(args.model)
-    workdir = Path(args.workdir)
     overrides = train.parse_overrides(args.overrides)
     stored = train.read_workdir_config(workdir)
     if stored is not None and stored.get("model") != spec.name:
         raise train.WorkdirError(f"{workdir} holds a run of model {stored.get('model')!r}, not {spec.name!r}; "
                                  "use another --workdir")
     if stored is not None and args.preset in (None, stored.get("preset")):
-        # Resuming: start from the stored config, so earlier overrides need not be repeated.
         preset = stored.get("preset")
-        train_cfg, model_cfg = train.config_from_dict(spec, stored)
+        train_cfg, model_cfg = train.config_from_dict(spec, stored, str(workdir / train.CONFIG_FILE))
         train_cfg, model_cfg = train.apply_overrides(spec, train_cfg, model_cfg, overrides)
     else:
         preset = args.preset or "cpu"
         train_cfg, model_cfg = train.resolve_config(spec, preset, overrides)
+    return preset, train_cfg, model_cfg
+
+
+def train_command(args) -> int:
+    from nvs_jax import models, train
+    from nvs_jax.data import load_dataset
+
+    train.maybe_initialize_distributed()
+    spec = models.get(args.model)
+    if args.show_config:
+        preset = args.preset or "cpu"
+        train_cfg, model_cfg = train.resolve_config(spec, preset, train.parse_overrides(args.overrides))
+        print(json.dumps(train.config_to_dict(spec, preset, train_cfg, model_cfg), indent=1))
+        return 0
+    if args.data is None or args.workdir is None:
+        raise UsageError("train needs --data DIR and --workdir W (or --show-config)")
+    workdir = Path(args.workdir)
+    preset, train_cfg, model_cfg = _resolve_train_config(spec, args, workdir)
     size = train_cfg.image_size or None
     data = Path(args.data)
     train_ds = load_dataset(data, "train", image_size=size)
     train.check_data(spec, train_ds, str(data))
     val_ds = load_dataset(data, args.val_split, image_size=size) if args.val_split in _splits(data) else None
     if jax_process_index() == 0:
-        print(f"training {spec.name} ({preset}) on {data} ({len(train_ds)} items) into {workdir}", file=sys.stderr)
+        print(f"training {spec.name} ({preset}) on {data} ({len(train_ds)} items"
+              f"{', validation on ' + args.val_split if val_ds is not None else ', no validation split'}) "
+              f"into {workdir}", file=sys.stderr)
     result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset=preset, data_path=data)
     step = int(result.state.step)
     if jax_process_index() == 0:
@@ -115,53 +137,52 @@ def jax_process_index() -> int:
 # --------------------------------------------------------------------------------------------------
 # evaluate
 
-METRIC_ORDER = ("psnr", "ssim", "psnr_vis", "psnr_invis", "ssim_vis", "ssim_invis", "abs_rel", "rmse", "delta1",
-                "abs_rel_med", "rmse_med", "delta1_med")
-
-
-def _eval_batch_size(train_cfg, mesh) -> int:
-    b = train_cfg.batch_size
-    return int(math.ceil(b / mesh.size) * mesh.size)
-
-
 def evaluate_command(args) -> int:
     from nvs_jax import train
-    from nvs_jax.data import get_batch, load_dataset
+    from nvs_jax.evaluation import IMAGE_DIRECTIONS
 
-    spec, train_cfg, model_cfg, stored = train.load_run(args.workdir, args.model)
-    ds = load_dataset(args.data, args.split, image_size=train_cfg.image_size or None)
-    train.check_data(spec, ds, str(args.data))
-    mesh = train.make_mesh(0)
-    bs = _eval_batch_size(train_cfg, mesh)
+    if args.limit is not None and args.limit < 1:
+        raise UsageError(f"--limit must be >= 1, got {args.limit}")
     which = args.checkpoint if args.checkpoint in ("best", "latest") else _int_arg(args.checkpoint, "--checkpoint")
-    state = train.restore_state(spec, train_cfg, model_cfg, args.workdir,
-                                get_batch(ds, np.zeros(bs, np.int64)), mesh, which)
-    eval_fn = train.make_eval_step(spec, model_cfg, mesh)
-    per, pred, batch = train.evaluate_dataset(eval_fn, state, ds, bs, mesh, limit=args.limit, keep_predictions=8)
     out = Path(args.out) if args.out else Path(args.workdir) / f"eval_{args.split}"
-    out.mkdir(parents=True, exist_ok=True)
-    names = [k for k in METRIC_ORDER if k in per] + sorted(k for k in per if k not in METRIC_ORDER and k != "index")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, not a directory")
+    scored = train.score_run(args.workdir, args.data, args.split, model=args.model, checkpoint=which,
+                             limit=args.limit, keep_predictions=8, progress=True)
+    ev, spec, ds, stored = scored.evaluation, scored.spec, scored.dataset, scored.stored
+    per = ev.per_example
+    order = list(ev.directions) + [k for k in ev.summary if k not in ev.directions]
     summary = {
-        "model": spec.name, "preset": stored.get("preset"), "step": int(state.step), "checkpoint": str(which),
+        "model": spec.name, "preset": stored.get("preset"), "step": scored.step, "checkpoint": str(which),
         "split": args.split, "data": str(Path(args.data).absolute()), "family": ds.family,
         "workdir": str(Path(args.workdir).absolute()), "num_examples": int(per["index"].size),
-        "metrics": {k: _stats(per[k]) for k in names}, "samples": "samples.png", "per_example": "per_example.csv",
+        "metrics": {k: (_stats(per[k]) if k in per else {"mean": _finite_or_none(ev.summary[k]), "std": None,
+                                                          "median": None, "count": None}) for k in order},
+        "directions": {k: ev.directions.get(k, IMAGE_DIRECTIONS.get(k, "max")) for k in order},
+        "samples": "samples.png", "per_example": "per_example.csv",
         "model_config": stored.get("model_config"), "train": stored.get("train"),
     }
-    (out / "metrics.json").write_text(json.dumps(summary, indent=1) + "\n")
-    with open(out / "per_example.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        extra = ["src", "tgt"] if ds.pairs is not None else []
-        w.writerow(["index"] + extra + names)
-        for r, idx in enumerate(per["index"]):
-            pair = ds.pairs[idx].tolist() if ds.pairs is not None else []
-            w.writerow([int(idx)] + pair + [_fmt(per[k][r]) for k in names])
-    train.save_png(out / "samples.png", train.image_grid(train.visual_rows(batch, pred)))
-    means = ", ".join(f"{k} {summary['metrics'][k]['mean']:.4g}" for k in names[:6]
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "metrics.json", (json.dumps(summary, indent=1) + "\n").encode())
+    names = [k for k in order if k in per]
+    rows = io.StringIO()
+    w = csv.writer(rows)
+    extra = ["src", "tgt"] if ds.pairs is not None else []
+    w.writerow(["index"] + extra + names)
+    for r, idx in enumerate(per["index"]):
+        pair = ds.pairs[idx].tolist() if ds.pairs is not None else []
+        w.writerow([int(idx)] + pair + [_fmt(per[k][r]) for k in names])
+    atomic_write_bytes(out / "per_example.csv", rows.getvalue().encode())
+    save_png(out / "samples.png", image_grid(train.visual_rows(ev.batch, ev.predictions)))
+    means = ", ".join(f"{k} {summary['metrics'][k]['mean']:.4g}" for k in order[:6]
                       if summary["metrics"][k]["mean"] is not None)
     print(f"{spec.name} step {summary['step']} on {args.split} ({summary['num_examples']} examples): {means}")
     print(f"wrote {out / 'metrics.json'} and {out / 'per_example.csv'}")
     return 0
+
+
+def _finite_or_none(v) -> float | None:
+    return float(v) if v is not None and np.isfinite(v) else None
 
 
 def _fmt(v: float) -> str:
@@ -236,23 +257,44 @@ def _read_path_file(path: Path) -> np.ndarray:
     return arr.astype(np.float32)
 
 
+def _read_input_image(path: Path, image_size) -> np.ndarray:
+    """``--input`` image file -> [H, W, 3] float in [0, 1] at the run's size; an image of another aspect
+    ratio is centre-cropped to the run's aspect first (and the crop is reported), never squashed."""
+    import imageio.v3 as iio
+    from PIL import Image
+
+    try:
+        img = np.asarray(iio.imread(path))
+    except Exception as e:  # imageio raises many types for a file that is not an image
+        raise UsageError(f"--input {path}: not a readable image ({type(e).__name__})") from None
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, -1)
+    if img.ndim != 3 or img.shape[-1] < 3 or min(img.shape[:2]) < 1:
+        raise UsageError(f"--input {path}: expected an RGB(A) or grey image, got an array of shape {img.shape}")
+    img = img[..., :3]
+    if img.dtype != np.uint8:
+        img = np.clip(img.astype(np.float64) / max(float(img.max()), 1.0) * 255.0, 0, 255).astype(np.uint8)
+    h, w = image_size
+    ih, iw = img.shape[:2]
+    if ih * w != iw * h:  # centre crop to the run's aspect ratio
+        ch, cw = (ih, max(1, round(ih * w / h))) if iw * h > ih * w else (max(1, round(iw * h / w)), iw)
+        y0, x0 = (ih - ch) // 2, (iw - cw) // 2
+        img = img[y0:y0 + ch, x0:x0 + cw]
+        print(f"render: --input is {iw}x{ih}, the model's views are {w}x{h}: centre-cropped to {cw}x{ch}",
+              file=sys.stderr)
+    img = np.asarray(Image.fromarray(img).resize((w, h), Image.BICUBIC), np.float32) / 255.0
+    return np.clip(img, 0, 1)
+
+
 def _input_view(args, stored_data: dict, image_size):
     """(image [H, W, 3], intrinsics [3, 3], c2w [4, 4], median depth or None) of ``--input``."""
     from nvs_jax.data import load_dataset
 
     src = args.input
     if Path(src).is_file():
-        import imageio.v3 as iio
-        from PIL import Image
-
-        img = iio.imread(src)
-        if img.ndim == 2:
-            img = np.repeat(img[..., None], 3, -1)
-        img = img[..., :3]
-        h, w = image_size
-        img = np.asarray(Image.fromarray(img).resize((w, h), Image.BICUBIC), np.float32) / 255.0
+        img = _read_input_image(Path(src), image_size)
         k = np.asarray(stored_data["intrinsics"], np.float32)
-        return np.clip(img, 0, 1), k, np.eye(4, dtype=np.float32), stored_data.get("median_depth")
+        return img, k, np.eye(4, dtype=np.float32), stored_data.get("median_depth")
     split, _, idx = src.rpartition(":")
     split = split or "test"
     try:
@@ -276,16 +318,23 @@ def render_command(args) -> int:
     from nvs_jax import train
     from nvs_jax.data.dataset import read_json
 
-    spec, train_cfg, model_cfg, stored = train.load_run(args.workdir, args.model)
+    # every argument is checked before any work
+    if not args.fps > 0 or not math.isfinite(args.fps):
+        raise UsageError(f"--fps must be positive, got {args.fps}")
+    if args.frames < 1:
+        raise UsageError(f"--frames must be >= 1, got {args.frames}")
     out = Path(args.out)
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise UsageError(f"--out must end in .gif or .mp4, got {out.name!r}")
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a directory")
     if out.suffix.lower() == ".mp4":
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
             raise UsageError("writing .mp4 needs the imageio-ffmpeg package; write a .gif instead") from None
-    if not spec.needs_pairs:
+    spec, train_cfg, model_cfg, stored = train.load_run(args.workdir, args.model)
+    if "src_image" not in spec.inputs:
         raise UsageError(f"render drives models conditioned on a source view; {spec.name!r} is not one yet")
     data = read_json(Path(args.workdir) / train.DATA_FILE)
     size = tuple(data["image_size"])
@@ -298,7 +347,7 @@ def render_command(args) -> int:
                                   max_angle_deg=args.max_angle)
     n = tgt_from_src.shape[0]
     mesh = train.make_mesh(0)
-    bs = _eval_batch_size(train_cfg, mesh)
+    bs = train.eval_batch_size(train_cfg, mesh)
     c2w_tgt = (c2w_src.astype(np.float64) @ np.linalg.inv(tgt_from_src.astype(np.float64))).astype(np.float32)
 
     def batch_of(idx):
@@ -313,15 +362,19 @@ def render_command(args) -> int:
                                 which)
     predict = train.make_predict(spec, model_cfg, mesh)
     frames = []
-    for idx, count in train.padded_batches(n, bs):
-        pred = predict(state, train.put_batch(batch_of(idx), mesh))
-        frames.append(np.asarray(jax.device_get(pred["image"]))[:count])
+    from tqdm.auto import tqdm
+
+    with tqdm(total=n, unit="frame", desc="render", dynamic_ncols=True) as bar:
+        for idx, count in train.padded_batches(n, bs):
+            pred = predict(state, train.put_batch(batch_of(idx), mesh))
+            frames.append(np.asarray(jax.device_get(pred["image"]))[:count])
+            bar.update(count)
     video = (np.clip(np.concatenate(frames), 0, 1) * 255 + 0.5).astype(np.uint8)
     import imageio.v3 as iio
 
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".gif":
-        iio.imwrite(out, video, extension=".gif", duration=1000.0 / args.fps, loop=0)
+        atomic_write_bytes(out, iio.imwrite("<bytes>", video, extension=".gif", duration=1000.0 / args.fps, loop=0))
     else:
         iio.imwrite(out, video, fps=args.fps)
     print(f"wrote {n} frames to {out}")
@@ -350,8 +403,14 @@ def report_command(args) -> int:
     if out.suffix.lower() != ".md":
         raise UsageError(f"--out must be a .md file, got {out.name!r}")
     results = [_load_result(Path(p)) for p in args.results]
-    columns = [k for k in METRIC_ORDER if any(k in d["metrics"] for d, _ in results)]
-    columns += sorted({k for d, _ in results for k in d["metrics"]} - set(columns))
+    from nvs_jax.evaluation import IMAGE_DIRECTIONS
+
+    directions = dict(IMAGE_DIRECTIONS)
+    for d, _ in results:  # an evaluation states the direction of each of its metrics
+        directions.update(d.get("directions", {}))
+    columns = [k for k in IMAGE_DIRECTIONS if any(k in d["metrics"] for d, _ in results)]
+    columns += [k for d, _ in results for k in d["metrics"] if k not in IMAGE_DIRECTIONS]
+    columns = list(dict.fromkeys(columns))
     rows = []
     for d, folder in results:
         row = {"model": d["model"], "preset": d.get("preset"), "step": d.get("step"), "split": d.get("split"),
@@ -362,7 +421,7 @@ def report_command(args) -> int:
             row[c + "_std"] = None if m is None else m.get("std")
         rows.append(row)
     out.parent.mkdir(parents=True, exist_ok=True)
-    higher = {"psnr", "ssim", "psnr_vis", "psnr_invis", "ssim_vis", "ssim_invis", "delta1", "delta1_med"}
+    higher = {c for c in columns if directions.get(c, "max") == "max"}
     best = {}
     for c in columns:
         vals = [r[c] for r in rows if r[c] is not None]
@@ -440,17 +499,33 @@ def _collect_overrides(parser) -> None:
     parser.parse_known_args = parse_known_args
 
 
+def _train_epilog() -> str:
+    """Models and train config keys for ``nvs-jax train --help``."""
+    from nvs_jax import models, train
+
+    lines = ["models:"]
+    for name in models.names():
+        lines.append(f"  {name:26s} {models.get(name).description}")
+    lines += ["", "train config keys (every model): " + ", ".join(sorted(train.TrainConfig.__dataclass_fields__)),
+              "model config keys: nvs-jax train MODEL --show-config [--preset P] [key=value ...]"]
+    return "\n".join(lines)
+
+
 def register(subparsers) -> None:
     """Add ``train``, ``evaluate``, ``render`` and ``report`` to an argparse ``subparsers`` object."""
     t = subparsers.add_parser("train", help="train a model (resumes from the work dir's latest checkpoint)",
                               description="Train MODEL on the train split of DIR (validation on its val split "
                               "picks the best checkpoint). key=value overrides set fields of the train or "
-                              "model config; an unknown key lists the valid ones.")
-    t.add_argument("model", help="registered model name (im2im, ...)")
-    t.add_argument("--data", required=True, help="dataset directory")
-    t.add_argument("--workdir", required=True, help="checkpoints, logs and the resolved config go here")
+                              "model config; an unknown key lists the valid ones, and --show-config prints "
+                              "every key of MODEL with its value.",
+                              epilog=_train_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    t.add_argument("model", help="registered model name (listed below)")
+    t.add_argument("--data", default=None, help="dataset directory (required unless --show-config)")
+    t.add_argument("--workdir", default=None, help="checkpoints, logs and the resolved config go here")
     t.add_argument("--preset", default=None, help="smoke, cpu or paper (default: the work dir's, else cpu)")
     t.add_argument("--val-split", default="val", help="split used for validation (default val, if present)")
+    t.add_argument("--show-config", action="store_true",
+                   help="print MODEL's resolved config (preset + overrides: every key and value) and exit")
     t.add_argument("overrides", nargs="*", metavar="key=value")
     t.set_defaults(func=_guarded(train_command))
     _collect_overrides(t)

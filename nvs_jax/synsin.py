@@ -39,14 +39,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, models, train
+from nvs_jax import camera, evaluation, losses, models, train
 from nvs_jax.nets import vgg
 from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, UNet3D, resample
 from nvs_jax.render import voxels
 from nvs_jax.render.splat import splat_points
 
-__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "init", "train_step", "predict", "variant_config",
-           "render_points", "render_voxels"]
+__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "INPUTS", "init", "optimizers", "train_step", "predict",
+           "evaluator", "variant_config", "render_points", "render_voxels"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +55,7 @@ class SynSinConfig:
 
     renderer: ``"points"`` (SynSin) or ``"voxels"`` (the Vox baselines).
     nets: ``"resnet"`` (SynSin, Vox w/ ours) or ``"unet"`` (Vox w/ UNet) for f and g.
+    f_unet_features / g_unet_features: encoder widths of f's and g's U-Nets when ``nets="unet"``.
     use_features: False is the ``rgb`` ablation: the point cloud carries the input colours.
     f_blocks / g_blocks: ((width, "id" | "down" | "up"), ...) ResNet blocks of f and g.
     depth_features: widths of d's U-Net encoder (each one stride-2 level).
@@ -79,6 +80,8 @@ class SynSinConfig:
     g_blocks: tuple = ((64, "id"), (64, "id"), (128, "down"), (128, "down"), (128, "up"), (128, "up"),
                        (64, "id"), (64, "id"))
     depth_features: tuple = (32, 64, 128, 256, 256, 256)
+    f_unet_features: tuple = (32, 64, 128, 256)
+    g_unet_features: tuple = (32, 64, 128, 256)
     depth_source: str = "predicted"
     depth_supervision: float = 0.0
     min_depth: float = 0.1
@@ -110,7 +113,8 @@ class SynSinConfig:
         def to_tuple(v):
             return tuple(to_tuple(x) for x in v) if isinstance(v, (list, tuple)) else v
 
-        for name in ("f_blocks", "g_blocks", "depth_features", "occlusion_features"):
+        for name in ("f_blocks", "g_blocks", "depth_features", "f_unet_features", "g_unet_features",
+                     "occlusion_features"):
             object.__setattr__(self, name, to_tuple(getattr(self, name)))
         if self.renderer not in ("points", "voxels"):
             raise ValueError(f"renderer must be 'points' or 'voxels', got {self.renderer!r}")
@@ -122,9 +126,25 @@ class SynSinConfig:
             raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
         if self.renderer == "voxels" and not self.use_features:
             raise ValueError("the voxel baselines lift features; use_features must be True")
-        for name in ("lr_g", "lr_d", "radius_256"):
+        for name in ("lr_g", "lr_d", "radius_256", "points_per_pixel", "feature_dim", "voxel_resolution",
+                     "voxel_planes", "voxel_side", "voxel_scale"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.compositor not in ("alpha", "wsum", "norm_wsum"):
+            raise ValueError(f"compositor must be 'alpha', 'wsum' or 'norm_wsum', got {self.compositor!r}")
+        if not (self.gamma >= 0 and np.isfinite(self.gamma)):
+            raise ValueError(f"gamma must be finite and >= 0, got {self.gamma}")
+        if self.voxel_scale & (self.voxel_scale - 1):
+            raise ValueError(f"voxel_scale must be a power of 2, got {self.voxel_scale}")
+        for name in ("f_blocks", "g_blocks"):
+            for block in getattr(self, name):
+                if (len(block) != 2 or not isinstance(block[0], int) or block[0] <= 0
+                        or block[1] not in ("id", "down", "up")):
+                    raise ValueError(f"{name} entries must be (width > 0, 'id' | 'down' | 'up'), got {block!r}")
+        for name in ("depth_features", "f_unet_features", "g_unet_features", "occlusion_features"):
+            widths = getattr(self, name)
+            if not widths or not all(isinstance(w, int) and w > 0 for w in widths):
+                raise ValueError(f"{name} must be positive widths, got {widths!r}")
         if self.content_weights and not os.path.isfile(self.content_weights):
             raise ValueError(f"content_weights: no such file {self.content_weights!r}")
 
@@ -149,7 +169,7 @@ class SynSinGenerator(nn.Module):
         c = self.cfg
         n = self._scale_levels()
         if c.nets == "unet":
-            f = UNet(c.depth_features[:4], c.feature_dim, name="f")(x, train=train)
+            f = UNet(c.f_unet_features, c.feature_dim, name="f")(x, train=train)
             for _ in range(n):  # down to the voxel features' resolution
                 f = nn.avg_pool(f, (2, 2), strides=(2, 2))
             return f
@@ -163,7 +183,7 @@ class SynSinGenerator(nn.Module):
         if c.nets == "unet":
             for _ in range(n):
                 x = resample(x, "up")
-            return UNet(c.depth_features[:4], 3, name="g")(x, train=train)
+            return UNet(c.g_unet_features, 3, name="g")(x, train=train)
         blocks = ((c.g_blocks[0][0], "up"),) * n + tuple(c.g_blocks)
         return ResNetStack(blocks, 3, noise=True, name="g")(x, train=train)
 
@@ -243,25 +263,8 @@ def render_voxels(c: SynSinConfig, feats, tgt_from_src, intrinsics, occlusion):
 
 
 # --------------------------------------------------------------------------------------------------
-# Losses (Sec. 3.4)
-
-
-def _hinge_d(real_out, fake_out):
-    """Discriminator hinge loss, averaged over scales: E[max(0, 1 - D(x))] + E[max(0, 1 + D(G))]."""
-    terms = [jnp.mean(nn.relu(1.0 - r[-1])) + jnp.mean(nn.relu(1.0 + f[-1])) for r, f in zip(real_out, fake_out)]
-    return sum(terms) / len(terms)
-
-
-def _hinge_g(fake_out):
-    return sum(-jnp.mean(f[-1]) for f in fake_out) / len(fake_out)
-
-
-def _feature_matching(real_out, fake_out):
-    """pix2pixHD's discriminator feature matching: L1 between intermediate activations, per scale."""
-    total = 0.0
-    for r, f in zip(real_out, fake_out):
-        total = total + sum(jnp.mean(jnp.abs(jax.lax.stop_gradient(a) - b)) for a, b in zip(r[:-1], f[:-1])) / (len(r) - 1)
-    return total / len(real_out)
+# Losses (Sec. 3.4): hinge GAN over the two discriminator scales and feature matching, from
+# `nvs_jax.losses`.
 
 
 # --------------------------------------------------------------------------------------------------
@@ -272,8 +275,14 @@ def _nets(cfg: SynSinConfig):
     return SynSinGenerator(cfg), MultiscaleDiscriminator(cfg.disc_features, cfg.disc_layers, scales=2)
 
 
-def _optimizers(cfg: SynSinConfig):
+def optimizers(cfg: SynSinConfig):
+    """Adam for the generator (f, d, g together) and for the two discriminators (Sec. 4)."""
     return {"g": optax.adam(cfg.lr_g, b1=cfg.b1, b2=cfg.b2), "d": optax.adam(cfg.lr_d, b1=cfg.b1, b2=cfg.b2)}
+
+
+# What predict sees: the input view, the relative pose and the intrinsics; the input's depth too, which
+# only the ground-truth-depth variant reads. Never the target.
+INPUTS = ("src_image", "tgt_from_src", "intrinsics", "src_depth")
 
 
 def _gen_inputs(batch):
@@ -290,25 +299,29 @@ def _check_batch(cfg: SynSinConfig, batch) -> None:
         raise ValueError("this SynSin variant needs ground-truth depth (src_depth) in the data")
 
 
-def init(cfg: SynSinConfig, batch, *, key) -> train.TrainState:
+def init(cfg: SynSinConfig, batch, *, key):
+    """``({"g": generator params, "d": discriminator params}, {net: {"batch_stats": ...}})``."""
     _check_batch(cfg, batch)
     gen, disc = _nets(cfg)
     kg, kd, kn = jax.random.split(key, 3)
     # jitted: an eager init would run the whole forward pass op by op
-    with jax.numpy_dtype_promotion("standard"):
-        vg = jax.jit(lambda k, n, *a: gen.init({"params": k, "noise": n}, *a, train=False))(kg, kn, *_gen_inputs(batch))
-        vd = jax.jit(lambda k, x: disc.init(k, x, train=False))(kd, batch["src_image"] * 2.0 - 1.0)  # same shape as a target
-    return train.create_state({"g": vg["params"], "d": vd["params"]}, _optimizers(cfg),
-                              batch_stats={"g": vg.get("batch_stats", {}), "d": vd.get("batch_stats", {})})
+    vg = jax.jit(lambda k, n, *a: gen.init({"params": k, "noise": n}, *a, train=False))(kg, kn, *_gen_inputs(batch))
+    vd = jax.jit(lambda k, x: disc.init(k, x, train=False))(kd, batch["src_image"] * 2.0 - 1.0)  # same shape as a target
+    return ({"g": vg["params"], "d": vd["params"]},
+            {"g": {"batch_stats": vg.get("batch_stats", {})}, "d": {"batch_stats": vd.get("batch_stats", {})}})
 
 
-def predict(cfg: SynSinConfig, state: train.TrainState, batch) -> dict:
+def predict(cfg: SynSinConfig, state: train.TrainState, inputs) -> dict:
     """``{"image": [B, H, W, 3], "depth": [B, H, W]}``: I_G and the rendered depth in the target view."""
     gen, _ = _nets(cfg)
-    with jax.numpy_dtype_promotion("standard"):
-        out = gen.apply({"params": state.params["g"], "batch_stats": state.batch_stats["g"]}, *_gen_inputs(batch),
-                        train=False)
+    out = gen.apply({"params": state.params["g"], **state.collections["g"]}, *_gen_inputs(inputs), train=False)
     return {"image": out["image"], "depth": out["depth"]}
+
+
+def evaluator(cfg: SynSinConfig) -> evaluation.Evaluator:
+    """SynSin's protocol: PSNR / SSIM on Both, Vis and InVis, and the rendered depth's errors."""
+    del cfg
+    return evaluation.view_synthesis_evaluator(vis_masks=True)
 
 
 def _split_halves(outs, b: int):
@@ -323,9 +336,10 @@ def _tree_norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in leaves)) if leaves else jnp.zeros(())
 
 
-def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key):
+def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
     """One generator and one discriminator Adam step (Sec. 3.4). Real and generated images go through
     the discriminators as one batch, so each network is traced once per loss."""
+    del fraction  # SynSin's losses do not change over the schedule
     gen, disc = _nets(cfg)
     real = batch["tgt_image"] * 2.0 - 1.0
     b = real.shape[0]
@@ -335,14 +349,14 @@ def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key):
         return out, upd["batch_stats"]
 
     def g_loss(g_params):
-        out, g_upd = gen.apply({"params": g_params, "batch_stats": state.batch_stats["g"]}, *_gen_inputs(batch),
+        out, g_upd = gen.apply({"params": g_params, **state.collections["g"]}, *_gen_inputs(batch),
                                train=True, rngs={"noise": key}, mutable=["batch_stats"])
         fake = out["image"] * 2.0 - 1.0
-        both, _ = d_apply(state.params["d"], state.batch_stats["d"], jnp.concatenate([real, fake]))
+        both, _ = d_apply(state.params["d"], state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
         real_out, fake_out = _split_halves(both, b)
         l1 = jnp.mean(jnp.abs(out["image"] - batch["tgt_image"]))
-        gan = _hinge_g(fake_out)
-        fm = _feature_matching(real_out, fake_out)
+        gan = losses.hinge_g(fake_out)
+        fm = losses.feature_matching(real_out, fake_out)
         loss = cfg.l1_weight * l1 + cfg.gan_weight * (gan + cfg.fm_weight * fm)
         terms = {"loss/l1": l1, "loss/gan_g": gan, "loss/feature_matching": fm}
         if cfg.uses_content_loss:  # weights loaded once per process; constants of the compiled step
@@ -357,18 +371,17 @@ def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key):
             terms["loss/depth"] = dl
         return loss, (terms, g_upd["batch_stats"], jax.lax.stop_gradient(fake))
 
-    with jax.numpy_dtype_promotion("standard"):
-        (loss_g, (terms, g_stats, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
+    (loss_g, (terms, g_stats, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
 
-        def d_loss(d_params):
-            both, stats = d_apply(d_params, state.batch_stats["d"], jnp.concatenate([real, fake]))
-            return _hinge_d(*_split_halves(both, b)), stats
+    def d_loss(d_params):
+        both, stats = d_apply(d_params, state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
+        return losses.hinge_d(*_split_halves(both, b)), stats
 
-        (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
-        # per sub-network gradient norms: which of f, d, g the loss reaches
-        parts = {f"grad_norm/g_{k}": _tree_norm(v) for k, v in g_grads.items() if k in ("f", "d", "g", "occlusion")}
-    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, _optimizers(cfg),
-                                         batch_stats={"g": g_stats, "d": d_stats})
+    (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
+    # per sub-network gradient norms: which of f, d, g the loss reaches
+    parts = {f"grad_norm/g_{k}": _tree_norm(v) for k, v in g_grads.items() if k in ("f", "d", "g", "occlusion")}
+    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
+                                         collections={"g": {"batch_stats": g_stats}, "d": {"batch_stats": d_stats}})
     return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms, **parts}
 
 
@@ -393,10 +406,12 @@ VARIANTS = {
 _CPU = dict(feature_dim=32,
             f_blocks=((16, "id"), (16, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id")),
             g_blocks=((32, "id"), (32, "id"), (64, "down"), (64, "down"), (64, "up"), (64, "up"), (32, "id"), (32, "id")),
-            depth_features=(16, 32, 64, 64), points_per_pixel=16, disc_features=16, disc_layers=3,
+            depth_features=(16, 32, 64, 64), f_unet_features=(16, 32, 64, 64), g_unet_features=(16, 32, 64, 64),
+            points_per_pixel=16, disc_features=16, disc_layers=3,
             voxel_resolution=16, voxel_planes=16, occlusion_features=(8, 16), lr_g=2e-4, lr_d=2e-4)
 # Smoke: the smallest network of each kind, for tests that compile every variant in seconds.
 _SMOKE = dict(feature_dim=8, f_blocks=((8, "id"),), g_blocks=((8, "down"), (8, "up")), depth_features=(8, 8),
+              f_unet_features=(8, 8), g_unet_features=(8, 8),
               points_per_pixel=4, disc_features=8, disc_layers=1, voxel_resolution=8, voxel_planes=8,
               occlusion_features=(4,), lr_g=1e-3, lr_d=1e-3)
 
@@ -415,20 +430,11 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinCo
     return SynSinConfig(**{**size, **v, **overrides})
 
 
-_TRAIN = {
-    "smoke": dict(steps=3, batch_size=2, log_every=1, image_every=2, ckpt_every=2, eval_every=2, eval_batches=1,
-                  keep=2),
-    # 1,000 steps of about 0.6 s (64², batch 4, an idle 2-core machine): 10-16 min per variant
-    "cpu": dict(steps=1000, batch_size=4, log_every=25, image_every=250, ckpt_every=250, eval_every=250,
-                eval_batches=4),
-    "paper": dict(steps=50000, batch_size=32, image_size=256, log_every=100, image_every=2000, ckpt_every=2000,
-                  eval_every=2000, eval_batches=16),
-}
-
 for _variant in VARIANTS:
     _name = "synsin" if _variant == "synsin" else f"synsin_{_variant}"
     models.register(models.ModelSpec(
         name=_name, family="room", config=SynSinConfig,
-        presets={p: (_TRAIN[p], variant_config(_variant, p)) for p in _TRAIN},
-        init=init, train_step=train_step, predict=predict, needs_pairs=True,
+        presets={p: (train.schedule("room", p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
+        init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS,
+        evaluator=evaluator, needs_pairs=True,
         description=f"SynSin ({_variant.replace('_', ' ')}): single-image view synthesis on room pairs"), replace=True)

@@ -28,8 +28,17 @@ def test_variant_trains_on_a_fixed_batch(variant, batch):
     outputs stay finite, and the loss reaches f and d through the renderer, exactly where a path exists
     (the voxel baselines and the ground-truth-depth variant do not use d)."""
     cfg = synsin.variant_config(variant, "smoke", lr_g=3e-3)
-    state = synsin.init(cfg, batch, key=jax.random.PRNGKey(0))
-    step = jax.jit(lambda s, b, k: synsin.train_step(cfg, s, b, key=k))
+    spec = models.get("synsin" if variant == "synsin" else f"synsin_{variant}")
+    opts = train.model_optimizers(spec, cfg)
+    with train.dtype_policy():
+        params, cols = synsin.init(cfg, batch, key=jax.random.PRNGKey(0))
+        state = train.create_state(params, opts, collections=cols)
+
+    def one(s, b, k):
+        with train.dtype_policy():
+            return synsin.train_step(cfg, s, b, key=k, fraction=jnp.float32(0), optimizers=opts)
+
+    step = jax.jit(one)
     l1, first = [], None
     for i in range(6):
         state, metrics = step(state, batch, jax.random.PRNGKey(10 + i))
@@ -44,7 +53,7 @@ def test_variant_trains_on_a_fixed_batch(variant, batch):
     reaches_d = cfg.renderer == "points" and (cfg.depth_source == "predicted" or cfg.depth_supervision > 0)
     assert (first["grad_norm/g_d"] > 0) == reaches_d, (variant, first["grad_norm/g_d"])
     if variant in ("gt_depth", "vox_unet"):  # one prediction per renderer
-        pred = jax.jit(lambda st, b: synsin.predict(cfg, st, b))(state, batch)
+        pred = train.make_predict(spec, cfg, train.make_mesh(1))(state, batch)
         assert pred["image"].shape == (2, 32, 32, 3) and pred["depth"].shape == (2, 32, 32)
         assert np.all(np.isfinite(np.asarray(pred["image"]))) and np.all(np.isfinite(np.asarray(pred["depth"])))
         assert 0.0 <= float(pred["image"].min()) and float(pred["image"].max()) <= 1.0
@@ -88,12 +97,12 @@ def test_fit_evaluate_and_reload(room, tmp_path):
     example = get_batch(ds, np.arange(train_cfg.batch_size))
     restored = train.restore_state(spec, train_cfg, model_cfg, workdir, example, mesh, which="latest")
     b = train.put_batch(example, mesh)
-    predict = jax.jit(lambda st, bb: synsin.predict(model_cfg, st, bb))
+    predict = train.make_predict(spec, model_cfg, mesh)
     a = predict(result.state, b)
     r = predict(restored, b)
     np.testing.assert_array_equal(np.asarray(a["image"]), np.asarray(r["image"]))
     np.testing.assert_array_equal(np.asarray(a["depth"]), np.asarray(r["depth"]))
-    eval_fn = train.make_eval_step(spec, model_cfg, mesh)
-    per, _, _ = train.evaluate_dataset(eval_fn, restored, load_dataset(path, "test"), train_cfg.batch_size, mesh)
+    per = train.evaluate_dataset(spec, model_cfg, restored, load_dataset(path, "test"), train_cfg.batch_size,
+                                 mesh).per_example
     assert {"psnr", "ssim"} <= set(per)
     assert np.all(np.isfinite(per["psnr"]))

@@ -416,13 +416,17 @@ def test_evaluation_reports_depth_errors_of_models_that_predict_depth():
         scale: float = 1.1
 
     def init(cfg, batch, *, key):
-        return train.create_state({"g": {"b": jax.numpy.zeros(())}}, {"g": optax.sgd(0.1)})
+        return {"g": {"b": jax.numpy.zeros(())}}, {}
 
-    def predict(cfg, state, batch):
-        return {"image": batch["tgt_image"], "depth": batch["tgt_depth"] * cfg.scale}
+    def predict(cfg, state, inputs):  # an oracle: it declares the targets as its inputs
+        return {"image": inputs["tgt_image"], "depth": inputs["tgt_depth"] * cfg.scale}
+
+    from nvs_jax import evaluation
 
     spec = models.ModelSpec(name="probe", family="room", config=ProbeConfig, presets={"smoke": ({}, ProbeConfig())},
-                            init=init, train_step=None, predict=predict, needs_pairs=True)
+                            init=init, optimizers=lambda cfg: {"g": optax.sgd(0.1)}, train_step=None,
+                            predict=predict, inputs=("tgt_image", "tgt_depth"), needs_pairs=True,
+                            evaluator=lambda cfg: evaluation.view_synthesis_evaluator(vis_masks=True))
     ds = room_dataset()
     depths = ds.depths.copy()
     depths[:, :4] = 0.0  # no surface in the top rows: those pixels do not count
@@ -430,8 +434,9 @@ def test_evaluation_reports_depth_errors_of_models_that_predict_depth():
     mesh = train.make_mesh(0)
     state = train.make_init(spec, ProbeConfig(), mesh)(train.put_batch(train.get_batch(ds, [0, 1]), mesh),
                                                        *train.root_keys(0))
-    per, pred, batch = train.evaluate_dataset(train.make_eval_step(spec, ProbeConfig(), mesh), state, ds, 2, mesh,
-                                              keep_predictions=2)
+    ev = train.evaluate_dataset(spec, ProbeConfig(), state, ds, 2, mesh, keep_predictions=2)
+    per, pred, batch = ev.per_example, ev.predictions, ev.batch
+    assert ev.directions["psnr"] == "max" and ev.directions["abs_rel"] == "min"
     assert per["index"].tolist() == list(range(len(ds)))
     assert np.all(np.isinf(per["psnr"])) and np.allclose(per["ssim"], 1.0)
     np.testing.assert_allclose(per["abs_rel"], 0.1, rtol=1e-5)
@@ -470,16 +475,18 @@ def test_nan_guard_names_a_non_finite_gradient_when_the_loss_is_finite(tmp_path)
         start: float = 1.0
 
     def init(cfg, batch, *, key):
-        return train.create_state({"g": {"w": jax.numpy.asarray(cfg.start)}}, {"g": optax.sgd(0.25)})
+        return {"g": {"w": jax.numpy.asarray(cfg.start)}}, {}
 
-    def train_step(cfg, state, batch, *, key):
+    def train_step(cfg, state, batch, *, key, fraction, optimizers):
         loss, g = jax.value_and_grad(lambda p: jax.numpy.sqrt(p["w"]))(state.params["g"])
-        state, norms = train.apply_gradients(state, {"g": g}, {"g": optax.sgd(0.25)})
+        state, norms = train.apply_gradients(state, {"g": g}, optimizers)
         return state, {"loss": loss, "loss/sqrt": loss, **norms}
 
     spec = models.ModelSpec(name="sqrt_probe", family="room", config=ProbeConfig,
-                            presets={"smoke": ({}, ProbeConfig())}, init=init, train_step=train_step,
-                            predict=lambda cfg, state, batch: {"image": batch["tgt_image"]}, needs_pairs=True)
+                            presets={"smoke": ({}, ProbeConfig())}, init=init,
+                            optimizers=lambda cfg: {"g": optax.sgd(0.25)}, train_step=train_step,
+                            predict=lambda cfg, state, inputs: {"image": inputs["src_image"]},
+                            inputs=("src_image",), needs_pairs=True)
     tc = smoke(steps=5, ckpt_every=1)[1]
     with pytest.raises(train.NonFiniteError) as err:
         train.fit(spec, room_dataset(), tmp_path / "w", tc, ProbeConfig(start=0.0))

@@ -161,11 +161,11 @@ class Case:
         _, self.cfg = train.resolve_config(spec, preset, {**OVERRIDES, "batch_size": str(batch_size)})
         init_key, loop_key = jax.random.split(jax.random.key(0, impl=train.KEY_IMPL))
         t = time.perf_counter()
-        self.state = block(spec.init(self.cfg, batch, key=init_key))
+        self.state = block(jax.jit(lambda b, k: train.init_state(spec, self.cfg, b, k))(batch, init_key))
         self.init_s = time.perf_counter() - t
         self.args = (self.state, batch, loop_key)
         self.step, self.compile_s, self.memory = compile_fn(
-            lambda s, b, k: spec.train_step(self.cfg, s, b, key=k), *self.args)
+            train.step_function(spec, self.cfg), *self.args)
         self.warmup_s = timed(self.step, *self.args)
         self.step_s = []
         self.render = None

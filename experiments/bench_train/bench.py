@@ -59,7 +59,7 @@ _BARE = {}
 
 def bare_step(spec, mc):
     if (spec, mc) not in _BARE:
-        _BARE[(spec, mc)] = jax.jit(lambda s, b, k: spec.train_step(mc, s, b, key=k), donate_argnums=0)
+        _BARE[(spec, mc)] = jax.jit(train.step_function(spec, mc), donate_argnums=0)
     return _BARE[(spec, mc)]
 
 
@@ -105,7 +105,7 @@ def main():
         host = get_batch(ds, train.batch_indices(len(ds), tc.batch_size, seed=0, step=0))
         batch = jax.device_put(host, jax.devices()[0])
         init_key, loop_key = train.root_keys(0)
-        state = jax.device_put(jax.jit(lambda b, k: spec.init(mc, b, key=k))(batch, init_key), jax.devices()[0])
+        state = jax.device_put(jax.jit(lambda b, k: train.init_state(spec, mc, b, k))(batch, init_key), jax.devices()[0])
         _, state = bare_loop(spec, mc, state, batch, 3)  # compile
         for v, (vtc, vmc) in variants.items():  # compile and warm every trainer variant
             fit_loop(spec, train.TrainConfig(**{**vtc.__dict__, "steps": 2}), vmc, ds, 2, root)
@@ -132,7 +132,7 @@ def main():
         for i in range(5):
             s = state.replace(step=jax.numpy.asarray(i + 1, jax.numpy.int32)) if hasattr(state, "replace") else state
             t = time.perf_counter()
-            ck.save(jax.device_put(s, train._shardings(mesh)[0]))
+            ck.save(jax.device_put(s, train.shardings(mesh)[0]))
             save.append(time.perf_counter() - t)
         ck.close()
         med = {k: float(np.median(v)) for k, v in times.items()}

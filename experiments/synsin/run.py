@@ -51,7 +51,7 @@ def _mean(per: dict, key: str):
 
 def run_model(name, data, workdir, steps, seed, progress, batch_size):
     from nvs_jax import models, train
-    from nvs_jax.data import get_batch, load_dataset
+    from nvs_jax.data import load_dataset
 
     spec = models.get(name)
     overrides = {"steps": str(steps), "seed": str(seed), "progress": str(progress).lower(),
@@ -62,12 +62,9 @@ def run_model(name, data, workdir, steps, seed, progress, batch_size):
     t0 = time.perf_counter()
     result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset="cpu", data_path=data)
     train_time = time.perf_counter() - t0
-    mesh = train.make_mesh(train_cfg.num_devices)
-    test_ds = load_dataset(data, "test")
-    eval_fn = train.make_eval_step(spec, model_cfg, mesh)
-    state = train.restore_state(spec, train_cfg, model_cfg, workdir, get_batch(test_ds, np.arange(train_cfg.batch_size)),
-                                mesh, which="latest")
-    per, pred, batch = train.evaluate_dataset(eval_fn, state, test_ds, train_cfg.batch_size, mesh, keep_predictions=4)
+    scored = train.score_run(workdir, data, "test", model=name, checkpoint="latest", keep_predictions=4)
+    per, pred, batch = scored.evaluation.per_example, scored.evaluation.predictions, scored.evaluation.batch
+    test_ds = scored.dataset
     out = {k: _mean(per, k) for k in per if k != "index"}
     out.update(model=name, steps=int(steps), train_time_s=train_time, resumed_from=int(result.start_step),
                steps_per_second=float(result.steps_per_second), test_pairs=int(len(test_ds)),

@@ -1,0 +1,160 @@
+"""The work dir and its checkpoints.
+
+A work dir holds ``config.json`` (the resolved config), ``data.json`` (what the training data was),
+``checkpoints/`` (the last ``keep``), ``best/`` (the best by validation), ``metrics.jsonl``, ``tb/``,
+``images/`` and, after a non-finite step, ``debug/step_<s>/``. Orbax writes each checkpoint to a
+temporary directory and renames it when complete, so a run killed while saving keeps the earlier ones.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Mapping
+
+import jax
+import numpy as np
+
+from nvs_jax import models as models_lib
+from nvs_jax.data.dataset import Dataset, atomic_write_bytes
+from nvs_jax.train.config import RESUMABLE_KEYS, TrainConfig, config_to_dict
+from nvs_jax.train.state import TrainState
+
+__all__ = ["Checkpoints", "WorkdirError", "CONFIG_FILE", "DATA_FILE", "read_workdir_config", "check_workdir",
+           "prepare_workdir", "write_data_record"]
+
+CONFIG_FILE = "config.json"
+DATA_FILE = "data.json"
+
+
+class WorkdirError(ValueError):
+    """The work dir is not a directory, holds another model's run, or a checkpoint of a different config."""
+
+
+class _DropReadOnlyNotices(logging.Filter):
+    """Orbax logs a warning for every read-only manager it opens ('... is read only'); evaluating or
+    rendering a run opens them on purpose, so the notices are noise."""
+
+    def filter(self, record):
+        return "read only" not in record.getMessage()
+
+
+logging.getLogger("absl").addFilter(_DropReadOnlyNotices())
+
+
+def read_workdir_config(workdir) -> dict | None:
+    """The work dir's ``config.json`` (None when it has none); `WorkdirError` when it is unreadable."""
+    path = Path(workdir) / CONFIG_FILE
+    if Path(workdir).exists() and not Path(workdir).is_dir():
+        raise WorkdirError(f"--workdir {workdir} is a file, not a directory")
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise WorkdirError(f"{path}: not valid JSON ({e})") from None
+
+
+def check_workdir(workdir: Path, spec, preset, train_cfg: TrainConfig, model_cfg) -> dict:
+    """Refuse a work dir that is a file, of another model or with a checkpoint of a different config.
+
+    Writes nothing; returns the ``config.json`` content the run will write (`prepare_workdir`).
+    """
+    new = config_to_dict(spec, preset, train_cfg, model_cfg)
+    old = read_workdir_config(workdir)
+    ckdir = workdir / "checkpoints"
+    has_ckpt = ckdir.is_dir() and any(p.name.isdigit() for p in ckdir.iterdir())
+    if old is not None:
+        if old.get("model") != spec.name:
+            raise WorkdirError(f"{workdir} holds a run of model {old.get('model')!r}, not {spec.name!r}; "
+                               "use another --workdir")
+        if has_ckpt:
+            diff = [f"model.{k}" for k in sorted(set(new["model_config"]) | set(old.get("model_config", {})))
+                    if json.dumps(new["model_config"].get(k)) != json.dumps(old.get("model_config", {}).get(k))]
+            diff += [f"train.{k}" for k in sorted(set(new["train"]) | set(old.get("train", {})))
+                     if k not in RESUMABLE_KEYS
+                     and json.dumps(new["train"].get(k)) != json.dumps(old.get("train", {}).get(k))]
+            if diff:
+                raise WorkdirError(f"{workdir} holds a checkpoint of a different config ({', '.join(diff)} differ); "
+                                   "resume with the same config or use another --workdir")
+    elif has_ckpt:
+        raise WorkdirError(f"{workdir}/checkpoints exists but {CONFIG_FILE} does not; refusing to overwrite it")
+    return new
+
+
+def prepare_workdir(workdir: Path, spec, preset, train_cfg: TrainConfig, model_cfg) -> None:
+    """`check_workdir`, then create the work dir and write ``config.json``."""
+    new = check_workdir(workdir, spec, preset, train_cfg, model_cfg)
+    workdir.mkdir(parents=True, exist_ok=True)
+    if jax.process_index() == 0:
+        atomic_write_bytes(workdir / CONFIG_FILE, (json.dumps(new, indent=1) + "\n").encode())
+
+
+def write_data_record(workdir: Path, ds: Dataset, data_path) -> None:
+    """``data.json``: where the training data came from, its size, intrinsics and median depth."""
+    rec = {"path": None if data_path is None else str(Path(data_path).absolute()), "family": ds.family,
+           "split": ds.meta.get("split"), "items": len(ds), "image_size": list(ds.image_size),
+           "intrinsics": np.asarray(ds.intrinsics[0], np.float64).tolist(),
+           "median_depth": (float(np.median(ds.depths[ds.depths > 0]))
+                            if ds.depths is not None and np.any(ds.depths > 0) else None)}
+    if jax.process_index() == 0:
+        atomic_write_bytes(workdir / DATA_FILE, (json.dumps(rec, indent=1) + "\n").encode())
+
+
+class Checkpoints:
+    """The last ``keep`` checkpoints (``workdir/checkpoints``) and the best one (``workdir/best``).
+
+    The best is kept by a score where higher is better: `save_best` takes the metric's value and its
+    direction ("max" or "min") and stores the signed score beside the raw value.
+    """
+
+    def __init__(self, workdir, keep: int, *, read_only: bool = False):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        root = Path(workdir).absolute()
+        common = dict(enable_async_checkpointing=False, read_only=read_only, create=not read_only,
+                      cleanup_tmp_directories=not read_only)
+        self.last = ocp.CheckpointManager(root / "checkpoints",
+                                          options=ocp.CheckpointManagerOptions(max_to_keep=keep, **common))
+        self.best = ocp.CheckpointManager(root / "best", options=ocp.CheckpointManagerOptions(
+            max_to_keep=1, best_fn=lambda m: m["score"], best_mode="max", **common))
+
+    def latest_step(self) -> int | None:
+        return self.last.latest_step()
+
+    def save(self, state: TrainState) -> bool:
+        step = int(jax.device_get(state.step))
+        if step in self.last.all_steps():
+            return False
+        return self.last.save(step, args=self._ocp.args.StandardSave(state), force=True)
+
+    def save_best(self, state: TrainState, value: float, direction: str = "max") -> bool:
+        if direction not in ("max", "min"):
+            raise ValueError(f"direction must be 'max' or 'min', got {direction!r}")
+        step = int(jax.device_get(state.step))
+        if not math.isfinite(value) or step in self.best.all_steps():
+            return False
+        score = float(value) if direction == "max" else -float(value)
+        return self.best.save(step, args=self._ocp.args.StandardSave(state),
+                              metrics={"score": score, "value": float(value)}, force=True)
+
+    def restore(self, abstract: TrainState, which: str | int = "latest") -> TrainState:
+        """Restore into the shapes and shardings of ``abstract``: ``"latest"``, ``"best"`` or a step."""
+        if which == "best":
+            mgr, step = self.best, self.best.best_step()
+        elif which == "latest":
+            mgr, step = self.last, self.last.latest_step()
+        else:
+            mgr, step = self.last, int(which)
+            if step not in mgr.all_steps():
+                raise WorkdirError(f"no checkpoint at step {step}; saved steps: {mgr.all_steps()}")
+        if step is None:
+            raise WorkdirError(f"no {which} checkpoint in {mgr.directory}")
+        return mgr.restore(step, args=self._ocp.args.StandardRestore(abstract))
+
+    def close(self):
+        self.last.close()
+        self.best.close()
