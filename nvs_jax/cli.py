@@ -1,7 +1,7 @@
 """The ``nvs-jax`` command.
 
-    nvs-jax generate FAMILY OUT [--size N] [--seed N] [--scenes N] [--views N] [--object NAME]
-    nvs-jax inspect DATASET [--split S] [--out SHEET.png]
+    nvs-jax generate FAMILY OUT [--size N] [--seed N] [--scenes N] [--views N] [--object NAME] [--val-views N]
+    nvs-jax inspect DATASET [--split S] [--out SHEET.png] [--object NAME]
 
 and, from `nvs_jax.commands` when present, train / evaluate / render / report. Errors a user can act on
 (bad arguments, a corrupt dataset file) print one line and exit with status 2.
@@ -16,32 +16,40 @@ import sys
 from pathlib import Path
 
 
-def _generate(args) -> int:
-    from nvs_jax.data import generate
+# `generate`'s parameter names -> the command line's names for them
+_GENERATE_FLAGS = {"family": "FAMILY", "out": "OUT", "object_name": "--object", "val_views": "--val-views"}
 
-    out = generate(args.family, args.out, size=args.size, seed=args.seed, scenes=args.scenes, views=args.views,
-                   object_name=args.object, progress=not args.quiet)
+
+def _generate(args) -> int:
+    from nvs_jax.data import ArgumentError, generate
+
+    try:
+        out = generate(args.family, args.out, size=args.size, seed=args.seed, scenes=args.scenes,
+                       views=args.views, object_name=args.object, val_views=args.val_views,
+                       progress=not args.quiet)
+    except ArgumentError as e:  # name the flag the user typed, not the Python parameter
+        flag = _GENERATE_FLAGS.get(e.argument, "--" + e.argument.replace("_", "-"))
+        raise ValueError(f"argument {flag}: {e.reason}") from None
     print(f"dataset ready: {out}")
     return 0
 
 
 def _inspect(args) -> int:
-    from nvs_jax.data import load_dataset
-    from nvs_jax.data.dataset import read_json
+    from nvs_jax.data import list_splits, load_dataset
     from nvs_jax.data.sheets import contact_sheet, summary
 
     root = Path(args.dataset)
-    splits = [args.split]
-    if args.split is None:
-        meta_path = root / "meta.json"
-        splits = read_json(meta_path).get("splits", ["train"]) if meta_path.exists() else ["train"]
+    splits = [args.split] if args.split is not None else list_splits(root, object_name=args.object)
     report = {}
+    first = None
     for split in splits:
-        ds = load_dataset(root, split)
+        ds = load_dataset(root, split, object_name=args.object)
         report[split] = summary(ds)
+        first = ds if first is None else first
     print(json.dumps(report, indent=1))
-    first = load_dataset(root, splits[0])
     sheet = Path(args.out) if args.out else root / f"contact_sheet_{splits[0]}.png"
+    if not sheet.parent.is_dir():
+        raise ValueError(f"argument --out: {sheet.parent} is not a directory")
     contact_sheet(first, sheet)
     print(f"contact sheet: {sheet}")
     return 0
@@ -55,13 +63,17 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="render a synthetic dataset (object, room or category)")
     g.add_argument("family", choices=["object", "room", "category"])
     g.add_argument("out", help="output directory (created; an interrupted run resumes)")
-    g.add_argument("--size", type=int, default=64, help="image side in pixels (default 64)")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--scenes", type=int, default=None, help="rooms (room) or instances (category)")
+    g.add_argument("--size", type=int, default=64, help="image side in pixels, 8 to 4096 (default 64)")
+    g.add_argument("--seed", type=int, default=0, help="non-negative integer (default 0)")
+    g.add_argument("--scenes", type=int, default=None,
+                   help="rooms (room, at least 3) or train + test instances (category, at least 2; val holds "
+                   "out 10 %% more)")
     g.add_argument("--views", type=int, default=None,
                    help="object: training views; room: image pairs per room")
     g.add_argument("--object", default=None, help="object family: which object (cube, sphere, vase, chair, "
                    "pedestal, mug)")
+    g.add_argument("--val-views", type=int, default=None,
+                   help="object family: held-out val views (default: as many as test, at most 8)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.set_defaults(func=_generate)
 
@@ -69,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("dataset")
     i.add_argument("--split", default=None, help="one split (default: all, sheet of the first)")
     i.add_argument("--out", default=None, help="contact sheet path (default DATASET/contact_sheet_SPLIT.png)")
+    i.add_argument("--object", default=None, help="DeepVoxels {train,validation,test}/<object>/ tree: which object")
     i.set_defaults(func=_inspect)
 
     if importlib.util.find_spec("nvs_jax.commands") is not None:

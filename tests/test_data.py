@@ -316,3 +316,226 @@ def test_cli_generate_inspect_and_errors(tmp_path, capsys):
     assert main(["generate", "object", str(tmp_path / "o"), "--object", "teapot", "--quiet"]) == 2
     assert "unknown object" in capsys.readouterr().err
     assert main(["inspect", str(tmp_path / "nowhere")]) == 2
+
+
+# --------------------------------------------------------------------------------------------------
+# val splits
+
+
+def test_object_val_views_are_held_out_on_the_training_hemisphere(object_dir):
+    from nvs_jax.data.generation import _rng
+
+    train, val, test = (load_dataset(object_dir, s) for s in ("train", "val", "test"))
+    assert load_dataset(object_dir, "train").meta["splits"] == ["train", "val", "test", "spiral"]
+    assert val.images.shape[0] == 4  # views=16: as many as test
+    centres = val.c2w[:, :3, 3].astype(np.float64)
+    np.testing.assert_allclose(np.linalg.norm(centres, axis=1), 3.2, rtol=1e-5)
+    elevation = np.degrees(np.arcsin(centres[:, 2] / 3.2))
+    assert np.all((elevation >= 5.0 - 1e-4) & (elevation <= 85.0 + 1e-4))
+    others = np.concatenate([train.c2w, test.c2w])[:, :3, 3]
+    assert np.min(np.linalg.norm(centres[:, None] - others[None], axis=-1)) > 1e-3  # no view repeats
+    # train and test still come from the one stream they always came from, untouched by val
+    rng = _rng(3, "object", 0, 1)
+    ref_train = camera.sample_hemisphere(16, radius=3.2, rng=rng, min_elevation_deg=5.0, max_elevation_deg=85.0)
+    ref_test = camera.sample_hemisphere(4, radius=3.2, rng=rng, min_elevation_deg=5.0, max_elevation_deg=85.0)
+    np.testing.assert_allclose(train.c2w, ref_train, atol=1e-6)
+    np.testing.assert_allclose(test.c2w, ref_test, atol=1e-6)
+    assert (val.depths > 0).any() and val.images.mean() > 0.05
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_val_views_option_changes_only_val(tmp_path):
+    a = _files(generate("object", tmp_path / "a", size=16, views=8, seed=2, progress=False))
+    b = _files(generate("object", tmp_path / "b", size=16, views=8, seed=2, val_views=2, progress=False))
+    assert sorted(k for k in a if k.startswith("val/images/")) == [f"val/images/0000{i}.png" for i in range(4)]
+    assert sorted(k for k in b if k.startswith("val/images/")) == ["val/images/00000.png", "val/images/00001.png"]
+    for name, data in a.items():
+        if not name.startswith(("val/", "meta.json")):
+            assert b[name] == data, name
+
+
+def test_category_val_holds_out_instances(tmp_path):
+    d = generate("category", tmp_path / "cat", size=16, scenes=12, seed=4, progress=False)
+    train, val, test = (load_dataset(d, s) for s in ("train", "val", "test"))
+    assert train.meta["splits"] == ["train", "val", "test"]
+    assert train.scene.tolist() == list(range(11)) and test.scene.tolist() == [11]
+    assert val.scene.tolist() == [12]  # one more instance, so train and test are what they were
+    spec = json.loads((d / "val/transforms.json").read_text())
+    assert abs(spec["frames"][0]["elevation"]) <= np.deg2rad(17.5)
+    np.testing.assert_allclose(np.linalg.norm(val.c2w[:, :3, 3], axis=1), 1.0, rtol=1e-5)
+    assert not np.array_equal(val.images[0], test.images[0])
+
+
+def _as_if_written_before_val(d: Path) -> None:
+    """Turn a fresh dataset into what nvs_jax wrote before ``val`` existed: no val folder, meta without it."""
+    shutil.rmtree(d / "val")
+    meta = json.loads((d / "meta.json").read_text())
+    meta["splits"].remove("val")
+    del meta["frames"]["val"]
+    meta["request"].pop("val_views", None)
+    (d / "meta.json").write_text(json.dumps(meta, indent=1))
+
+
+@pytest.mark.parametrize("family, kw", [("object", dict(views=4)), ("category", dict(scenes=5))])
+def test_dataset_without_val_loads_and_a_rerun_adds_only_val(tmp_path, family, kw):
+    fresh = generate(family, tmp_path / "fresh", size=16, seed=6, progress=False, **kw)
+    old = _copy(fresh, tmp_path / "old")
+    _as_if_written_before_val(old)
+    assert load_dataset(old, "train").images.shape[0] > 0
+    with pytest.raises(DatasetError, match="no split 'val'"):
+        load_dataset(old, "val")
+    stamps = {p: p.stat().st_mtime_ns for p in old.rglob("*") if p.is_file() and p.name != "meta.json"}
+    rendered = []
+    generate(family, old, size=16, seed=6, progress=False, _on_frame=rendered.append, **kw)
+    assert rendered and {f.split for f in rendered} == {"val"}
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # nothing else rewritten
+    assert _files(old) == _files(fresh)
+    # an interrupted generation recorded by the older nvs_jax resumes too (its record lacks val_views)
+    part = _copy(fresh, tmp_path / "part")
+    _as_if_written_before_val(part)
+    meta = json.loads((part / "meta.json").read_text())
+    (part / ".generate.json").write_text(json.dumps(meta["request"]))
+    (part / "meta.json").unlink()
+    shutil.rmtree(part / "train" / "images")
+    generate(family, part, size=16, seed=6, progress=False, **kw)
+    assert _files(part) == _files(fresh)
+
+
+# --------------------------------------------------------------------------------------------------
+# The command line with bad input: one line naming the argument, nothing left behind
+
+
+def _cli(argv, capsys):
+    from nvs_jax.cli import main
+
+    code = main(argv)
+    captured = capsys.readouterr()
+    return code, captured.err.strip()
+
+
+def _one_line_error(err: str, *needles: str) -> None:
+    assert err.count("\n") == 0 and "Traceback" not in err, err
+    assert err.startswith("nvs-jax "), err
+    for n in needles:
+        assert n in err, (n, err)
+
+
+@pytest.mark.parametrize("family, bad, good, flag", [
+    ("category", ["--size", "100000"], ["--size", "16"], "--size"),
+    ("category", ["--size", "4"], ["--size", "16"], "--size"),
+    ("category", ["--seed", "-1"], ["--seed", "1"], "--seed"),
+    ("category", ["--scenes", "1"], ["--scenes", "2"], "--scenes"),
+    ("room", ["--scenes", "2"], ["--scenes", "3"], "--scenes"),
+    ("category", ["--scenes", "2", "--val-views", "3"], ["--scenes", "2"], "--val-views"),
+    ("object", ["--val-views", "0"], ["--val-views", "1"], "--val-views"),
+    ("object", ["--object", "teapot"], ["--object", "cube"], "--object"),
+])
+def test_cli_generate_bad_argument_leaves_nothing_behind(tmp_path, capsys, family, bad, good, flag):
+    out = tmp_path / "ds"
+    small = {"category": ["--scenes", "2"], "room": ["--scenes", "3", "--views", "1"],
+             "object": ["--views", "1"]}[family]
+    code, err = _cli(["generate", family, str(out), "--size", "16", *small, *bad, "--quiet"], capsys)
+    assert code == 2
+    _one_line_error(err, f"argument {flag}:")
+    assert not out.exists()
+    code, err = _cli(["generate", family, str(out), "--size", "16", *small, *good, "--quiet"], capsys)
+    assert code == 0, err
+    assert load_dataset(out, "train").images.shape[0] > 0
+
+
+def test_cli_generate_into_a_file(tmp_path, capsys):
+    f = tmp_path / "notes.txt"
+    f.write_text("mine")
+    for target in (f, f / "ds"):
+        code, err = _cli(["generate", "category", str(target), "--size", "16", "--scenes", "2", "--quiet"], capsys)
+        assert code == 2
+        _one_line_error(err, "argument OUT:", str(f))
+    assert f.read_text() == "mine"
+    code, err = _cli(["generate", "category", str(tmp_path / "ds"), "--size", "16", "--scenes", "2", "--quiet"], capsys)
+    assert code == 0, err
+
+
+def test_cli_generate_size_beyond_the_gl_driver(tmp_path, capsys, monkeypatch):
+    from nvs_jax.data import render
+
+    out = tmp_path / "ds"
+    monkeypatch.setattr(render, "_gl_max_render_side", lambda offscreen: 40)  # a driver allowing 40-px buffers
+    code, err = _cli(["generate", "category", str(out), "--size", "16", "--scenes", "2", "--quiet"], capsys)
+    assert code == 2
+    _one_line_error(err, "argument --size:", "48", "at most 40")
+    assert not out.exists()
+    monkeypatch.undo()
+    code, err = _cli(["generate", "category", str(out), "--size", "16", "--scenes", "2", "--quiet"], capsys)
+    assert code == 0, err
+
+
+def test_resume_record_is_written_only_once_a_view_rendered(tmp_path, monkeypatch):
+    from nvs_jax.data.render import Renderer
+
+    def broken(self, *a, **k):
+        raise RuntimeError("GL context lost")
+
+    out = tmp_path / "ds"
+    monkeypatch.setattr(Renderer, "render", broken)
+    with pytest.raises(RuntimeError, match="context lost"):
+        generate("category", out, size=16, scenes=2, seed=0, progress=False)
+    assert not out.exists()
+    (tmp_path / "kept").mkdir()  # a directory the user made is kept, empty
+    with pytest.raises(RuntimeError):
+        generate("category", tmp_path / "kept", size=16, scenes=2, seed=0, progress=False)
+    assert (tmp_path / "kept").is_dir() and not any((tmp_path / "kept").iterdir())
+    monkeypatch.undo()
+    generate("category", out, size=16, scenes=2, seed=1, progress=False)  # other arguments are welcome
+    generate("category", tmp_path / "kept", size=16, scenes=2, seed=1, progress=False)
+    assert load_dataset(out, "val").images.shape[0] == 1
+    # a directory holding only a record of a generation that never rendered a view claims nothing
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / ".generate.json").write_text(json.dumps({"family": "category", "size": 100000, "seed": -1}))
+    generate("category", stale, size=16, scenes=2, seed=1, progress=False)
+    assert _files(stale) == _files(out)
+
+
+@pytest.mark.parametrize("damage, needle", [
+    (lambda p: p.write_bytes(b""), "empty (0 bytes)"),
+    (lambda p: p.write_bytes(bytes(range(256)) * 3), "cannot decode image"),
+    (lambda p: p.write_bytes(p.read_bytes()[:60]), "cannot decode image"),
+])
+def test_cli_inspect_corrupt_image_names_the_file(tmp_path, capsys, damage, needle):
+    out = tmp_path / "ds"
+    assert _cli(["generate", "category", str(out), "--size", "16", "--scenes", "2", "--quiet"], capsys)[0] == 0
+    png = out / "train/images/00000.png"
+    good = png.read_bytes()
+    damage(png)
+    code, err = _cli(["inspect", str(out)], capsys)
+    assert code == 2
+    _one_line_error(err, str(png), needle)
+    assert "pip" not in err and "plugin" not in err
+    code, err = _cli(["inspect", str(png)], capsys)  # the image itself is no dataset
+    assert code == 2
+    _one_line_error(err, str(png), "is a file")
+    png.write_bytes(good)
+    code, err = _cli(["inspect", str(out)], capsys)
+    assert code == 0, err
+
+
+def test_meshes_and_lights_reach_gl_in_the_scene_spec_order():
+    """pyrender keeps nodes in sets ordered by memory address: draw order (which decides coinciding
+    surfaces) and the order lights are summed in would change from run to run."""
+    import trimesh
+
+    from nvs_jax.data.render import Light
+
+    meshes = [textured_mesh(trimesh.creation.box(extents=[1.0 + i, 1, 1]), np.full((4, 4, 3), 9 * i, np.uint8))
+              for i in range(12)]
+    lights = [Light("directional", intensity=1.0 + i, direction=(0.1 * i, 1.0, -1.0)) for i in range(4)]
+    lights += [Light("point", intensity=10.0 + i, position=(0.0, i, 2.0)) for i in range(3)]
+    with Renderer((8, 8)) as r:
+        scene = r._build(SceneSpec(meshes=meshes, lights=lights))
+        widths = [float(np.ptp(n.mesh.primitives[0].positions[:, 0])) for n in scene.mesh_nodes]
+        assert widths == pytest.approx([1.0 + i for i in range(12)])
+        assert [n.light.intensity for n in scene.light_nodes] == [1.0, 2.0, 3.0, 4.0, 10.0, 11.0, 12.0]
+        assert [n.light.intensity for n in scene.directional_light_nodes] == [1.0, 2.0, 3.0, 4.0]

@@ -9,11 +9,12 @@ from nvs_jax.data.dataset import (  # noqa: F401
     batch_indices,
     get_batch,
     iterate_batches,
+    list_splits,
     load_dataset,
     load_deepvoxels,
     load_transforms,
     resize_dataset,
 )
-from nvs_jax.data.generation import generate  # noqa: F401  (pyrender is imported only when rendering)
+from nvs_jax.data.generation import ArgumentError, generate  # noqa: F401  (pyrender is imported only when rendering)
 
 FAMILIES = ("object", "room", "category")

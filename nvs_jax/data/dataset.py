@@ -4,7 +4,8 @@ One in-memory form, `Dataset`, for every source:
 
 * nvs_jax's own datasets (``transforms.json`` per split + ``meta.json``, written by `nvs_jax.data.generate`),
 * standard NeRF-synthetic / nerfstudio ``transforms.json`` datasets, with or without depth,
-* the official DeepVoxels layout (``rgb/``, ``pose/*.txt``, ``intrinsics.txt``).
+* the official DeepVoxels layout (``rgb/``, ``pose/*.txt``, ``depth/``, ``intrinsics.txt``), one scene
+  folder or the ``{train,validation,test}/<object>/`` tree.
 
 Poses in a `Dataset` are OpenCV camera-to-world and intrinsics follow our integer-pixel-centre
 convention; the conversion from the files' OpenGL poses and +0.5 centres happens through
@@ -19,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Iterator
 
@@ -32,6 +34,7 @@ __all__ = [
     "load_dataset",
     "load_transforms",
     "load_deepvoxels",
+    "list_splits",
     "resize_dataset",
     "batch_indices",
     "get_batch",
@@ -114,26 +117,49 @@ def read_json(path: Path) -> dict:
         raise DatasetError(f"{path}: not valid JSON ({e})") from None
 
 
-def _read_image(path: Path, background: float | None = None) -> np.ndarray:
+def _decode_image(path: Path, what: str = "image") -> np.ndarray:
+    """The array stored in an image file, as decoded (any dtype and channel count).
+
+    Every failure is a `DatasetError` naming the file. imageio's own message for bytes that no plugin
+    recognises suggests installing more plugins; for a dataset file that is never the fix (the file is
+    empty, truncated or not an image), so it is not passed on.
+    """
     import imageio.v3 as iio
 
     if not path.is_file():
-        raise DatasetError(f"{path}: image file not found")
+        raise DatasetError(f"{path}: {what} file not found")
+    if path.stat().st_size == 0:
+        raise DatasetError(f"{path}: {what} file is empty (0 bytes)")
     try:
-        img = iio.imread(path)
+        with warnings.catch_warnings():  # probing its legacy plugins on foreign bytes, imageio warns of them
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return iio.imread(path)
     except Exception as e:  # imageio raises many types for truncated / foreign files
-        raise DatasetError(f"{path}: cannot decode image ({type(e).__name__}: {e})") from None
+        lines = str(e).strip().splitlines()
+        if not lines or "backend" in lines[0]:
+            why = "not a PNG or JPEG image, or corrupt"
+        else:
+            why = f"{type(e).__name__}: {lines[0]}"
+        raise DatasetError(f"{path}: cannot decode {what} ({why})") from None
+
+
+def _read_image(path: Path, background: float | None = None, *, drop_alpha: bool = False) -> np.ndarray:
+    """[H, W, 3] float32 in [0, 1]. RGBA is composited over ``background`` (default white), or its alpha
+    dropped with ``drop_alpha``."""
+    img = _decode_image(path)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=-1)
     if img.ndim != 3 or img.shape[-1] not in (3, 4):
         raise DatasetError(f"{path}: expected an RGB or RGBA image, got shape {img.shape}")
     scale = 65535.0 if img.dtype == np.uint16 else 255.0
     img = img.astype(np.float32) / scale
-    if img.shape[-1] == 4:  # NeRF-synthetic style RGBA: composite over a constant background
+    if img.shape[-1] == 4 and drop_alpha:
+        img = img[..., :3]
+    elif img.shape[-1] == 4:  # NeRF-synthetic style RGBA: composite over a constant background
         a = img[..., 3:]
         bg = 1.0 if background is None else background
         img = img[..., :3] * a + bg * (1.0 - a)
-    return img
+    return np.ascontiguousarray(img)
 
 
 def _read_depth(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -220,19 +246,35 @@ def load_transforms(path, *, background: float | None = None) -> Dataset:
     )
 
 
-def load_dataset(path, split: str = "train", *, image_size=None, background: float | None = None) -> Dataset:
+def load_dataset(path, split: str = "train", *, image_size=None, background: float | None = None,
+                 object_name: str | None = None) -> Dataset:
     """Load a split of a dataset directory, whichever of the three layouts it has.
 
     * nvs_jax: ``path/meta.json`` (must say the dataset is complete) and ``path/<split>/transforms.json``
       (plus ``pairs.json`` for ``room``).
     * nerfstudio / NeRF-synthetic: ``path/transforms_<split>.json`` or ``path/transforms.json``.
-    * DeepVoxels: ``path/<split>/intrinsics.txt`` or ``path/intrinsics.txt`` with ``rgb/`` and ``pose/``.
+    * DeepVoxels (see `load_deepvoxels` for one scene folder). ``path`` is any of
+        - the official tree's root ``<root>/{train,validation,test}/<object>/``: ``object_name`` picks the
+          object (it may be left out when the tree holds one);
+        - an object's folder inside that tree, e.g. ``<root>/train/cube``: the other splits are its
+          siblings ``<root>/validation/cube`` and ``<root>/test/cube``;
+        - a tree of one object without the object level, ``path/{train,validation,test}/intrinsics.txt``;
+        - a lone scene folder (``path/intrinsics.txt`` outside such a tree): split ``train`` only.
+      The folder ``validation`` is the split ``val`` (a folder named ``val`` is accepted too). A split
+      whose folder is missing raises rather than falling back to another split's views.
 
     ``image_size`` (int or (H, W)) resizes images and depths and rescales intrinsics consistently.
     """
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: dataset directory not found")
+    if not path.is_dir():
+        raise DatasetError(f"{path}: is a file; a dataset is a directory")
+    nerf = (path / f"transforms_{split}.json").exists() or (path / "transforms.json").exists()
+    dv = None if (path / "meta.json").exists() or nerf else _deepvoxels_scenes(path, object_name)
+    if object_name is not None and dv is None:
+        raise DatasetError(f"{path}: an object name ({object_name!r}) applies only to a DeepVoxels "
+                           "{train,validation,test}/<object>/ tree, and this is none")
     if (path / "meta.json").exists():
         meta = read_json(path / "meta.json")
         if not meta.get("complete", False):
@@ -256,14 +298,19 @@ def load_dataset(path, split: str = "train", *, image_size=None, background: flo
             ds = dataclasses.replace(ds, pairs=pairs, meta={**meta, "split": split})
         except ValueError as e:
             raise DatasetError(f"{path / split / 'pairs.json'}: {e}") from None
-    elif (path / f"transforms_{split}.json").exists() or (path / "transforms.json").exists():
+    elif nerf:
         f = path / f"transforms_{split}.json"
         ds = load_transforms(f if f.exists() else path / "transforms.json", background=background)
         ds = dataclasses.replace(ds, meta={**ds.meta, "split": split})
-    elif (path / split / "intrinsics.txt").exists() or (path / "intrinsics.txt").exists():
-        d = path / split if (path / split / "intrinsics.txt").exists() else path
-        ds = load_deepvoxels(d)
-        ds = dataclasses.replace(ds, meta={**ds.meta, "split": split})
+    elif dv is not None:
+        scenes, obj = dv
+        if split not in scenes:
+            lone = list(scenes.values()) == [path] and path.parent.name not in _DV_DIR_SPLIT
+            hint = (" (a lone scene folder is the split 'train'; put scene folders in "
+                    "<root>/{train,validation,test}/<object>/ for more)") if lone else ""
+            raise DatasetError(f"{path}: no split {split!r}; this DeepVoxels data has {list(scenes)}{hint}")
+        ds = load_deepvoxels(scenes[split], background=background)
+        ds = dataclasses.replace(ds, meta={**ds.meta, "split": split, "splits": list(scenes), "object": obj})
     else:
         raise DatasetError(f"{path}: not a dataset (no meta.json, transforms*.json or intrinsics.txt)")
     if image_size is not None:
@@ -271,53 +318,212 @@ def load_dataset(path, split: str = "train", *, image_size=None, background: flo
     return ds
 
 
-def load_deepvoxels(path) -> Dataset:
-    """The official DeepVoxels layout: ``rgb/*.png``, ``pose/*.txt`` (16 numbers, OpenCV camera-to-world)
-    and ``intrinsics.txt`` (``f cx cy _``, grid barycenter, near plane, scale, ``H W``).
+def list_splits(path, *, object_name: str | None = None) -> list[str]:
+    """The splits `load_dataset` finds in ``path`` (same layouts and arguments), in their stored order.
 
-    DeepVoxels' pixel grid has integer centres, like ours, so ``cx cy`` are taken as they are (scaled
-    when the images are not at the resolution the file states).
+    nvs_jax datasets list theirs in ``meta.json``; a nerfstudio / NeRF-synthetic directory has those of
+    its ``transforms_<split>.json`` files (``["train"]`` for a single ``transforms.json``); a DeepVoxels
+    tree those of its folders.
     """
     path = Path(path)
-    kfile = path / "intrinsics.txt"
+    if not path.is_dir():
+        raise DatasetError(f"{path}: dataset directory not found" if not path.exists()
+                           else f"{path}: is a file; a dataset is a directory")
+    if (path / "meta.json").exists():
+        return list(read_json(path / "meta.json").get("splits", []))
+    nerf = [s for s in ("train", "val", "test") if (path / f"transforms_{s}.json").exists()]
+    if nerf:
+        return nerf
+    if (path / "transforms.json").exists():
+        return ["train"]
+    dv = _deepvoxels_scenes(path, object_name)
+    if dv is None:
+        raise DatasetError(f"{path}: not a dataset (no meta.json, transforms*.json or intrinsics.txt)")
+    return list(dv[0])
+
+
+# --------------------------------------------------------------------------------------------------
+# DeepVoxels
+
+# our split names -> folder names of the official tree, which calls the validation split `validation`
+_DV_SPLIT_DIRS = {"train": ("train",), "val": ("validation", "val"), "test": ("test",)}
+_DV_DIR_SPLIT = {d: s for s, names in _DV_SPLIT_DIRS.items() for d in names}
+DEEPVOXELS_DEPTH_UNIT = 1e-4  # scene units per step of the official uint16 depth PNGs (data_util.load_depth)
+
+
+def _is_dv_scene(d: Path) -> bool:
+    return (d / "intrinsics.txt").is_file()
+
+
+def _dv_split_dirs(root: Path) -> dict[str, Path]:
+    """{split: folder} of the split folders directly under ``root`` (first spelling that exists)."""
+    out = {}
+    for split, names in _DV_SPLIT_DIRS.items():
+        for n in names:
+            if (root / n).is_dir():
+                out[split] = root / n
+                break
+    return out
+
+
+def _deepvoxels_scenes(path: Path, object_name: str | None) -> tuple[dict[str, Path], str | None] | None:
+    """({split: scene folder}, object) of the DeepVoxels data at ``path``, or None when it is none.
+
+    See `load_dataset` for the four places ``path`` may point to.
+    """
+    if _is_dv_scene(path):
+        if path.parent.name in _DV_DIR_SPLIT:  # <root>/<split>/<object>
+            root, obj = path.parent.parent, path.name
+        elif path.name in _DV_DIR_SPLIT:  # <root>/<split>, a tree of one object
+            root, obj = path.parent, None
+        else:
+            if object_name is not None:
+                raise DatasetError(f"{path}: a lone DeepVoxels scene folder; an object name ({object_name!r}) "
+                                   "applies only to a {train,validation,test}/<object>/ tree")
+            return {"train": path}, None
+        if object_name is not None and object_name != obj:
+            raise DatasetError(f"{path}: this is the folder of object {obj!r}, not {object_name!r}")
+    else:
+        dirs = _dv_split_dirs(path)
+        if not dirs:
+            return None
+        if any(_is_dv_scene(d) for d in dirs.values()):
+            root, obj = path, None
+            if object_name is not None:
+                raise DatasetError(f"{path}: a DeepVoxels tree without object folders; an object name "
+                                   f"({object_name!r}) does not apply")
+        else:
+            objects = sorted({c.name for d in dirs.values() for c in d.iterdir() if c.is_dir() and _is_dv_scene(c)})
+            if not objects:
+                return None
+            if object_name is None:
+                if len(objects) > 1:
+                    raise DatasetError(f"{path}: a DeepVoxels tree of several objects ({', '.join(objects)}); "
+                                       "name one (object_name=..., or --object on the command line)")
+                object_name = objects[0]
+            elif object_name not in objects:
+                raise DatasetError(f"{path}: no object {object_name!r} in this DeepVoxels tree; it has {objects}")
+            root, obj = path, object_name
+    scenes = {}
+    for split, d in _dv_split_dirs(root).items():
+        scene = d if obj is None else d / obj
+        if _is_dv_scene(scene):
+            scenes[split] = scene
+    return scenes, obj
+
+
+def _read_intrinsics_txt(kfile: Path) -> dict:
+    """``intrinsics.txt`` parsed the way the official ``util.parse_intrinsics`` reads it."""
+    if not kfile.is_file():
+        raise DatasetError(f"{kfile}: file not found")
     try:
         lines = [ln.split() for ln in kfile.read_text().splitlines() if ln.strip()]
+    except UnicodeDecodeError:
+        raise DatasetError(f"{kfile}: not a text file") from None
+    try:
         f, cx, cy = (float(x) for x in lines[0][:3])
         barycenter = [float(x) for x in lines[1][:3]]
         near = float(lines[2][0])
         scale = float(lines[3][0])
         h0, w0 = (float(x) for x in lines[4][:2])
-    except FileNotFoundError:
-        raise DatasetError(f"{kfile}: file not found") from None
     except (IndexError, ValueError):
-        raise DatasetError(f"{kfile}: expected 'f cx cy 0', grid barycenter, near plane, scale, 'H W'") from None
-    rgb = sorted((path / "rgb").glob("*.png"))
+        raise DatasetError(f"{kfile}: expected the lines 'f cx cy 0.', grid barycenter 'x y z', near plane, "
+                           "scale, 'H W' (and optionally 1 when the poses are world-to-camera)") from None
+    if len(barycenter) != 3 or not all(np.isfinite([f, cx, cy, near, scale, h0, w0, *barycenter])):
+        raise DatasetError(f"{kfile}: the grid barycenter needs three numbers and every value must be finite")
+    if f <= 0 or h0 <= 0 or w0 <= 0:
+        raise DatasetError(f"{kfile}: focal length and image size must be positive, got f={f}, H W = {h0} {w0}")
+    try:  # like the official parser: a sixth line that is no integer means camera-to-world poses
+        world2cam = bool(int(lines[5][0])) if len(lines) > 5 else False
+    except ValueError:
+        world2cam = False
+    return dict(f=f, cx=cx, cy=cy, barycenter=barycenter, near=near, scale=scale, size=(h0, w0),
+                world2cam=world2cam)
+
+
+def _read_dv_pose(pf: Path, world2cam: bool) -> np.ndarray:
+    if not pf.is_file():
+        raise DatasetError(f"{pf}: pose file not found")
+    try:
+        vals = np.array(pf.read_text().split(), dtype=np.float64)
+    except (ValueError, UnicodeDecodeError):
+        raise DatasetError(f"{pf}: pose file must hold 16 numbers") from None
+    if vals.size != 16:
+        raise DatasetError(f"{pf}: pose file must hold 16 numbers, found {vals.size}")
+    pose = vals.reshape(4, 4)
+    try:
+        camera.check_pose(pose, str(pf))
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
+    return np.linalg.inv(pose) if world2cam else pose
+
+
+def _read_dv_depth(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    raw = _decode_image(path, "depth image")
+    if raw.ndim == 3:  # the official loader keeps the first channel of a multi-channel depth image
+        raw = raw[..., 0]
+    if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.integer):
+        raise DatasetError(f"{path}: expected a one-channel integer (uint16) depth PNG, got {raw.dtype} {raw.shape}")
+    if raw.shape != shape:
+        raise DatasetError(f"{path}: depth has shape {raw.shape}, the image has {shape}")
+    return (raw.astype(np.float64) * DEEPVOXELS_DEPTH_UNIT).astype(np.float32)
+
+
+def load_deepvoxels(path, *, background: float | None = None) -> Dataset:
+    """One scene folder of the official DeepVoxels layout (vsitzmann/deepvoxels: ``dataio.py``,
+    ``data_util.py``, ``util.parse_intrinsics``).
+
+    * ``rgb/*.png`` (or ``.jpg``): the views, in sorted order. An alpha channel is dropped as the official
+      loader does, unless ``background`` is given (then RGBA is composited over it).
+    * ``pose/<stem>.txt``: 16 numbers (one line, or four lines of four), the camera-to-world matrix in
+      OpenCV axes — DeepVoxels' own convention (its README), so it is used as it is.
+    * ``depth/<stem>.png`` (optional; when the folder exists every view needs one): z-depth in units of
+      1e-4 (uint16, `DEEPVOXELS_DEPTH_UNIT`), 0 = no surface.
+    * ``intrinsics.txt``::
+
+          f cx cy 0.          focal length and principal point in pixels (only the first three are read)
+          x y z               barycenter of the voxel grid, world coordinates
+          near                near plane in world units (0: DeepVoxels falls back to its default √3/2)
+          scale               scale of the voxel grid
+          H W                 the image size f, cx, cy refer to
+          1                   optional: the pose files hold world-to-camera matrices (inverted here)
+
+    DeepVoxels puts pixel centres at integer coordinates, like nvs_jax, so ``f cx cy`` are used as they
+    are. Images of another size than ``H W`` get the intrinsics `camera.scale_intrinsics` gives (pixel
+    edges scale); the official code scales cx and cy by the size ratio alone, up to half a pixel off.
+    Barycenter, near plane and scale are kept in ``meta``.
+    """
+    path = Path(path)
+    k = _read_intrinsics_txt(path / "intrinsics.txt")
+    rgb = sorted(p for p in (path / "rgb").glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     if not rgb:
-        raise DatasetError(f"{path / 'rgb'}: no PNG images")
-    images, poses = [], []
+        raise DatasetError(f"{path / 'rgb'}: no PNG or JPEG images")
+    has_depth = (path / "depth").is_dir()
+    images, depths, poses = [], [], []
     for p in rgb:
-        images.append(_read_image(p))
-        pf = path / "pose" / (p.stem + ".txt")
-        try:
-            vals = np.array(pf.read_text().split(), dtype=np.float64)
-        except FileNotFoundError:
-            raise DatasetError(f"{pf}: pose file not found") from None
-        except ValueError:
-            raise DatasetError(f"{pf}: pose file must hold 16 numbers") from None
-        if vals.size != 16:
-            raise DatasetError(f"{pf}: pose file must hold 16 numbers, found {vals.size}")
-        try:
-            camera.check_pose(vals.reshape(4, 4), str(pf))
-        except ValueError as e:
-            raise DatasetError(str(e)) from None
-        poses.append(vals.reshape(4, 4))
+        img = _read_image(p, background, drop_alpha=background is None)
+        if images and img.shape != images[0].shape:
+            raise DatasetError(f"{p}: image is {img.shape[0]}x{img.shape[1]}, {rgb[0].name} is "
+                               f"{images[0].shape[0]}x{images[0].shape[1]}")
+        images.append(img)
+        poses.append(_read_dv_pose(path / "pose" / (p.stem + ".txt"), k["world2cam"]))
+        if has_depth:
+            depths.append(_read_dv_depth(path / "depth" / (p.stem + ".png"), img.shape[:2]))
     h, w = images[0].shape[:2]
-    k = camera.intrinsics_from_params(f * h / h0, f * h / h0, cx * w / w0, cy * h / h0)
+    h0, w0 = k["size"]
+    try:
+        kk = camera.intrinsics_from_params(k["f"], k["f"], k["cx"], k["cy"])
+        if (h, w) != (h0, w0):
+            kk = camera.scale_intrinsics(kk, w / w0, h / h0)
+    except ValueError as e:
+        raise DatasetError(f"{path / 'intrinsics.txt'}: bad intrinsics: {e}") from None
     v = len(images)
-    return Dataset(images=np.stack(images), depths=None, intrinsics=np.repeat(k[None], v, 0),
-                   c2w=np.stack(poses).astype(np.float32), scene=np.zeros(v, np.int32),
+    return Dataset(images=np.stack(images), depths=np.stack(depths) if has_depth else None,
+                   intrinsics=np.repeat(kk[None], v, 0), c2w=np.stack(poses).astype(np.float32),
+                   scene=np.zeros(v, np.int32),
                    meta={"family": "external", "source": str(path), "layout": "deepvoxels",
-                         "grid_barycenter": barycenter, "near_plane": near, "scale": scale})
+                         "grid_barycenter": k["barycenter"], "near_plane": k["near"], "scale": k["scale"],
+                         "world2cam_poses": k["world2cam"]})
 
 
 # --------------------------------------------------------------------------------------------------

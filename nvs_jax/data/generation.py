@@ -2,18 +2,24 @@
 
 Layout (nerfstudio / NeRF ``transforms.json`` convention, see DESIGN.md)::
 
-    OUT/meta.json                     family, seed, image size, near/far, units, version, complete
+    OUT/meta.json                     family, seed, image size, near/far, units, version, splits, complete
     OUT/<split>/transforms.json       fl_x fl_y cx cy w h + frames (file_path, depth_file_path,
                                       transform_matrix = OpenGL camera-to-world, scene)
     OUT/<split>/images/00000.png      RGB, 8 bit
     OUT/<split>/depth/00000.npy       float32 z-depth in scene units, 0 = background
     OUT/<split>/pairs.json            room only: [[src, tgt], ...] frame indices within the split
 
+Splits: ``object`` has train / val / test / spiral, ``room`` train / val / test (split by room),
+``category`` train / val / test (split by instance).
+
 Every camera and every scene is drawn up front from generators seeded by (seed, family, scene), so
-the plan — and with it every file — depends only on the command's arguments. Each file is written to
-a temporary name and renamed; ``meta.json`` is written last with ``"complete": true``, so a dataset
-whose generation was interrupted is never taken for a complete one, and running the same command
-again renders only the frames that are missing.
+the plan — and with it every file — depends only on the command's arguments. Arguments are checked
+before anything is written. Each file is written to a temporary name and renamed; the resume record
+``.generate.json`` appears once the first view has rendered, and ``meta.json`` is written last with
+``"complete": true``, so a dataset whose generation was interrupted is never taken for a complete one,
+and running the same command again renders only the frames that are missing. A dataset written before
+a split was added to its family (``val`` of ``object`` and ``category``) gains it the same way: the
+same command renders the new split and leaves every existing file as it is.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import numbers
 import time
 from pathlib import Path
 
@@ -29,16 +36,41 @@ import numpy as np
 from nvs_jax import __version__, camera
 from nvs_jax.data.dataset import FORMAT_VERSION, DatasetError, atomic_write_bytes, read_json
 
-__all__ = ["generate", "plan", "FrameSpec", "DEFAULTS"]
+__all__ = ["generate", "plan", "FrameSpec", "DEFAULTS", "ArgumentError", "MIN_SIZE", "MAX_SIZE"]
 
 _FAMILY_ID = {"object": 1, "room": 2, "category": 3}
 
-# per family: default counts, field of view, near / far (scene units: metres for rooms)
+# per family: default counts, field of view, near / far (scene units: metres for rooms). object's
+# val_views None means "as many as the test split, at most 8" (see `_val_views`).
 DEFAULTS = {
-    "object": dict(scenes=1, views=48, fov=36.0, radius=3.2, near=1.4, far=5.0, object_name="pedestal"),
+    "object": dict(scenes=1, views=48, fov=36.0, radius=3.2, near=1.4, far=5.0, object_name="pedestal",
+                   val_views=None),
     "room": dict(scenes=10, views=6, fov=90.0, near=0.1, far=10.0),
     "category": dict(scenes=200, views=1, fov=40.0, radius=1.0, near=0.5, far=1.5),
 }
+
+
+MIN_SIZE = 8
+# The renderer draws every view 3x3 supersampled, so a 4096-pixel image needs 12288-pixel GL buffers:
+# within the 16384 of Mesa's llvmpipe (GPU drivers allow as much or more; the driver's own limit is
+# checked too, when the renderer starts), and a few GB of host memory while a view is read back.
+MAX_SIZE = 4096
+
+# request keys that an older nvs_jax did not record: a dataset it wrote matches a request without them
+_ADDED_KEYS = ("val_views",)
+
+
+class ArgumentError(ValueError):
+    """A bad argument to `generate`, raised before anything is written.
+
+    ``argument`` is the parameter's name and ``reason`` the rest of the message, so that the command
+    line can name its own flag instead (``argument --size: must be ...``).
+    """
+
+    def __init__(self, argument: str, reason: str):
+        super().__init__(f"{argument} {reason}")
+        self.argument = argument
+        self.reason = reason
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,17 +97,28 @@ def _room_split(num_rooms: int) -> dict[str, list[int]]:
             "test": ids[num_rooms - n_test:]}
 
 
-def plan(family: str, *, seed: int, scenes: int, views: int, radius: float | None = None, **_) -> dict:
+def _val_views(views: int, val_views: int | None) -> int:
+    """object's val views: as many as test (max(4, views // 4)) but at most 8, since a trainer renders
+    them at every validation; ``val_views`` overrides."""
+    return min(8, max(4, views // 4)) if val_views is None else int(val_views)
+
+
+def plan(family: str, *, seed: int, scenes: int, views: int, radius: float | None = None,
+         val_views: int | None = None, **_) -> dict:
     """Every frame of the dataset, as {split: [FrameSpec]}, plus room pairs {split: [[src, tgt]]}."""
     frames: dict[str, list[FrameSpec]] = {}
     pairs: dict[str, list[list[int]]] = {}
     if family == "object":
         rng = _rng(seed, family, 0, 1)
         n_test = max(4, views // 4)
-        train = camera.sample_hemisphere(views, radius=radius, rng=rng, min_elevation_deg=5.0, max_elevation_deg=85.0)
-        test = camera.sample_hemisphere(n_test, radius=radius, rng=rng, min_elevation_deg=5.0, max_elevation_deg=85.0)
+        hemisphere = dict(radius=radius, min_elevation_deg=5.0, max_elevation_deg=85.0)
+        train = camera.sample_hemisphere(views, rng=rng, **hemisphere)
+        test = camera.sample_hemisphere(n_test, rng=rng, **hemisphere)
+        # val comes from a stream of its own, so that train and test are the cameras they were before the
+        # split existed, and stay so whatever number of val views is asked for
+        val = camera.sample_hemisphere(_val_views(views, val_views), rng=_rng(seed, family, 0, 2), **hemisphere)
         spiral = camera.spiral_path(max(24, n_test), radius=radius, min_elevation_deg=10.0, max_elevation_deg=60.0)
-        for split, poses in (("train", train), ("test", test), ("spiral", spiral)):
+        for split, poses in (("train", train), ("val", val), ("test", test), ("spiral", spiral)):
             frames[split] = [FrameSpec(split, i, 0, p) for i, p in enumerate(poses)]
     elif family == "room":
         for split, rooms in _room_split(scenes).items():
@@ -96,7 +139,11 @@ def plan(family: str, *, seed: int, scenes: int, views: int, radius: float | Non
                     pairs[split].append([n, n + 1])
     elif family == "category":
         n_test = max(1, scenes // 10)
-        ids = {"train": range(scenes - n_test), "test": range(scenes - n_test, scenes)}
+        n_val = max(1, scenes // 10)
+        # val instances are numbered after the `scenes` instances of train and test rather than taken from
+        # train: every train and test instance stays what it was before the split existed
+        ids = {"train": range(scenes - n_test), "val": range(scenes, scenes + n_val),
+               "test": range(scenes - n_test, scenes)}
         for split, inst in ids.items():
             frames[split] = []
             for i, k in enumerate(inst):
@@ -142,73 +189,150 @@ def _frame_done(split_dir: Path, name: str) -> bool:
     return (split_dir / "images" / f"{name}.png").is_file() and (split_dir / "depth" / f"{name}.npy").is_file()
 
 
+def _integer(argument: str, value, low: int, high: int | None = None, unit: str = "") -> int:
+    """``value`` as an int in [low, high]; `ArgumentError` naming ``argument`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ArgumentError(argument, f"must be an integer, got {value!r}")
+    v = int(value)
+    if high is not None and not low <= v <= high:
+        raise ArgumentError(argument, f"must be between {low} and {high}{unit}, got {v}")
+    if v < low:
+        raise ArgumentError(argument, f"must be {'a non-negative integer' if low == 0 else f'at least {low}'}"
+                                      f"{unit}, got {v}")
+    return v
+
+
+def _check_arguments(family: str, out: Path, *, size, seed, scenes, views, val_views, object_name) -> dict:
+    """The resolved per-family config; every check that does not need the disk's state, done first."""
+    if family not in DEFAULTS:
+        raise ArgumentError("family", f"must be one of {sorted(DEFAULTS)}, got {family!r}")
+    _integer("size", size, MIN_SIZE, MAX_SIZE, " pixels (views render 3x3 supersampled)")
+    _integer("seed", seed, 0)
+    cfg = dict(DEFAULTS[family])
+    if scenes is not None:
+        cfg["scenes"] = _integer("scenes", scenes, 1)
+    if views is not None:
+        cfg["views"] = _integer("views", views, 1)
+    if family == "object":
+        from nvs_jax.data.scenes import OBJECTS
+
+        cfg["scenes"] = 1
+        if object_name is not None:
+            cfg["object_name"] = object_name
+        if cfg["object_name"] not in OBJECTS:
+            raise ArgumentError("object_name", f"names an unknown object {cfg['object_name']!r}; "
+                                f"choose from {sorted(OBJECTS)}")
+        cfg["val_views"] = _val_views(cfg["views"], None if val_views is None else _integer("val_views", val_views, 1))
+    else:
+        if object_name is not None:
+            raise ArgumentError("object_name", "only applies to the object family")
+        if val_views is not None:
+            raise ArgumentError("val_views", f"only applies to the object family ({family} holds out whole "
+                                f"{'rooms' if family == 'room' else 'instances'} for val)")
+    if family == "room" and cfg["scenes"] < 3:
+        raise ArgumentError("scenes", f"must be at least 3 for room (train, val and test are split by room), "
+                            f"got {cfg['scenes']}")
+    if family == "category":
+        cfg["views"] = 1
+        if cfg["scenes"] < 2:
+            raise ArgumentError("scenes", f"must be at least 2 for category (train and test instances), "
+                                f"got {cfg['scenes']}")
+    if out.exists() and not out.is_dir():
+        raise ArgumentError("out", f"is an existing file, not a directory: {out}")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ArgumentError("out", f"lies inside {parent}, which is a file, not a directory")
+            break
+    return cfg
+
+
+def _same_request(stored, request: dict) -> bool:
+    """Whether ``stored`` (a resume record or a finished dataset's request) asks for ``request``'s data.
+
+    Keys of `_ADDED_KEYS` that ``stored`` lacks were written by an nvs_jax that did not have them yet;
+    their data (a new split) is what the rerun adds.
+    """
+    if not isinstance(stored, dict):
+        return False
+    return {k: v for k, v in request.items() if k in stored or k not in _ADDED_KEYS} == stored
+
+
+def _write_if_changed(path: Path, data: bytes) -> None:
+    """Atomically write ``data`` unless ``path`` holds it already (a rerun leaves finished files alone)."""
+    if path.is_file() and path.read_bytes() == data:
+        return
+    atomic_write_bytes(path, data)
+
+
 def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | None = None,
-             views: int | None = None, object_name: str | None = None, progress: bool = True,
-             _on_frame=None) -> Path:
+             views: int | None = None, object_name: str | None = None, val_views: int | None = None,
+             progress: bool = True, _on_frame=None) -> Path:
     """Render ``family`` into directory ``out`` and return its path.
 
     Args:
       family: "object", "room" or "category".
-      size: image side in pixels (square images).
-      seed: the only source of randomness; the same arguments give identical files.
-      scenes: rooms (room) or car instances (category); object always has one scene.
-      views: object: training views (plus max(4, views // 4) held-out views and a spiral path);
+      size: image side in pixels (square images), `MIN_SIZE` to `MAX_SIZE`.
+      seed: a non-negative integer, the only source of randomness; the same arguments give identical files.
+      scenes: rooms (room; at least 3, split 80 / 10 / 10 into train / val / test) or car instances of
+        train and test (category; at least 2, the last max(1, scenes // 10) are test). category's val
+        split holds max(1, scenes // 10) further instances. object always has one scene.
+      views: object: training views (plus max(4, views // 4) held-out test views and a spiral path);
         room: image pairs per room; category: ignored (one image per instance).
       object_name: the object of the ``object`` family (see `nvs_jax.data.scenes.OBJECTS`).
+      val_views: object only: held-out views of the val split, on the training hemisphere (default:
+        as many as test, at most 8). They are drawn from a random stream of their own, so train, test
+        and spiral are the same with any number of them.
       progress: show a progress bar.
 
-    Re-running an interrupted command resumes it; re-running a finished one does nothing. A directory
-    that holds anything else is refused.
+    Bad arguments raise `ArgumentError` (a ``ValueError``) before anything is written. Re-running an
+    interrupted command resumes it; re-running a finished one does nothing, except that a dataset
+    written before its family had a ``val`` split gains one. A directory that holds anything else is
+    refused with a `DatasetError`.
     """
-    if family not in DEFAULTS:
-        raise ValueError(f"unknown family {family!r}; choose from {sorted(DEFAULTS)}")
-    if int(size) < 8:
-        raise ValueError(f"size must be at least 8 pixels, got {size}")
-    cfg = dict(DEFAULTS[family])
-    if scenes is not None:
-        cfg["scenes"] = int(scenes)
-    if views is not None:
-        cfg["views"] = int(views)
-    if family == "object":
-        cfg["scenes"] = 1
-        if object_name is not None:
-            cfg["object_name"] = object_name
-        from nvs_jax.data.scenes import OBJECTS
-
-        if cfg["object_name"] not in OBJECTS:
-            raise ValueError(f"unknown object {cfg['object_name']!r}; choose from {sorted(OBJECTS)}")
-    elif object_name is not None:
-        raise ValueError("object_name only applies to the object family")
-    if family == "category":
-        cfg["views"] = 1
-    if cfg["scenes"] < 1 or cfg["views"] < 1:
-        raise ValueError(f"scenes and views must be positive, got scenes={cfg['scenes']} views={cfg['views']}")
-
     out = Path(out)
-    request = {"family": family, "size": int(size), "seed": int(seed), **cfg, "generator_version": __version__}
+    cfg = _check_arguments(family, out, size=size, seed=seed, scenes=scenes, views=views, val_views=val_views,
+                           object_name=object_name)
+    size, seed = int(size), int(seed)
+    request = {"family": family, "size": size, "seed": seed, **cfg, "generator_version": __version__}
+    p = plan(family, seed=seed, **cfg)
     meta_path, job_path = out / "meta.json", out / ".generate.json"
+    adding = []  # splits a finished dataset lacks because an older nvs_jax wrote it
     if meta_path.exists():
         meta = read_json(meta_path)
-        if meta.get("complete") and meta.get("request") == request:
+        if not (meta.get("complete") and _same_request(meta.get("request"), request)):
+            raise DatasetError(f"{meta_path}: {out} already holds a different dataset "
+                               f"({meta.get('request')}); choose another directory")
+        adding = [s for s in p["frames"] if s not in meta.get("splits", [])]
+        if not adding:
             return out
-        raise DatasetError(f"{meta_path}: {out} already holds a different dataset "
-                           f"({meta.get('request')}); choose another directory")
-    if job_path.exists():
-        if read_json(job_path) != request:
+    elif job_path.exists() and not any(x != job_path for x in out.iterdir()):
+        # a record and not one frame: an attempt that failed before its first view (older versions wrote
+        # the record first), which claims nothing; these arguments replace it
+        job_path.unlink()
+    elif job_path.exists():
+        if not _same_request(read_json(job_path), request):
             raise DatasetError(f"{job_path}: {out} holds an interrupted generation with other arguments "
                                f"({read_json(job_path)}); resume it with those or choose another directory")
     elif out.exists() and any(out.iterdir()):
         raise DatasetError(f"{out}: directory is not empty and holds no nvs_jax dataset; choose another")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(job_path, json.dumps(request, indent=1).encode())
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ArgumentError("out", f"cannot be created: {out} ({e.strerror or e})") from None
+    # the resume record claims the directory for these arguments; it is written only once a view has
+    # rendered, so arguments the renderer rejects leave nothing behind that refuses the corrected command
+    record = not meta_path.exists() and not job_path.exists()
 
-    p = plan(family, seed=seed, **cfg)
     k = camera.intrinsics_from_fov(cfg["fov"], (size, size))
     todo = [f for split in p["frames"].values() for f in split
             if not _frame_done(out / f.split, f"{f.index:05d}")]
     total = sum(len(v) for v in p["frames"].values())
+    if adding and progress:
+        print(f"{out} has no split {', '.join(adding)} (written by an older nvs_jax): rendering it")
 
-    from nvs_jax.data.render import Renderer
+    from nvs_jax.data.render import ImageTooLarge, Renderer
 
     bar = None
     if progress:
@@ -216,43 +340,56 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
 
         bar = tqdm(total=total, initial=total - len(todo), desc=f"render {family}", unit="view")
     t0 = time.perf_counter()
-    if todo:
-        todo.sort(key=lambda f: (f.scene, f.split, f.index))  # build each scene once
-        scene_cache = (None, None)
-        with Renderer((size, size)) as renderer:
-            for f in todo:
-                if scene_cache[0] != f.scene:
-                    scene_cache = (f.scene, _scene(family, seed, f.scene, cfg.get("object_name")))
-                rgb, depth = renderer.render(scene_cache[1], f.c2w, k, znear=0.05, zfar=100.0)
-                split_dir = out / f.split
-                (split_dir / "images").mkdir(parents=True, exist_ok=True)
-                (split_dir / "depth").mkdir(parents=True, exist_ok=True)
-                name = f"{f.index:05d}"
-                atomic_write_bytes(split_dir / "depth" / f"{name}.npy", _npy_bytes(depth))
-                rgb_u8 = np.round(rgb * 255.0).astype(np.uint8)
-                atomic_write_bytes(split_dir / "images" / f"{name}.png", _png_bytes(rgb_u8))
-                if bar is not None:
-                    bar.update(1)
-                if _on_frame is not None:
-                    _on_frame(f)
+    try:
+        if todo:
+            todo.sort(key=lambda f: (f.scene, f.split, f.index))  # build each scene once
+            scene_cache = (None, None)
+            try:
+                renderer = Renderer((size, size))
+            except ImageTooLarge as e:
+                raise ArgumentError("size", f"is too large for this GL driver: {e}") from None
+            with renderer:
+                for f in todo:
+                    if scene_cache[0] != f.scene:
+                        scene_cache = (f.scene, _scene(family, seed, f.scene, cfg.get("object_name")))
+                    rgb, depth = renderer.render(scene_cache[1], f.c2w, k, znear=0.05, zfar=100.0)
+                    if record:
+                        atomic_write_bytes(job_path, json.dumps(request, indent=1).encode())
+                        record = False
+                    split_dir = out / f.split
+                    (split_dir / "images").mkdir(parents=True, exist_ok=True)
+                    (split_dir / "depth").mkdir(parents=True, exist_ok=True)
+                    name = f"{f.index:05d}"
+                    atomic_write_bytes(split_dir / "depth" / f"{name}.npy", _npy_bytes(depth))
+                    rgb_u8 = np.round(rgb * 255.0).astype(np.uint8)
+                    atomic_write_bytes(split_dir / "images" / f"{name}.png", _png_bytes(rgb_u8))
+                    if bar is not None:
+                        bar.update(1)
+                    if _on_frame is not None:
+                        _on_frame(f)
+    except BaseException:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # nothing rendered: leave no trace of this attempt
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
     elapsed = time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
 
     file_k = camera.intrinsics_to_file(k)
     for split, frames in p["frames"].items():
-        spec = {**file_k, "w": int(size), "h": int(size), "camera_model": "OPENCV",
+        spec = {**file_k, "w": size, "h": size, "camera_model": "OPENCV",
                 "depth_unit": "z-depth in scene units, 0 = no surface", "frames": []}
         for f in frames:
             fr = {"file_path": f"images/{f.index:05d}.png", "depth_file_path": f"depth/{f.index:05d}.npy",
                   "transform_matrix": np.round(camera.opencv_to_opengl(f.c2w), 12).tolist(), "scene": f.scene}
             fr.update(dict(f.extra))
             spec["frames"].append(fr)
-        atomic_write_bytes(out / split / "transforms.json", json.dumps(spec, indent=1).encode())
+        _write_if_changed(out / split / "transforms.json", json.dumps(spec, indent=1).encode())
         if split in p["pairs"]:
-            atomic_write_bytes(out / split / "pairs.json", json.dumps({"pairs": p["pairs"][split]}).encode())
+            _write_if_changed(out / split / "pairs.json", json.dumps({"pairs": p["pairs"][split]}).encode())
     meta = {"generator": "nvs_jax.data.generate", "generator_version": __version__, "format_version": FORMAT_VERSION,
-            "family": family, "seed": int(seed), "image_size": [int(size), int(size)], "near": cfg["near"],
+            "family": family, "seed": seed, "image_size": [size, size], "near": cfg["near"],
             "far": cfg["far"], "units": "metres" if family == "room" else "scene units", "world_up": "+z",
             "splits": list(p["frames"]), "frames": {s: len(v) for s, v in p["frames"].items()},
             "request": request, "complete": True}

@@ -19,7 +19,7 @@ import numpy as np
 
 from nvs_jax import camera
 
-__all__ = ["MeshItem", "Light", "SceneSpec", "Renderer", "textured_mesh"]
+__all__ = ["MeshItem", "Light", "SceneSpec", "Renderer", "ImageTooLarge", "textured_mesh"]
 
 
 @dataclasses.dataclass
@@ -102,6 +102,69 @@ def _import_pyrender():
     return pyrender
 
 
+_ORDERED_SCENE = None
+
+
+def _ordered_scene_class(pr):
+    """A ``pyrender.Scene`` whose mesh and light nodes come out in the order `Renderer` added them.
+
+    pyrender keeps them in sets, ordered by memory address, so the order changes from run to run. For
+    meshes it is the draw order among meshes at the same distance (ours all sit at the origin), which
+    decides the pixel wherever two surfaces coincide (a seam, z-fighting); for lights it is the order
+    their terms are summed in. Either way the same arguments could give different files.
+    """
+    global _ORDERED_SCENE
+    if _ORDERED_SCENE is None:
+        def added(n):
+            return getattr(n, "_nvs_jax_order", 0)
+
+        class OrderedScene(pr.Scene):
+            @property
+            def mesh_nodes(self):
+                return sorted(self._mesh_nodes, key=added)
+
+            @property
+            def point_light_nodes(self):
+                return sorted(self._point_light_nodes, key=added)
+
+            @property
+            def spot_light_nodes(self):
+                return sorted(self._spot_light_nodes, key=added)
+
+            @property
+            def directional_light_nodes(self):
+                return sorted(self._directional_light_nodes, key=added)
+
+            @property
+            def light_nodes(self):
+                return sorted(self._point_light_nodes | self._spot_light_nodes | self._directional_light_nodes,
+                              key=added)
+
+        _ORDERED_SCENE = OrderedScene
+    return _ORDERED_SCENE
+
+
+class ImageTooLarge(ValueError):
+    """The image, supersampled, is larger than the GL driver's largest renderbuffer or viewport."""
+
+
+def _gl_max_render_side(offscreen) -> int | None:
+    """The largest framebuffer side the driver behind ``offscreen`` renders, or None when unknown.
+
+    Read while the context is current, before pyrender allocates its framebuffer on the first render:
+    an oversized one fails there with an opaque GL error rather than a message naming the image size.
+    """
+    try:
+        from OpenGL import GL
+
+        offscreen._platform.make_current()
+        renderbuffer = int(GL.glGetIntegerv(GL.GL_MAX_RENDERBUFFER_SIZE))
+        viewport = int(np.min(GL.glGetIntegerv(GL.GL_MAX_VIEWPORT_DIMS)))
+        return min(renderbuffer, viewport)
+    except Exception:  # another platform or PyOpenGL version: leave the check to the driver
+        return None
+
+
 class Renderer:
     """One offscreen GL context of a fixed size; call `render` for every view, `close` at the end.
 
@@ -118,20 +181,28 @@ class Renderer:
         pr = _import_pyrender()
         self._pr = pr
         self._r = pr.OffscreenRenderer(self.width * self.supersample, self.height * self.supersample)
+        limit = _gl_max_render_side(self._r)
+        side = max(self.width, self.height) * self.supersample
+        if limit is not None and side > limit:
+            self.close()
+            raise ImageTooLarge(f"image size {self.height}x{self.width} renders into {side}-pixel buffers "
+                                f"({self.supersample}x{self.supersample} supersampling); this GL driver allows at most {limit} "
+                                f"(an image side of at most {limit // self.supersample})")
         self._scene_key = None
         self._scene = None
         self._cam_node = None
 
     def _build(self, spec: SceneSpec):
         pr = self._pr
-        scene = pr.Scene(ambient_light=np.full(3, spec.ambient), bg_color=np.zeros(4))
+        scene = _ordered_scene_class(pr)(ambient_light=np.full(3, spec.ambient), bg_color=np.zeros(4))
+        order = iter(range(1, 1 << 30))  # see `_ordered_scene_class`
         for m in spec.meshes:
             mat = pr.MetallicRoughnessMaterial(
                 baseColorTexture=pr.Texture(source=m.texture, source_channels="RGB"),
                 baseColorFactor=np.array([*m.tint, 1.0]), metallicFactor=0.0, roughnessFactor=1.0,
                 doubleSided=True)
             prim = pr.Primitive(positions=m.positions, normals=m.normals, texcoord_0=m.uv, material=mat)
-            scene.add(pr.Mesh([prim]))
+            scene.add(pr.Mesh([prim]))._nvs_jax_order = next(order)
         for light in spec.lights:
             if light.kind == "directional":
                 d = np.asarray(light.direction, np.float64)
@@ -139,13 +210,14 @@ class Renderer:
                 # pyrender's directional light shines along its node's -z axis
                 up = (0.0, 0.0, 1.0) if abs(d[2]) < 0.9 else (1.0, 0.0, 0.0)
                 pose = camera.opencv_to_opengl(camera.look_at(np.zeros(3), d, up))
-                scene.add(pr.DirectionalLight(color=light.color, intensity=light.intensity), pose=pose)
+                node = scene.add(pr.DirectionalLight(color=light.color, intensity=light.intensity), pose=pose)
             elif light.kind == "point":
                 pose = np.eye(4)
                 pose[:3, 3] = light.position
-                scene.add(pr.PointLight(color=light.color, intensity=light.intensity), pose=pose)
+                node = scene.add(pr.PointLight(color=light.color, intensity=light.intensity), pose=pose)
             else:
                 raise ValueError(f"unknown light kind {light.kind!r}")
+            node._nvs_jax_order = next(order)
         return scene
 
     def render(self, spec: SceneSpec, c2w, intrinsics, *, znear: float = 0.05, zfar: float = 100.0):
