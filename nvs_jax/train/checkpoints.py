@@ -34,11 +34,12 @@ class WorkdirError(ValueError):
 
 
 class _DropReadOnlyNotices(logging.Filter):
-    """Orbax logs a warning for every read-only manager it opens ('... is read only'); evaluating or
-    rendering a run opens them on purpose, so the notices are noise."""
+    """Orbax logs warnings for every read-only manager it opens ('... is read only', 'read_only=True,
+    setting ...'); evaluating or rendering a run opens them on purpose, so the notices are noise."""
 
     def filter(self, record):
-        return "read only" not in record.getMessage()
+        msg = record.getMessage()
+        return "read only" not in msg and "read_only=True" not in msg
 
 
 logging.getLogger("absl").addFilter(_DropReadOnlyNotices())

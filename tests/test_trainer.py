@@ -1,0 +1,326 @@
+"""The trainer's model interface on a toy model that uses every part of it (tests/toy_model.py), the
+wall between a model and its targets, image_size through fit and the CLI, the shared schedules, and the
+command line's answers to bad input (one line, exit code 2, nothing left behind that blocks the
+corrected command)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import toy_model
+from nvs_jax import commands, models, train
+from nvs_jax.data import load_dataset
+
+HERE = Path(__file__).resolve().parent
+
+
+def leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(tree))]
+
+
+def toy_config(**over):
+    return train.resolve_config(toy_model.SPEC, "smoke", {k: str(v) for k, v in over.items()})
+
+
+# --------------------------------------------------------------------------------------------------
+# A model that owns its batches, state and evaluation
+
+
+@pytest.fixture(scope="module")
+def toy_reference(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    tc, mc = toy_config(num_devices=1)
+    result = train.fit(toy_model.SPEC, toy_model.frames(), root / "run", tc, mc,
+                       val_ds=toy_model.frames(6, seed=1, split="val"))
+    return root / "run", result
+
+
+def test_toy_model_trains_with_its_batches_collections_ema_and_warmup(toy_reference):
+    work, result = toy_reference
+    st = jax.device_get(result.state)
+    assert int(st.step) == 12
+    # The collection counted every step and averaged the batch colours the model's batch function gave.
+    stats = st.collections["w"]["stats"]
+    tc, mc = toy_config(num_devices=1)
+    colours = [train.train_batch(toy_model.SPEC, mc, toy_model.frames(), tc, s)["image"].mean(axis=(0, 1, 2))
+               for s in range(12)]
+    assert int(stats["count"]) == 12
+    np.testing.assert_allclose(stats["mean"], np.mean(colours, 0), rtol=1e-5)
+    # The EMA copy has no optimizer state and lags behind w.
+    assert set(st.opt_state) == {"w"} and set(st.params) == {"w", "w_ema"}
+    assert not np.allclose(st.params["w_ema"], st.params["w"])
+    # The warm-up switched on at fraction 0.5: from step 6 on (fraction = step / 12).
+    recs = [json.loads(ln) for ln in (work / "metrics.jsonl").read_text().splitlines()]
+    on = {r["step"]: r["warmup_on"] for r in recs if "warmup_on" in r}
+    assert [on[s] for s in range(1, 13)] == [0.0] * 6 + [1.0] * 6
+    # The custom batch function's generator is a pure function of (seed, step).
+    b1 = train.train_batch(toy_model.SPEC, mc, toy_model.frames(), tc, 3)
+    b2 = train.train_batch(toy_model.SPEC, mc, toy_model.frames(), tc, 3)
+    np.testing.assert_array_equal(b1["noise"], b2["noise"])
+    assert not np.array_equal(b1["noise"], train.train_batch(toy_model.SPEC, mc, toy_model.frames(), tc, 4)["noise"])
+
+
+def test_best_checkpoint_follows_the_minimised_accumulated_metric(toy_reference):
+    work, _ = toy_reference
+    recs = [json.loads(ln) for ln in (work / "metrics.jsonl").read_text().splitlines()]
+    gaps = {r["step"]: r["val/colour_gap"] for r in recs if "val/colour_gap" in r}
+    assert sorted(gaps) == [2, 4, 6, 8, 10, 12]
+    best_step = min(gaps, key=gaps.get)
+    worst_step = max(gaps, key=gaps.get)
+    assert best_step != worst_step  # the direction decides which one is kept
+    saved = [int(p.name) for p in (work / "best").iterdir() if p.name.isdigit()]
+    assert saved == [best_step]
+    # The metric is the one the evaluator accumulates over the whole split.
+    tc, mc = toy_config(num_devices=1)
+    scored = train.score_run(work, toy_model.frames(6, seed=1, split="val"), "val", checkpoint="best")
+    assert scored.step == best_step
+    assert scored.evaluation.summary["colour_gap"] == pytest.approx(gaps[best_step], rel=1e-6)
+    val = toy_model.frames(6, seed=1, split="val")
+    pred = np.asarray(scored.state.params["w_ema"])
+    assert scored.evaluation.summary["colour_gap"] == pytest.approx(
+        float(np.abs(val.images.mean(axis=(0, 1, 2)) - pred).sum()), rel=1e-5)
+    with pytest.raises(train.ConfigError, match="best_metric='psnr' is not a metric of model 'toy'"):
+        train.best_metric(toy_model.SPEC, mc, train.TrainConfig(best_metric="psnr"))
+
+
+def test_toy_model_resumes_after_sigkill_to_the_identical_state(tmp_path, toy_reference):
+    _, ref = toy_reference
+    work = tmp_path / "killed"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=1",
+           "PYTHONPATH": str(HERE) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, str(HERE / "toy_model.py"), str(work), "12"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckdir = work / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        done = [int(p.name) for p in ckdir.glob("*") if p.name.isdigit()] if ckdir.exists() else []
+        if any(s >= 4 for s in done):
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    killed_at = max(int(p.name) for p in ckdir.glob("*") if p.name.isdigit())
+    assert 4 <= killed_at < 12
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    tc, mc = toy_config(num_devices=1)
+    example = train.eval_batch(toy_model.SPEC, mc, toy_model.frames(), np.arange(2))
+    resumed = train.restore_state(toy_model.SPEC, tc, mc, work, example, train.make_mesh(1), "latest")
+    assert int(resumed.step) == 12
+    for x, y in zip(leaves(ref.state), leaves(resumed), strict=True):  # params, EMA, optimizer, collections
+        np.testing.assert_array_equal(x, y)
+
+
+def test_predict_sees_only_the_declared_inputs(tmp_path):
+    """The evaluator strips the targets: a model that reads one fails, and what reaches predict is
+    exactly the declared inputs."""
+    import optax
+
+    seen = {}
+
+    def predict(cfg, state, inputs):
+        seen["keys"] = sorted(inputs)
+        return {"image": inputs["image"]}  # reads the target: must not be possible
+
+    spec = models.ModelSpec(name="cheat", family="object", config=toy_model.ToyConfig,
+                            presets={"smoke": ({}, toy_model.ToyConfig())}, init=toy_model.init,
+                            optimizers=lambda cfg: {"w": optax.sgd(0.1)}, train_step=toy_model.train_step,
+                            predict=predict, inputs=("intrinsics", "c2w"), batch=toy_model.batch,
+                            evaluator=toy_model.evaluator)
+    mesh = train.make_mesh(1)
+    ds = toy_model.frames()
+    state = train.make_init(spec, toy_model.ToyConfig(), mesh)(
+        train.put_batch(train.eval_batch(spec, toy_model.ToyConfig(), ds, np.arange(2)), mesh), *train.root_keys(0))
+    with pytest.raises(KeyError, match="image"):
+        train.evaluate_dataset(spec, toy_model.ToyConfig(), state, ds, 2, mesh)
+    assert seen["keys"] == ["intrinsics"]  # the batch function gives no c2w; the image and noise are stripped
+    full = train.eval_batch(spec, toy_model.ToyConfig(), ds, np.arange(2))
+    assert sorted(train.strip_inputs(spec, {**full, "c2w": ds.c2w[:2]})) == ["c2w", "intrinsics"]
+    # The models of the paper declare no target among their inputs.
+    for name in models.names():
+        inputs = set(models.get(name).inputs)
+        assert not inputs & {"tgt_image", "tgt_depth", "image", "depth"}, (name, inputs)
+
+
+# --------------------------------------------------------------------------------------------------
+# Schedules, image_size, config parsing
+
+
+def test_compared_models_share_one_schedule_per_preset():
+    room = [n for n in models.names() if models.get(n).family == "room"]
+    assert "im2im" in room and "synsin" in room
+    for preset in ("smoke", "cpu", "paper"):
+        scheds = {n: train.resolve_config(models.get(n), preset)[0] for n in room}
+        keys = {(t.steps, t.batch_size, t.image_size, t.eval_every, t.eval_batches) for t in scheds.values()}
+        assert len(keys) == 1, (preset, keys)
+
+
+def test_tuple_fields_parse_from_the_command_line():
+    spec = models.get("synsin")
+    tc, mc = train.resolve_config(spec, "smoke", {"f_blocks": "((16, 'id'), (8, 'down'))", "depth_features": "8,8",
+                                                  "occlusion_features": "4"})
+    assert mc.f_blocks == ((16, "id"), (8, "down")) and mc.depth_features == (8, 8) and mc.occlusion_features == (4,)
+    with pytest.raises(train.ConfigError, match="f_blocks entries"):
+        train.resolve_config(spec, "smoke", {"f_blocks": "((16, 'sideways'),)"})
+    with pytest.raises(train.ConfigError, match="features"):
+        train.resolve_config(models.get("im2im"), "smoke", {"features": "(8, 'x')"})
+
+
+def _run(argv):
+    """``nvs-jax ARGV`` in-process through `commands.register`: (exit code, stdout, stderr)."""
+    parser = argparse.ArgumentParser(prog="nvs-jax")
+    commands.register(parser.add_subparsers(dest="command", required=True))
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        args = parser.parse_args(argv)
+        code = args.func(args)
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def room64(tmp_path_factory):
+    from test_train import write_dataset  # the tiny room layout of the trainer's tests
+
+    import test_train
+
+    old = test_train.SIZE
+    test_train.SIZE = 64
+    try:
+        return write_dataset(tmp_path_factory.mktemp("room64") / "data", splits=("train", "val", "test"), v=4)
+    finally:
+        test_train.SIZE = old
+
+
+def test_image_size_through_fit_and_the_command_line(tmp_path, room64):
+    spec = models.get("im2im")
+    tc, mc = train.resolve_config(spec, "smoke", {"image_size": "32", "steps": "2", "features": "8",
+                                                  "pose_features": "8", "progress": "false",
+                                                  "tensorboard": "false", "image_every": "0"})
+    ds = load_dataset(room64, "train")
+    assert ds.image_size == (64, 64)
+    res = train.fit(spec, ds, tmp_path / "fit", tc, mc, val_ds=load_dataset(room64, "val"))
+    assert json.loads((tmp_path / "fit" / "data.json").read_text())["image_size"] == [32, 32]
+    assert int(res.state.step) == 2
+    scored = train.score_run(tmp_path / "fit", room64, "test")
+    assert scored.dataset.image_size == (32, 32) and scored.evaluation.predictions["image"].shape[1:3] == (32, 32)
+    code, _, err = _run(["train", "im2im", "--data", str(room64), "--workdir", str(tmp_path / "cli"), "--preset",
+                         "smoke", "image_size=32", "steps=2", "features=8", "pose_features=8", "progress=false",
+                         "tensorboard=false"])
+    assert code == 0, err
+    assert json.loads((tmp_path / "cli" / "data.json").read_text())["image_size"] == [32, 32]
+    code, out, err = _run(["evaluate", "im2im", "--workdir", str(tmp_path / "cli"), "--data", str(room64)])
+    assert code == 0, err
+    from PIL import Image
+
+    samples = np.asarray(Image.open(tmp_path / "cli" / "eval_test" / "samples.png"))
+    assert samples.shape[1] == 2 * (32 + 2) + 2  # the first batch (two pairs) at 32² (64² would be 2 · 66 + 2)
+
+
+# --------------------------------------------------------------------------------------------------
+# Bad input, as a new user tries it
+
+
+def _one_line_error(code, err, message):
+    assert code == 2, err
+    assert message in err, err
+    assert "Traceback" not in err and err.strip().count("\n") == 0, err
+
+
+def test_bad_config_values_are_refused_before_the_workdir_is_touched(tmp_path, room64):
+    work = tmp_path / "w"
+    base = ["train", "synsin", "--data", str(room64), "--workdir", str(work), "--preset", "smoke", "progress=false",
+            "tensorboard=false", "steps=1", "image_size=32"]
+    for bad, message in (("compositor=bogus", "compositor must be"), ("points_per_pixel=0", "points_per_pixel must"),
+                         ("gamma=-1", "gamma must be"), ("batch_size=16", "batch_size=16 is larger than the 4")):
+        code, _, err = _run(base + [bad])
+        _one_line_error(code, err, message)
+        assert not work.exists(), bad  # nothing was written
+    code, _, err = _run(base)  # the corrected command works in the same place
+    assert code == 0, err
+
+
+def test_workdir_that_is_a_file_and_evaluate_limit(tmp_path, room64):
+    f = tmp_path / "file"
+    f.write_text("x")
+    code, _, err = _run(["train", "im2im", "--data", str(room64), "--workdir", str(f), "--preset", "smoke"])
+    _one_line_error(code, err, "is a file, not a directory")
+    code, _, err = _run(["evaluate", "im2im", "--workdir", str(f), "--data", str(room64)])
+    _one_line_error(code, err, "is a file, not a directory")
+    code, _, err = _run(["evaluate", "im2im", "--workdir", str(tmp_path), "--data", str(room64), "--limit", "0"])
+    _one_line_error(code, err, "--limit must be >= 1")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, room64):
+    work = tmp_path_factory.mktemp("trained") / "run"
+    code, _, err = _run(["train", "im2im", "--data", str(room64), "--workdir", str(work), "--preset", "smoke",
+                         "steps=1", "features=8", "pose_features=8", "progress=false", "tensorboard=false",
+                         "image_size=32"])
+    assert code == 0, err
+    return work
+
+
+def test_render_refuses_bad_arguments_before_any_work(tmp_path, trained):
+    notimg = tmp_path / "notes.png"
+    notimg.write_text("this is not an image")
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    gif = tmp_path / "o.gif"
+    for argv, message in (
+        (["--input", str(notimg)], f"--input {notimg}: not a readable image"),
+        (["--input", str(empty)], f"--input {empty}: not a readable image"),
+        (["--input", str(notimg), "--fps", "0"], "--fps must be positive"),
+        (["--input", str(notimg), "--frames", "0"], "--frames must be >= 1"),
+    ):
+        code, _, err = _run(["render", "im2im", "--workdir", str(trained), "--out", str(gif), *argv])
+        _one_line_error(code, err, message)
+        assert not gif.exists()
+
+
+def test_render_crops_an_input_of_another_aspect_ratio_and_says_so(tmp_path, trained):
+    import imageio.v3 as iio
+
+    wide = tmp_path / "wide.png"
+    img = np.zeros((20, 60, 3), np.uint8)
+    img[:, 20:40] = 255  # a white centre third: after the centre crop the input is all white
+    iio.imwrite(wide, img)
+    code, _, err = _run(["render", "im2im", "--workdir", str(trained), "--input", str(wide), "--frames", "2",
+                         "--out", str(tmp_path / "w.gif")])
+    assert code == 0, err
+    assert "centre-cropped to 20x20" in err
+    from nvs_jax.commands import _read_input_image
+
+    with contextlib.redirect_stderr(io.StringIO()):
+        crop = _read_input_image(wide, (32, 32))
+    assert crop.shape == (32, 32, 3) and crop.min() > 0.99
+
+
+def test_train_help_lists_the_models_and_the_config_keys(tmp_path):
+    parser = argparse.ArgumentParser(prog="nvs-jax")
+    commands.register(parser.add_subparsers(dest="command", required=True))
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        parser.parse_args(["train", "--help"])
+    text = out.getvalue()
+    for name in models.names():
+        assert name in text
+    assert "batch_size" in text and "--show-config" in text
+    code, shown, err = _run(["train", "synsin", "--show-config", "--preset", "smoke", "gamma=2"])
+    assert code == 0, err
+    cfg = json.loads(shown)
+    assert cfg["model_config"]["gamma"] == 2.0 and "points_per_pixel" in cfg["model_config"]
+    assert "batch_size" in cfg["train"]
