@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from nvs_jax.data.dataset import atomic_write_bytes
-from nvs_jax.visual import image_grid, save_png
+from nvs_jax.visual import image_grid, save_png, to_uint8
 
 __all__ = ["register", "train_command", "evaluate_command", "render_command", "report_command",
            "trajectory", "UsageError"]
@@ -62,13 +62,10 @@ def _guarded(fn):
 
 
 def _splits(data: Path) -> list[str]:
-    meta = data / "meta.json"
-    if meta.exists():
-        try:
-            return list(json.loads(meta.read_text()).get("splits", []))
-        except json.JSONDecodeError:
-            return []
-    return []
+    """The splits of the dataset in ``data`` (any layout `nvs_jax.data.load_dataset` reads)."""
+    from nvs_jax.data.dataset import list_splits
+
+    return list_splits(data)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -194,10 +191,12 @@ def _fmt(v: float) -> str:
 
 def _stats(v: np.ndarray) -> dict:
     """Mean / std / median over the finite values (NaN marks an empty mask; +inf an exact PSNR)."""
+    from nvs_jax.evaluation import finite_mean
+
     finite = v[np.isfinite(v)]
     if finite.size == 0:
         return {"mean": None, "std": None, "median": None, "count": 0}
-    return {"mean": float(finite.mean()), "std": float(finite.std()), "median": float(np.median(finite)),
+    return {"mean": finite_mean(finite), "std": float(finite.std()), "median": float(np.median(finite)),
             "count": int(finite.size)}
 
 
@@ -372,7 +371,7 @@ def render_command(args) -> int:
             pred = predict(state, train.put_batch(batch_of(idx), mesh))
             frames.append(np.asarray(jax.device_get(pred["image"]))[:count])
             bar.update(count)
-    video = (np.clip(np.concatenate(frames), 0, 1) * 255 + 0.5).astype(np.uint8)
+    video = to_uint8(np.concatenate(frames))
     import imageio.v3 as iio
 
     out.parent.mkdir(parents=True, exist_ok=True)

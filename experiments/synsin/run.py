@@ -41,12 +41,11 @@ TRAIN_ORDER = ["synsin", "im2im", "synsin_rgb", "synsin_hard_z", "synsin_small_f
 
 
 def _mean(per: dict, key: str):
+    from nvs_jax.evaluation import finite_mean
+
     v = per.get(key)
-    if v is None:
-        return None
-    v = np.asarray(v, np.float64)
-    v = v[np.isfinite(v)]
-    return float(v.mean()) if v.size else None
+    m = float("nan") if v is None else finite_mean(v)
+    return m if np.isfinite(m) else None
 
 
 def run_model(name, data, workdir, steps, seed, progress, batch_size):
@@ -83,7 +82,7 @@ def _fmt(x, digits=2):
 
 
 def write_report(out_dir: Path, rows: list[dict], images: dict, batch, args) -> None:
-    from nvs_jax.data.sheets import save_png
+    from nvs_jax.visual import save_png
 
     out_dir.mkdir(parents=True, exist_ok=True)
     _write(out_dir / "results.json", json.dumps({"args": vars(args), "results": rows}, indent=1))
@@ -102,17 +101,13 @@ def write_report(out_dir: Path, rows: list[dict], images: dict, batch, args) -> 
             f"{_fmt(r.get('abs_rel'), 3)} | {r['train_time_s'] / 60:.1f} min | {_fmt(step, 3)} s | "
             f"{p[0]:.2f} / {p[1]:.2f} / {p[2]:.2f}, {p[3]:.2f} / {p[4]:.2f} / {p[5]:.2f} |")
     _write(out_dir / "results.md", "\n".join(lines) + "\n")
-    # grid: rows = test pairs; columns = input, target, each model
+    # grid: columns = test pairs; rows = input, target, each model
+    from nvs_jax.visual import image_grid
+
     names = [r["model"] for r in rows if r["model"] in images]
-    cols = [batch["src_image"], batch["tgt_image"]] + [images[n] for n in names]
-    n, h, w = batch["src_image"].shape[:3]
-    pad = 2
-    grid = np.ones((n * (h + pad) + pad, len(cols) * (w + pad) + pad, 3), np.float32)
-    for c, col in enumerate(cols):
-        for r in range(n):
-            grid[pad + r * (h + pad):pad + r * (h + pad) + h, pad + c * (w + pad):pad + c * (w + pad) + w] = col[r]
+    grid = image_grid({"input": batch["src_image"], "target": batch["tgt_image"], **{n: images[n] for n in names}})
     save_png(out_dir / "grid.png", np.repeat(np.repeat(grid, 2, 0), 2, 1))
-    _write(out_dir / "grid_columns.txt", "input, target, " + ", ".join(paper[m][0] for m in names) + "\n")
+    _write(out_dir / "grid_rows.txt", "input, target, " + ", ".join(paper[m][0] for m in names) + "\n")
     print("\n".join(lines))
 
 

@@ -1,6 +1,6 @@
 """Render a dataset of one scene family to disk: resumable, atomic and reproducible from a seed.
 
-Layout (nerfstudio / NeRF ``transforms.json`` convention, see DESIGN.md)::
+Layout (nerfstudio / NeRF ``transforms.json`` convention, see docs/architecture.md)::
 
     OUT/meta.json                     family, seed, image size, near/far, units, version, splits, complete
     OUT/<split>/transforms.json       fl_x fl_y cx cy w h + frames (file_path, depth_file_path,

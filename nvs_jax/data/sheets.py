@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nvs_jax.data.dataset import Dataset, atomic_write_bytes
+from nvs_jax.data.dataset import Dataset
+from nvs_jax.visual import colorize_depth, save_png  # noqa: F401  (re-exported)
 
 __all__ = ["summary", "colorize_depth", "contact_sheet", "save_png"]
 
@@ -36,28 +37,6 @@ def summary(ds: Dataset) -> dict:
         out["pair_rotation_deg_max"] = float(np.degrees(np.arccos(cos)).max())
         out["pair_translation_max"] = float(np.abs(rel[:, :3, 3]).max())
     return out
-
-
-def colorize_depth(depth: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    """[H, W] depth -> [H, W, 3] float in [0, 1] with inverse-depth shading; background stays black."""
-    import matplotlib
-
-    surf = depth > 0
-    if not surf.any():
-        return np.zeros(depth.shape + (3,), np.float32)
-    lo = float(depth[surf].min()) if lo is None else lo
-    hi = float(depth[surf].max()) if hi is None else hi
-    inv = np.where(surf, 1.0 / np.maximum(depth, 1e-6), 0.0)
-    t = (inv - 1.0 / hi) / max(1.0 / lo - 1.0 / hi, 1e-12)
-    rgb = matplotlib.colormaps["magma"](np.clip(0.15 + 0.85 * t, 0, 1))[..., :3]
-    return np.where(surf[..., None], rgb, 0.0).astype(np.float32)
-
-
-def save_png(path, image: np.ndarray) -> None:
-    import imageio.v3 as iio
-
-    u8 = np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
-    atomic_write_bytes(Path(path), iio.imwrite("<bytes>", u8, extension=".png"))
 
 
 def contact_sheet(ds: Dataset, path, *, columns: int = 8, rows: int = 2, scale: int | None = None) -> Path:
