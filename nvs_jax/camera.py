@@ -1,6 +1,6 @@
 """Camera conventions shared by every op, model and dataset in nvs_jax.
 
-One meaning everywhere (see DESIGN.md, "Conventions"):
+One meaning everywhere (see docs/architecture.md, "Conventions"):
 
 * Camera frame is OpenCV: x right, y down, z forward. A pose is a camera-to-world 4x4 ``c2w``.
   ``tgt_from_src = w2c_tgt @ c2w_src`` maps points in the source camera frame to the target frame.
@@ -15,13 +15,15 @@ are the only places that convert.
 
 Array functions (`project`, `unproject`, `transform_points`, ...) are pure ``jnp`` and batched over
 leading axes. Validation (`check_intrinsics`, `check_pose`) runs on concrete values and is skipped for
-tracers, so the array functions still ``jit``. Pose samplers are NumPy and take an explicit
-``np.random.Generator``: they feed dataset generation, which is NumPy throughout.
+tracers, so the array functions still ``jit``. `look_at` and `spherical_pose` and the pose samplers are
+NumPy and take an explicit ``np.random.Generator``: they feed dataset generation, which is NumPy
+throughout. `look_at_jax` and `spherical_pose_jax` are their ``jnp`` twins (batched, differentiable),
+and `sample_camera_pair` draws RGBD-GAN's camera pairs from a ``jax.random`` key inside a train step.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +49,10 @@ __all__ = [
     "opengl_to_opencv",
     "opencv_to_opengl",
     "spherical_pose",
+    "look_at_jax",
+    "spherical_pose_jax",
+    "CameraPair",
+    "sample_camera_pair",
     "sample_hemisphere",
     "sample_azimuth_circle",
     "perturb_pose",
@@ -251,15 +257,31 @@ def unproject_depth(depth, intrinsics):
 
 
 def transform_points(transform, points):
-    """Apply a rigid [..., 4, 4] ``transform`` to ``points`` [..., 3] (broadcast over leading axes)."""
+    """Apply a rigid transform ``R p + t`` to points, batched over leading axes.
+
+    Args:
+      transform: [4, 4] (one transform for every point) or [..., 4, 4] broadcastable against
+        ``points``' leading axes (add unit axes yourself: a [B, 4, 4] against [B, H, W, 3] points is
+        passed as ``transform[:, None, None]``). Cast to ``points``' dtype.
+      points: [..., 3].
+
+    Returns:
+      [..., 3] in ``points``' dtype (NumPy input becomes a jax array).
+    """
     _check_last(points, 3, "points")
     shape = np.shape(transform)
     if len(shape) < 2 or shape[-2:] != (4, 4):
         raise ValueError(f"transform must have shape [..., 4, 4], got {shape}")
-    t = jnp.asarray(transform, dtype=jnp.asarray(points).dtype)
+    points = jnp.asarray(points)
+    t = jnp.asarray(transform, dtype=points.dtype)
+    if t.ndim == 2:
+        # One transform for many points as a matrix product: its gradient with respect to the
+        # transform is one contraction over the points, not a per-point [3, 3] outer product summed
+        # afterwards. The translation gets explicit leading axes, since strict rank promotion rejects
+        # adding a [3] vector to [..., 3] points.
+        return jnp.matmul(points, t[:3, :3].T) + jnp.reshape(t[:3, 3], (1,) * (points.ndim - 1) + (3,))
     rotated = jnp.einsum("...ij,...j->...i", t[..., :3, :3], points)
     shift = t[..., :3, 3]
-    # explicit leading axes, so one transform applies to points of any rank under strict rank promotion
     return rotated + shift.reshape((1,) * (rotated.ndim - shift.ndim) + shift.shape)
 
 
@@ -308,18 +330,11 @@ def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
     for name, a in (("eye", eye), ("target", target), ("up", up)):
         if a.shape != (3,):
             raise ValueError(f"{name} must have shape [3], got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{name} has non-finite entries: {a.tolist()}")
+    _check_look_at(eye, target, up)
     forward = target - eye
-    n = np.linalg.norm(forward)
-    if n < 1e-12:
-        raise ValueError("look_at: eye and target coincide")
-    forward /= n
+    forward /= np.linalg.norm(forward)
     right = np.cross(forward, up)
-    nr = np.linalg.norm(right)
-    if nr < 1e-9:
-        raise ValueError("look_at: viewing direction is parallel to up; pass another up vector")
-    right /= nr
+    right /= np.linalg.norm(right)
     down = np.cross(forward, right)
     c2w = np.eye(4)
     c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, forward, eye
@@ -336,6 +351,135 @@ def spherical_pose(azimuth, elevation, radius, target=(0.0, 0.0, 0.0), up=(0.0, 
     if abs(se) > 1.0 - 1e-9:  # at a pole, any horizontal image-up works; pick a stable one
         up = (np.cos(azimuth + np.pi), np.sin(azimuth + np.pi), 0.0) if se > 0 else (ca, sa, 0.0)
     return look_at(eye, target, up)
+
+
+# --------------------------------------------------------------------------------------------------
+# Poses (jnp: trace under jit / vmap / grad, batched over leading axes)
+
+
+def _float_dtype_of(x):
+    """The floating dtype of ``x`` as jnp would store it; the default float for ints, lists and scalars."""
+    dtype = jnp.asarray(x).dtype
+    return dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.result_type(float)
+
+
+def _norm(v):
+    """|v| over the last axis, keeping it: [..., 3] -> [..., 1]."""
+    return jnp.sqrt(jnp.sum(jnp.square(v), axis=-1, keepdims=True))
+
+
+def _pose_from_axes(right, down, forward, eye):
+    """[..., 4, 4] camera-to-world with the given [..., 3] axis columns and centre."""
+    top = jnp.stack([right, down, forward, eye], axis=-1)  # [..., 3, 4]
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], top.dtype), top.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def look_at_jax(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)):
+    """`look_at` in ``jnp``: OpenCV camera-to-world poses that trace under ``jit``, ``vmap`` and ``grad``.
+
+    Batched over leading axes: ``eye``, ``target`` and ``up`` are [..., 3] and broadcast against each
+    other. Equal to `look_at` (to float rounding) wherever `look_at` is defined: +z points from
+    ``eye`` at ``target`` and image up (-y) is as close to ``up`` as possible.
+
+    Degenerate inputs -- eye == target, or a viewing direction parallel to ``up`` -- raise the same
+    ``ValueError`` as `look_at` when the inputs are concrete. Under tracing they cannot raise, so
+    they give a valid pose instead: eye == target looks along world +x (with zero gradient with
+    respect to the inputs), and a direction parallel to ``up`` takes its right vector from the
+    world axis least aligned with it. Values and gradients stay finite in both cases; near-parallel
+    directions have large gradients, as the pose itself changes quickly there.
+
+    Args:
+      eye: [..., 3] camera centres in world coordinates.
+      target: [..., 3] points the optical axes pass through.
+      up: [..., 3] world directions that image up should follow (not necessarily unit length).
+
+    Returns:
+      [..., 4, 4] camera-to-world in ``eye``'s floating dtype (the default float for non-float input).
+    """
+    dtype = _float_dtype_of(eye)
+    eye, target, up = (jnp.asarray(a, dtype) for a in (eye, target, up))
+    for name, a in (("eye", eye), ("target", target), ("up", up)):
+        _check_last(a, 3, name)
+    lead = np.broadcast_shapes(eye.shape[:-1], target.shape[:-1], up.shape[:-1])
+    eye, target, up = (jnp.broadcast_to(a, lead + (3,)) for a in (eye, target, up))
+    if all(_is_concrete(a) for a in (eye, target, up)):
+        _check_look_at(np.asarray(eye, np.float64), np.asarray(target, np.float64), np.asarray(up, np.float64))
+    forward = target - eye
+    # `look_at`'s thresholds. A degenerate input is replaced by a stand-in *before* any division
+    # (the double-where pattern), so neither its value nor its gradient can become inf or NaN.
+    coincide = jnp.sum(jnp.square(forward), axis=-1, keepdims=True) < 1e-24
+    forward = jnp.where(coincide, jnp.array([1.0, 0.0, 0.0], dtype), forward)
+    forward = forward / _norm(forward)
+    right = jnp.cross(forward, up)
+    # The fallback axis is the world axis least aligned with the viewing direction, so that its
+    # cross product with it is never small (|forward x axis|² >= 2/3).
+    parallel = jnp.sum(jnp.square(right), axis=-1, keepdims=True) < 1e-18
+    axis = jax.nn.one_hot(jnp.argmin(jnp.abs(forward), axis=-1), 3, dtype=dtype)
+    right = jnp.where(parallel, jnp.cross(forward, axis), right)
+    # Mathematically a no-op; in float32 a near-parallel cross product is small and its rounding
+    # error is not, so remove its component along the viewing direction before normalising: the
+    # pose stays orthonormal to rounding however close to parallel the inputs are.
+    right = right - jnp.sum(right * forward, axis=-1, keepdims=True) * forward
+    right = right / _norm(right)
+    down = jnp.cross(forward, right)
+    return _pose_from_axes(right, down, forward, eye)
+
+
+def _check_look_at(eye, target, up) -> None:
+    """`look_at`'s checks on concrete [..., 3] arrays."""
+    for name, a in (("eye", eye), ("target", target), ("up", up)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} has non-finite entries: {a.tolist()}")
+    forward = target - eye
+    n = np.linalg.norm(forward, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise ValueError("look_at: eye and target coincide")
+    if np.any(np.linalg.norm(np.cross(forward / n, up), axis=-1) < 1e-9):
+        raise ValueError("look_at: viewing direction is parallel to up; pass another up vector")
+
+
+def spherical_pose_jax(azimuth, elevation, radius, target=(0.0, 0.0, 0.0)):
+    """`spherical_pose` in ``jnp`` for the z-up world: a camera on a sphere looking at its centre.
+
+    Batched over leading axes: ``azimuth``, ``elevation`` and ``radius`` are [...] and ``target``
+    [..., 3], all broadcast against each other. Angles are in radians, as in `spherical_pose`:
+    azimuth in the xy plane from +x towards +y, elevation from the xy plane towards +z, so the
+    camera sits at ``target + radius (cos e cos a, cos e sin a, sin e)``.
+
+    The axes are written in closed form, ``right = (-sin a, cos a, 0)``,
+    ``down = (sin e cos a, sin e sin a, -cos e)``, ``forward = -(cos e cos a, cos e sin a, sin e)``,
+    which is what `look_at` with up = +z gives for |e| < 90°. At the poles (e = ±90°, where up = +z
+    is parallel to the viewing direction) the same formula is the limit from the equator side: at
+    the north pole image up is ``-(cos a, sin a, 0)``, at the south pole ``(cos a, sin a, 0)`` --
+    exactly the up vectors `spherical_pose` picks there. The pose is therefore smooth in both angles
+    everywhere, poles included, and so are its gradients. Beyond the poles (|e| > 90°) the formula
+    carries on over the top with the image upside down, where `spherical_pose` would flip it upright:
+    keep elevation in [-90°, 90°] to match it.
+
+    Args:
+      azimuth, elevation: [...] radians.
+      radius: [...] distance to ``target`` (> 0; checked when concrete).
+      target: [..., 3] world point the cameras look at.
+
+    Returns:
+      [..., 4, 4] OpenCV camera-to-world in ``azimuth``'s floating dtype.
+    """
+    dtype = _float_dtype_of(azimuth)
+    azimuth, elevation, radius = (jnp.asarray(a, dtype) for a in (azimuth, elevation, radius))
+    target = jnp.asarray(target, dtype)
+    _check_last(target, 3, "target")
+    if _is_concrete(radius) and not np.all(np.asarray(radius) > 0):
+        raise ValueError(f"radius must be > 0, got {np.asarray(radius).tolist()}")
+    lead = np.broadcast_shapes(azimuth.shape, elevation.shape, radius.shape, target.shape[:-1])
+    azimuth, elevation, radius = (jnp.broadcast_to(a, lead) for a in (azimuth, elevation, radius))
+    target = jnp.broadcast_to(target, lead + (3,))
+    ca, sa, ce, se = jnp.cos(azimuth), jnp.sin(azimuth), jnp.cos(elevation), jnp.sin(elevation)
+    zero = jnp.zeros_like(ca)
+    outward = jnp.stack([ce * ca, ce * sa, se], axis=-1)
+    right = jnp.stack([-sa, ca, zero], axis=-1)
+    down = jnp.stack([se * ca, se * sa, -ce], axis=-1)
+    return _pose_from_axes(right, down, -outward, target + radius[..., None] * outward)
 
 
 def _rng(rng) -> np.random.Generator:
@@ -407,3 +551,135 @@ def spiral_path(n: int, *, radius: float, min_elevation_deg: float = 15.0, max_e
     az = 2 * np.pi * turns * t
     el = np.deg2rad(min_elevation_deg + (max_elevation_deg - min_elevation_deg) * 0.5 * (1 - np.cos(2 * np.pi * t)))
     return np.stack([spherical_pose(a, e, radius, target) for a, e in zip(az, el)]) if n else np.zeros((0, 4, 4))
+
+
+# --------------------------------------------------------------------------------------------------
+# RGBD-GAN's camera prior and pair sampler (jnp, explicit key)
+
+RGBD_GAN_ELEVATION_RANGE = (-float(np.deg2rad(17.5)), float(np.deg2rad(17.5)))
+"""RGBD-GAN's elevation prior in radians: ±17.5° (Sec. 3.2: a 35° range for every dataset)."""
+
+_FULL_CIRCLE_TOL = 1e-3  # the official configs write the full circle as ±3.1415, 1.9e-4 short of 2π
+
+
+class CameraPair(NamedTuple):
+    """Two cameras per example from `sample_camera_pair`; every field is [B] radians."""
+
+    azimuth1: jax.Array
+    elevation1: jax.Array
+    azimuth2: jax.Array
+    elevation2: jax.Array
+
+    def poses(self, radius=1.0, target=(0.0, 0.0, 0.0)):
+        """(c2w1, c2w2), each [B, 4, 4]: `spherical_pose_jax` at ``radius`` (RGBD-GAN: 1) around ``target``."""
+        return (spherical_pose_jax(self.azimuth1, self.elevation1, radius, target),
+                spherical_pose_jax(self.azimuth2, self.elevation2, radius, target))
+
+
+def _check_angle_range(rng, name: str, limit: float | None) -> tuple[float, float]:
+    try:
+        lo, hi = (float(a) for a in rng)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be two numbers (lo, hi) in radians, got {rng!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+        raise ValueError(f"{name} must satisfy lo <= hi (finite, radians), got {(lo, hi)}")
+    if limit is not None and (lo < -limit or hi > limit):
+        raise ValueError(f"{name} must lie within [-{limit:.6g}, {limit:.6g}] radians, got {(lo, hi)}")
+    if limit is None and hi - lo > 2 * np.pi + _FULL_CIRCLE_TOL:
+        raise ValueError(f"{name} spans more than a full circle; angles are in radians, got {(lo, hi)}")
+    return lo, hi
+
+
+def _second_angle(a1, d, lo: float, hi: float, full: bool, mode: str):
+    """The second camera's angle from the first one ``a1`` and a draw ``d`` ~ U(-bound, bound)."""
+    if full:
+        # A circle has no boundary: move either way and wrap into [lo, lo + 2π) -- the same camera.
+        return lo + jnp.mod(a1 + d - lo, 2 * np.pi)
+    if mode == "toward_center":
+        centre = 0.5 * (lo + hi)
+        a2 = a1 - jnp.abs(d) * jnp.where(a1 >= centre, 1.0, -1.0).astype(a1.dtype)
+    else:  # "reflect"
+        a2 = a1 + d
+        a2 = jnp.where(a2 > hi, 2 * hi - a2, a2)
+        a2 = jnp.where(a2 < lo, 2 * lo - a2, a2)
+    # Both rules stay inside [lo, hi] exactly; the clip only absorbs float rounding at the ends.
+    return jnp.clip(a2, lo, hi)
+
+
+def sample_camera_pair(key, batch: int, *, azimuth_range=(-np.pi, np.pi),
+                       elevation_range=RGBD_GAN_ELEVATION_RANGE, max_delta: float = 0.5,
+                       delta_fraction: float = 0.5, mode: str = "toward_center", dtype=jnp.float32) -> CameraPair:
+    """RGBD-GAN's camera prior p(c) and its pairs (c1, c2) for the 3D consistency loss (Sec. 2.2.2, App. A).
+
+    RGBD-GAN controls only azimuth and elevation of a camera at distance 1 from the origin looking
+    at it (Sec. 3.1; `CameraPair.poses` builds the c2w poses). The first camera is uniform in the
+    prior: azimuth in ``azimuth_range``, elevation in ``elevation_range``. The second changes each
+    angle by an amount uniform in magnitude on [0, bound], ``bound = min(max_delta, delta_fraction *
+    half_width)``, with ``half_width`` half the angle's range (π for the full circle).
+    Both cameras of a pair are meant to render the *same* latent z (the official updater repeats
+    the z of the first half of the batch for the second half).
+
+    Facts from the official code (nogu-atsu/RGBD-GAN, ``CameraParamPrior``), which this follows:
+
+    * Ranges are symmetric half-widths in radians: elevation 0.3054 (±17.5°) everywhere, azimuth
+      3.1415 (the full circle) for cars, 1.0472 (±60°) for faces (the paper's 35°, 360° and 120°).
+    * The delta is drawn in units of the half-width as U(0, 0.5) × min(1, 1 / half_width), i.e.
+      ``0.5 × min(half_width, 1 rad)`` radians at most: 0.5 rad in azimuth (cars and faces) and
+      0.5 × 0.3054 = 0.153 rad (8.75°) in elevation -- what ``max_delta = delta_fraction = 0.5``
+      reproduces for any range.
+    * How the second camera stays inside the prior. By default (the PGGAN and StyleGAN configs) the
+      delta of a limited range always points towards the range's centre, so the second camera never
+      leaves it and no clipping is needed: ``mode="toward_center"`` (the second camera's angle is
+      then denser towards the centre than the prior). With ``uniform_distribution: True`` (the
+      DeepVoxels config) its direction is random and an angle that leaves the range is reflected at
+      the end it crossed (``2 hi - a`` or ``2 lo - a``), which keeps the second camera's marginal
+      uniform: ``mode="reflect"``. A full-circle azimuth moves either way; the official code leaves
+      it unwrapped by default (angles are periodic) and reflects it at ±π with
+      ``uniform_distribution``. nvs_jax wraps it into the range in both modes: the same camera as
+      the unwrapped angle, and unlike the reflection it keeps the delta of pairs near ±π.
+    * The official code recognises the full circle by ``half_width == 3.1415``; here any azimuth
+      range spanning at least 2π - 1e-3 is the full circle [lo, lo + 2π).
+
+    The official code names the angles by the axes of its y-up camera (x rotation = elevation,
+    y rotation = azimuth); nvs_jax's world is z-up (`spherical_pose_jax`). The prior is symmetric,
+    so the two parameterisations give the same distribution of views.
+
+    Args:
+      key: a ``jax.random`` key.
+      batch: B, the number of pairs (static).
+      azimuth_range: (lo, hi) radians, static; at most a full circle.
+      elevation_range: (lo, hi) radians within [-π/2, π/2], static.
+      max_delta: largest change of either angle in radians (>= 0).
+      delta_fraction: largest change as a fraction of the angle's half-width, in [0, 1].
+      mode: ``"toward_center"`` or ``"reflect"``, the rule for a limited range (see above).
+      dtype: floating dtype of the angles.
+
+    Returns:
+      `CameraPair` of [B] arrays (azimuth1, elevation1, azimuth2, elevation2), every angle inside its
+      range; |elevation2 - elevation1| <= bound and the circular distance of the azimuths <= bound.
+    """
+    if isinstance(batch, (bool, np.bool_)) or not isinstance(batch, (int, np.integer)) or batch < 0:
+        raise ValueError(f"batch must be a non-negative int, got {batch!r}")
+    if mode not in ("toward_center", "reflect"):
+        raise ValueError(f"mode must be 'toward_center' or 'reflect', got {mode!r}")
+    if not (np.isfinite(max_delta) and max_delta >= 0):
+        raise ValueError(f"max_delta must be >= 0 (radians), got {max_delta}")
+    if not 0.0 <= delta_fraction <= 1.0:
+        # Above 1 a delta towards the centre could overshoot the far end of the range.
+        raise ValueError(f"delta_fraction must be in [0, 1], got {delta_fraction}")
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+    az_lo, az_hi = _check_angle_range(azimuth_range, "azimuth_range", None)
+    el_lo, el_hi = _check_angle_range(elevation_range, "elevation_range", np.pi / 2)
+    full = az_hi - az_lo >= 2 * np.pi - _FULL_CIRCLE_TOL
+    if full:
+        az_hi = az_lo + 2 * np.pi
+    k_az, k_el, k_daz, k_del = jax.random.split(key, 4)
+    angles = []
+    for k1, k2, lo, hi, circle in ((k_az, k_daz, az_lo, az_hi, full), (k_el, k_del, el_lo, el_hi, False)):
+        bound = min(float(max_delta), float(delta_fraction) * 0.5 * (hi - lo))
+        a1 = jax.random.uniform(k1, (batch,), dtype, lo, hi)
+        d = jax.random.uniform(k2, (batch,), dtype, -bound, bound)
+        angles.append((a1, _second_angle(a1, d, lo, hi, circle, mode)))
+    (az1, az2), (el1, el2) = angles
+    return CameraPair(az1, el1, az2, el2)

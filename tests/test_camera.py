@@ -201,3 +201,202 @@ def test_transform_points_one_transform_many_points(rng):
     out = np.asarray(camera.transform_points(t, pts))  # [4, 4] against [H, W, 3], strict rank promotion
     ref = pts @ t[:3, :3].T + t[:3, 3]
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------
+# jnp poses: equal to the NumPy ones, traced under jit / vmap / grad
+
+
+def _random_look_at_inputs(rng, n):
+    eye = rng.normal(size=(n, 3)) * 3
+    target = rng.normal(size=(n, 3))
+    up = rng.normal(size=(n, 3))
+    return eye, target, up
+
+
+def test_look_at_jax_equals_look_at_batched_jit_and_vmap(rng):
+    eye, target, up = _random_look_at_inputs(rng, 20)
+    ref = np.stack([camera.look_at(e, t, u) for e, t, u in zip(eye, target, up)])
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    batched = camera.look_at_jax(f32(eye), f32(target), f32(up))
+    jitted = jax.jit(camera.look_at_jax)(f32(eye), f32(target), f32(up))
+    vmapped = jax.vmap(camera.look_at_jax)(f32(eye), f32(target), f32(up))
+    for out in (batched, jitted, vmapped):
+        assert out.shape == (20, 4, 4) and out.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(out), ref, atol=2e-6)
+    # broadcasting over leading axes: many eyes, one target, the default z-up
+    grid = rng.normal(size=(2, 3, 3)) * 3
+    out = np.asarray(camera.look_at_jax(f32(grid), f32(target[0])))
+    ref = np.stack([camera.look_at(e, target[0]) for e in grid.reshape(-1, 3)]).reshape(2, 3, 4, 4)
+    np.testing.assert_allclose(out, ref, atol=2e-6)
+
+
+def test_spherical_pose_jax_equals_spherical_pose_poles_included(rng):
+    n = 40
+    az = rng.uniform(-2 * np.pi, 2 * np.pi, n)
+    el = rng.uniform(-np.pi / 2, np.pi / 2, n)
+    el[:4] = [np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-6, -np.pi / 2 + 1e-6]  # the poles and next to them
+    radius = rng.uniform(0.5, 3.0, n)
+    target = rng.normal(size=(n, 3))
+    ref = np.stack([camera.spherical_pose(a, e, r, t) for a, e, r, t in zip(az, el, radius, target)])
+    args = [jnp.asarray(a, jnp.float32) for a in (az, el, radius, target)]
+    for out in (camera.spherical_pose_jax(*args), jax.jit(camera.spherical_pose_jax)(*args),
+                jax.vmap(camera.spherical_pose_jax)(*args)):
+        assert out.shape == (n, 4, 4)
+        np.testing.assert_allclose(np.asarray(out), ref, atol=2e-6)
+        camera.check_pose(np.asarray(out))
+    # the documented pole convention: image up (-y) at the north pole is -(cos a, sin a, 0)
+    north = np.asarray(camera.spherical_pose_jax(0.3, np.pi / 2, 1.0))
+    np.testing.assert_allclose(-north[:3, 1], [-np.cos(0.3), -np.sin(0.3), 0.0], atol=1e-6)
+    # scalar radius and target against [B] angles
+    out = camera.spherical_pose_jax(args[0], args[1], 1.0)
+    ref = np.stack([camera.spherical_pose(a, e, 1.0) for a, e in zip(az, el)])
+    np.testing.assert_allclose(np.asarray(out), ref, atol=2e-6)
+
+
+def test_jax_pose_gradients_finite_at_and_near_the_poles():
+    def loss(angles):
+        c2w = camera.spherical_pose_jax(angles[..., 0], angles[..., 1], 2.0)
+        return jnp.sum(jnp.sin(3.0 * c2w))  # every entry of the pose matters
+
+    els = jnp.array([np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-4, -np.pi / 2 + 1e-4, 0.0], jnp.float32)
+    angles = jnp.stack([jnp.full_like(els, 0.4), els], axis=-1)
+    g = jax.grad(loss)(angles)
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+    # the closed form is smooth across the pole: central differences match the gradient there
+    x = np.array([0.4, np.pi / 2], np.float64)
+    f = lambda a: float(loss(jnp.asarray(a, jnp.float32)))  # noqa: E731
+    h = 1e-3
+    fd = [(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(2)]
+    np.testing.assert_allclose(np.asarray(jax.grad(loss)(jnp.asarray(x, jnp.float32))), fd, rtol=2e-2, atol=2e-3)
+
+    # look_at_jax: eye straight above the target with up = +z is parallel; traced, it falls back to a
+    # rotation with finite gradients, and near parallel the gradients are large but finite
+    def look(eye):
+        return jnp.sum(jnp.sin(3.0 * camera.look_at_jax(eye, jnp.zeros(3))))
+
+    for eye in ([0.0, 0.0, 2.0], [1e-6, 0.0, 2.0], [0.0, 0.0, -2.0]):
+        eye = jnp.asarray(eye, jnp.float32)
+        assert np.all(np.isfinite(np.asarray(jax.grad(look)(eye))))
+        pose = np.asarray(jax.jit(camera.look_at_jax)(eye, jnp.zeros(3)))
+        camera.check_pose(pose)
+        np.testing.assert_allclose(pose[:3, 2], -np.asarray(eye) / np.linalg.norm(eye), atol=1e-6)
+
+
+def test_look_at_jax_stays_orthonormal_when_nearly_parallel_in_float32(rng):
+    # a general up vector almost along the viewing direction: |forward x up| is far below float32's
+    # rounding of its terms, yet the pose stays a rotation and still looks at the target
+    up = rng.normal(size=(200, 3))
+    up /= np.linalg.norm(up, axis=-1, keepdims=True)
+    target = rng.normal(size=(200, 3))
+    eye = target - 1.7 * up + rng.normal(size=(200, 3)) * 10.0 ** rng.uniform(-7, -4, (200, 1))
+    pose = np.asarray(jax.jit(camera.look_at_jax)(*(jnp.asarray(a, jnp.float32) for a in (eye, target, up))))
+    camera.check_pose(pose, atol=1e-5)
+    d = target - eye
+    np.testing.assert_allclose(pose[:, :3, 2], d / np.linalg.norm(d, axis=-1, keepdims=True), atol=1e-6)
+    # traced eye == target cannot raise: a valid pose looking along +x, and a finite gradient
+    pose = np.asarray(jax.jit(lambda e: camera.look_at_jax(e, jnp.ones(3)))(jnp.ones(3)))
+    camera.check_pose(pose)
+    np.testing.assert_allclose(pose[:3, 2], [1.0, 0.0, 0.0])
+    for target in (jnp.ones(3), jnp.ones(3) + 1e-7):
+        g = jax.grad(lambda e: jnp.sum(jnp.sin(3.0 * camera.look_at_jax(e, target))))(jnp.ones(3))  # noqa: B023
+        assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_look_at_jax_raises_like_look_at_on_concrete_degenerate_inputs():
+    with pytest.raises(ValueError, match="coincide"):
+        camera.look_at_jax(jnp.ones(3), jnp.ones(3))
+    with pytest.raises(ValueError, match="parallel"):
+        camera.look_at_jax(jnp.array([[0.0, 0, 2], [1, 0, 0]]), jnp.zeros(3))
+    with pytest.raises(ValueError, match="eye"):
+        camera.look_at_jax(jnp.array([jnp.nan, 1, 1]))
+    with pytest.raises(ValueError, match="up"):
+        camera.look_at_jax(jnp.ones(3), up=jnp.ones(2))
+    with pytest.raises(ValueError, match="radius"):
+        camera.spherical_pose_jax(0.0, 0.0, -1.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# RGBD-GAN's camera pair sampler
+
+
+def _circular(a):
+    return np.angle(np.exp(1j * np.asarray(a, np.float64)))
+
+
+@pytest.mark.parametrize("mode", ["toward_center", "reflect"])
+@pytest.mark.parametrize("azimuth_range", [(-np.pi, np.pi), (-3.1415, 3.1415), (-np.pi / 3, np.pi / 3),
+                                           (0.2, 0.9)])
+def test_camera_pairs_stay_in_the_prior_and_within_the_deltas(mode, azimuth_range):
+    el_range = camera.RGBD_GAN_ELEVATION_RANGE
+    pair = camera.sample_camera_pair(jax.random.PRNGKey(3), 4000, azimuth_range=azimuth_range, mode=mode)
+    az1, el1, az2, el2 = (np.asarray(a, np.float64) for a in pair)
+    full = azimuth_range[1] - azimuth_range[0] > 6.28
+    lo, hi = azimuth_range
+    az_hi = lo + 2 * np.pi if full else hi
+    tol = 1e-6
+    for a in (az1, az2):
+        assert a.min() >= lo - tol and a.max() <= az_hi + tol
+    for e in (el1, el2):
+        assert e.min() >= el_range[0] - tol and e.max() <= el_range[1] + tol
+    # official bounds: 0.5 x min(half-width, 1 rad) per angle
+    az_bound = 0.5 * min(0.5 * (az_hi - lo), 1.0)
+    el_bound = 0.5 * min(el_range[1], 1.0)
+    d_az = _circular(az2 - az1) if full else az2 - az1
+    d_el = el2 - el1
+    assert np.abs(d_az).max() <= az_bound + tol and np.abs(d_el).max() <= el_bound + tol
+    # the deltas use their whole range, in both directions
+    assert np.abs(d_az).max() > 0.95 * az_bound and np.abs(d_el).max() > 0.95 * el_bound
+    assert (d_el > 0).any() and (d_el < 0).any()
+    if mode == "toward_center":  # never away from the centre of a limited range
+        centre = 0.5 * sum(el_range)
+        assert np.all(np.abs(el2 - centre) <= np.maximum(np.abs(el1 - centre), el_bound) + tol)
+        assert np.all((el2 - el1) * (el1 - centre) <= tol)
+
+
+@pytest.mark.parametrize("mode", ["toward_center", "reflect"])
+def test_camera_pairs_cover_the_prior(mode):
+    n = 20000
+    pair = camera.sample_camera_pair(jax.random.PRNGKey(0), n, mode=mode)
+    for a, (lo, hi) in zip(pair, [(-np.pi, np.pi), camera.RGBD_GAN_ELEVATION_RANGE] * 2):
+        counts, _ = np.histogram(np.asarray(a), bins=10, range=(lo, hi))
+        assert counts.sum() == n
+        assert counts.min() > 0.1 * n / 10  # every tenth of the range is visited, none is a spike
+        assert counts.max() < 2.0 * n / 10
+    # the first camera and (with reflection, or on the circle) the second are uniform: 5 sigma; towards
+    # the centre, the second elevation is denser in the middle of the range
+    uniform = [pair.azimuth1, pair.elevation1, pair.azimuth2] + ([pair.elevation2] if mode == "reflect" else [])
+    for a in uniform:
+        counts, _ = np.histogram(np.asarray(a), bins=10)
+        assert np.abs(counts - n / 10).max() < 5 * np.sqrt(n / 10)
+    if mode == "toward_center":
+        counts, _ = np.histogram(np.asarray(pair.elevation2), bins=10)
+        assert counts[4] + counts[5] > 2 * (counts[0] + counts[9])
+
+
+def test_camera_pairs_are_deterministic_given_the_key_and_jit():
+    sample = lambda k: camera.sample_camera_pair(k, 64, azimuth_range=(-1.0, 1.0))  # noqa: E731
+    a = sample(jax.random.PRNGKey(7))
+    b = jax.jit(sample)(jax.random.PRNGKey(7))
+    c = sample(jax.random.PRNGKey(8))
+    for x, y, z in zip(a, b, c):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        assert not np.allclose(np.asarray(x), np.asarray(z))
+    c2w1, c2w2 = a.poses()
+    assert c2w1.shape == (64, 4, 4)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(c2w1)[:, :3, 3], axis=-1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(c2w2), np.asarray(camera.spherical_pose_jax(a.azimuth2, a.elevation2, 1.0)))
+
+
+def test_camera_pair_bad_arguments_raise():
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="full circle"):
+        camera.sample_camera_pair(key, 4, azimuth_range=(-180.0, 180.0))
+    with pytest.raises(ValueError, match="elevation_range"):
+        camera.sample_camera_pair(key, 4, elevation_range=(-17.5, 17.5))
+    with pytest.raises(ValueError, match="mode"):
+        camera.sample_camera_pair(key, 4, mode="clip")
+    with pytest.raises(ValueError, match="delta_fraction"):
+        camera.sample_camera_pair(key, 4, delta_fraction=2.0)
+    with pytest.raises(ValueError, match="batch"):
+        camera.sample_camera_pair(key, 2.5)

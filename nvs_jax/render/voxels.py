@@ -149,12 +149,6 @@ def _lead(x, ndim: int):
     return jnp.reshape(x, (1,) * (ndim - 1) + x.shape[-1:])
 
 
-def _rigid(transform, points):
-    """Apply a [4, 4] rigid transform to points [N, 3]. (`camera.transform_points` adds a [3]
-    translation to [N, 3] points, which strict rank promotion rejects, so this spells it out.)"""
-    return points @ transform[:3, :3].T + transform[None, :3, 3]
-
-
 def _check_grid(grid) -> None:
     if not isinstance(grid, VoxelGrid):
         raise ValueError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
@@ -224,7 +218,7 @@ def lift(features, intrinsics, c2w, grid: VoxelGrid, *, near: float = 1e-2):
     geom = _geometry_dtype(dtype)
     centers = grid.centers(geom).reshape(-1, 3)
     w2c = camera.invert_pose(jnp.asarray(c2w, dtype=geom))
-    points = _rigid(w2c, centers)  # [R³, 3] camera frame
+    points = camera.transform_points(w2c, centers)  # [R³, 3] camera frame
     front = points[:, 2] > near
     # Voxels behind the camera are projected from a harmless stand-in point, so that neither the
     # value nor the gradient of the masked-out branch can become inf or NaN.
@@ -545,6 +539,6 @@ def transform_volume(volume, grid: VoxelGrid, new_from_old, *, out_grid: VoxelGr
     geom = _geometry_dtype(dtype)
     old_from_new = camera.invert_pose(jnp.asarray(new_from_old, dtype=geom))
     r = out_grid.resolution
-    points = _rigid(old_from_new, out_grid.centers(geom).reshape(-1, 3))
+    points = camera.transform_points(old_from_new, out_grid.centers(geom).reshape(-1, 3))
     values = trilinear_sample(volume, grid.world_to_index(points))
     return values.reshape(r, r, r, volume.shape[-1])

@@ -97,8 +97,8 @@ def _reproject(depth, k_tgt, k_src, src_from_tgt, self_from_tgt, near) -> _Repro
     # The placeholder depth 1 keeps every later step finite; those pixels are masked out below.
     d = jnp.where(has_surface, depth, 1.0)
     pts = camera.unproject_depth(d, k_tgt)  # [H, W, 3]
-    p_src = _transform(src_from_tgt, pts)
-    p_self = pts if self_from_tgt is None else _transform(self_from_tgt, pts)
+    p_src = camera.transform_points(src_from_tgt, pts)
+    p_self = pts if self_from_tgt is None else camera.transform_points(self_from_tgt, pts)
     z = p_src[..., 2]
     ok = has_surface & jnp.all(jnp.isfinite(p_src), axis=-1) & (z > near)
     # Replace every point we will not use by one on the optical axis before dividing by z.
@@ -119,14 +119,6 @@ def _reproject(depth, k_tgt, k_src, src_from_tgt, self_from_tgt, near) -> _Repro
         # that of z_src alone.
         z = jnp.where(self_ok, jax.lax.stop_gradient(d - z_self) + z_src, z_src)
     return _Reprojection(uv, z, ok)
-
-
-def _transform(t, pts):
-    """`camera.transform_points` (R p + t) for one [4, 4] transform and many points [..., 3], written as
-    a matrix product: its gradient with respect to the transform is then one contraction over the
-    points rather than a per-point [..., 3, 3] outer product that is summed afterwards."""
-    t = jnp.asarray(t, pts.dtype)
-    return jnp.matmul(pts, t[:3, :3].T) + jnp.reshape(t[:3, 3], (1,) * (pts.ndim - 1) + (3,))
 
 
 def _inside(uv, h: int, w: int):
@@ -201,7 +193,7 @@ def project_depth(depth, intrinsics, tgt_from_src):
     has_surface = jnp.isfinite(depth) & (depth > 0)
     d = jnp.where(has_surface, depth, 1.0)
     pts = camera.unproject_depth(d, jnp.asarray(intrinsics, depth.dtype))
-    z = _transform(jnp.asarray(tgt_from_src, depth.dtype), pts)[..., 2]
+    z = camera.transform_points(jnp.asarray(tgt_from_src, depth.dtype), pts)[..., 2]
     return jnp.where(has_surface, z, 0.0)
 
 
@@ -296,7 +288,7 @@ def rgbd_consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *,
     the inverse transformation the paper omits from Eq. 5 "for simplification" -- are added.
 
     Departures from the text of Eq. 5, on purpose: it writes squared L1 norms; nvs_jax uses the plain
-    L1 norm averaged over valid pixels (DESIGN.md), which keeps the loss scale independent of the
+    L1 norm averaged over valid pixels (docs/architecture.md), which keeps the loss scale independent of the
     image size and of how many pixels are valid.
 
     With ``occlusion_aware`` (Gordon et al. 2019, as RGBD-GAN uses it) a pixel is kept only where its
