@@ -288,7 +288,7 @@ def rgbd_consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *,
     the inverse transformation the paper omits from Eq. 5 "for simplification" -- are added.
 
     Departures from the text of Eq. 5, on purpose: it writes squared L1 norms; nvs_jax uses the plain
-    L1 norm averaged over valid pixels (docs/architecture.md), which keeps the loss scale independent of the
+    L1 norm averaged over valid pixels (the contract of this op), which keeps the loss scale independent of the
     image size and of how many pixels are valid.
 
     With ``occlusion_aware`` (Gordon et al. 2019, as RGBD-GAN uses it) a pixel is kept only where its
