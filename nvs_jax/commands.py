@@ -2,7 +2,7 @@
 
     nvs-jax train MODEL --data DIR --workdir W [--preset P] [key=value ...]
     nvs-jax evaluate MODEL --workdir W --data DIR [--split test] [--checkpoint best|latest|STEP]
-    nvs-jax render MODEL --workdir W --input IMAGE_OR_VIEW --path spiral|orbit|FILE --out OUT.gif
+    nvs-jax render MODEL --workdir W [--input IMAGE_OR_VIEW] --path spiral|orbit|FILE --out OUT.gif
     nvs-jax report RESULTS... --out report.md
 
 Errors a user can act on (unknown model, preset or config key; data of the wrong family; a work dir
@@ -315,8 +315,6 @@ def _input_view(args, stored_data: dict, image_size):
 
 
 def render_command(args) -> int:
-    import jax
-
     from nvs_jax import train
     from nvs_jax.data.dataset import read_json
 
@@ -336,10 +334,12 @@ def render_command(args) -> int:
         except ImportError:
             raise UsageError("writing .mp4 needs the imageio-ffmpeg package; write a .gif instead") from None
     spec, train_cfg, model_cfg, stored = train.load_run(args.workdir, args.model)
-    if "src_image" not in spec.inputs:
-        raise UsageError(f"render drives models conditioned on a source view; {spec.name!r} is not one yet")
     data = read_json(Path(args.workdir) / train.DATA_FILE)
     size = tuple(data["image_size"])
+    if "src_image" not in spec.inputs:
+        return _render_from_poses(args, spec, train_cfg, model_cfg, data, out)
+    if args.input is None:
+        raise UsageError(f"{spec.name!r} renders from one input view: give --input IMAGE or SPLIT:INDEX")
     image, k, c2w_src, med = _input_view(args, data, size)
     focus = args.focus or med or data.get("median_depth") or 2.0
     if Path(args.path).suffix in (".npy", ".json"):
@@ -359,6 +359,59 @@ def render_command(args) -> int:
                 "src_c2w": np.repeat(c2w_src[None], m, 0).astype(np.float32),
                 "tgt_c2w": c2w_tgt[idx], "tgt_from_src": tgt_from_src[idx], "index": idx.astype(np.int32)}
 
+    _write_video(args, out, _predict_frames(args, spec, train_cfg, model_cfg, batch_of, n, mesh, bs))
+    return 0
+
+
+def world_path(kind: str, frames: int, *, distance: float, elevation_deg: float) -> np.ndarray:
+    """``[frames, 4, 4]`` camera-to-world poses (OpenCV, z-up world) looking at the origin from
+    ``distance``: ``spiral`` (two turns over the northern hemisphere, `camera.spiral_path`) or
+    ``orbit`` (a turntable: one full azimuth turn at ``elevation_deg``)."""
+    from nvs_jax import camera
+
+    if distance <= 0 or not math.isfinite(distance):
+        raise UsageError(f"camera distance must be positive, got {distance}")
+    if kind == "spiral":
+        return camera.spiral_path(frames, radius=distance).astype(np.float32)
+    if kind == "orbit":
+        az = 2 * np.pi * np.arange(frames) / frames
+        el = np.deg2rad(elevation_deg)
+        return np.stack([camera.spherical_pose(a, el, distance) for a in az]).astype(np.float32)
+    raise UsageError(f"--path must be spiral, orbit or a file, got {kind!r}")
+
+
+def _render_from_poses(args, spec, train_cfg, model_cfg, data: dict, out: Path) -> int:
+    """A model that renders a camera alone (DeepVoxels' persistent grid, RGBD-GAN's latent): batches of
+    ``tgt_c2w`` [B, 4, 4] (OpenCV camera-to-world), ``intrinsics`` and ``seed`` (``--seed``, one latent
+    for the whole path) along a world camera path."""
+    from nvs_jax import train
+
+    if args.input is not None:
+        raise UsageError(f"{spec.name!r} renders from a camera path alone; drop --input")
+    if Path(args.path).suffix in (".npy", ".json"):
+        c2w = _read_path_file(Path(args.path))  # here: world camera-to-world poses
+    else:
+        distance = args.distance or data.get("camera_distance") or 1.0
+        c2w = world_path(args.path, args.frames, distance=distance, elevation_deg=args.elevation)
+    n = c2w.shape[0]
+    k = np.asarray(data["intrinsics"], np.float32)
+    mesh = train.make_mesh(0)
+    bs = train.eval_batch_size(train_cfg, mesh)
+
+    def batch_of(idx):
+        return {"tgt_c2w": c2w[idx], "intrinsics": np.repeat(k[None], idx.size, 0),
+                "seed": np.full(idx.size, args.seed, np.int32)}
+
+    _write_video(args, out, _predict_frames(args, spec, train_cfg, model_cfg, batch_of, n, mesh, bs))
+    return 0
+
+
+def _predict_frames(args, spec, train_cfg, model_cfg, batch_of, n: int, mesh, bs: int) -> np.ndarray:
+    """[n, H, W, 3] uint8: the model's prediction for each batch of the path (only its inputs reach it)."""
+    import jax
+
+    from nvs_jax import train
+
     which = args.checkpoint if args.checkpoint in ("best", "latest") else _int_arg(args.checkpoint, "--checkpoint")
     state = train.restore_state(spec, train_cfg, model_cfg, args.workdir, batch_of(np.zeros(bs, np.int64)), mesh,
                                 which)
@@ -371,7 +424,10 @@ def render_command(args) -> int:
             pred = predict(state, train.put_batch(batch_of(idx), mesh))
             frames.append(np.asarray(jax.device_get(pred["image"]))[:count])
             bar.update(count)
-    video = to_uint8(np.concatenate(frames))
+    return to_uint8(np.concatenate(frames))
+
+
+def _write_video(args, out: Path, video: np.ndarray) -> None:
     import imageio.v3 as iio
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -379,8 +435,7 @@ def render_command(args) -> int:
         atomic_write_bytes(out, iio.imwrite("<bytes>", video, extension=".gif", duration=1000.0 / args.fps, loop=0))
     else:
         iio.imwrite(out, video, fps=args.fps)
-    print(f"wrote {n} frames to {out}")
-    return 0
+    print(f"wrote {video.shape[0]} frames to {out}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -545,10 +600,12 @@ def register(subparsers) -> None:
     r = subparsers.add_parser("render", help="animate a camera path from one input view (GIF or MP4)")
     r.add_argument("model")
     r.add_argument("--workdir", required=True)
-    r.add_argument("--input", required=True, help="an image file, or SPLIT:INDEX of a frame of --data")
+    r.add_argument("--input", default=None, help="an image file, or SPLIT:INDEX of a frame of --data (models "
+                   "conditioned on one view; models that render a camera alone take none)")
     r.add_argument("--data", default=None, help="dataset directory (for --input SPLIT:INDEX)")
     r.add_argument("--path", default="spiral", help="spiral, orbit, or a .npy/.json file of [N, 4, 4] "
-                   "tgt_from_src transforms (OpenCV)")
+                   "transforms (OpenCV): tgt_from_src for view-conditioned models, world camera-to-world "
+                   "poses for models that render a camera alone")
     r.add_argument("--out", required=True, help="OUT.gif or OUT.mp4 (mp4 needs imageio-ffmpeg)")
     r.add_argument("--frames", type=int, default=30)
     r.add_argument("--fps", type=float, default=10.0)
@@ -556,6 +613,10 @@ def register(subparsers) -> None:
     r.add_argument("--max-angle", type=float, default=15.0, help="orbit half-angle in degrees")
     r.add_argument("--focus", type=float, default=None,
                    help="distance of the point the camera looks at (default: the median depth)")
+    r.add_argument("--distance", type=float, default=None,
+                   help="camera-alone models: distance of the path from the origin (default: the training cameras')")
+    r.add_argument("--elevation", type=float, default=0.0, help="camera-alone models: orbit elevation in degrees")
+    r.add_argument("--seed", type=int, default=0, help="camera-alone generative models: which latent to render")
     r.add_argument("--checkpoint", default="best")
     r.set_defaults(func=_guarded(render_command))
 

@@ -324,3 +324,29 @@ def test_train_help_lists_the_models_and_the_config_keys(tmp_path):
     cfg = json.loads(shown)
     assert cfg["model_config"]["gamma"] == 2.0 and "points_per_pixel" in cfg["model_config"]
     assert "batch_size" in cfg["train"]
+
+
+def test_render_drives_a_model_that_renders_a_camera_alone(tmp_path, toy_reference):
+    """The toy model's inputs hold no source view: render builds camera batches along a world path."""
+    work, _ = toy_reference
+    gif = tmp_path / "toy.gif"
+    code, out, err = _run(["render", "toy", "--workdir", str(work), "--path", "orbit", "--frames", "3",
+                           "--out", str(gif)])
+    assert code == 0, err
+    import imageio.v3 as iio
+
+    frames = iio.imread(gif, index=None)  # identical frames: the GIF writer merges them into one
+    assert frames.shape[1:3] == (toy_model.SIZE, toy_model.SIZE) and "wrote 3 frames" in out
+    state = train.restore_state(toy_model.SPEC, *toy_config(num_devices=1), work,
+                                train.eval_batch(toy_model.SPEC, toy_config()[1], toy_model.frames(), np.arange(2)),
+                                train.make_mesh(1), "best")
+    colour = np.round(np.clip(np.asarray(state.params["w_ema"]), 0, 1) * 255)
+    np.testing.assert_allclose(frames[0, 0, 0, :3], colour, atol=3)  # GIF palette quantisation
+    code, _, err = _run(["render", "toy", "--workdir", str(work), "--input", "test:0", "--out", str(gif)])
+    _one_line_error(code, err, "renders from a camera path alone; drop --input")
+    poses = __import__("nvs_jax.commands", fromlist=["world_path"]).world_path("orbit", 4, distance=2.0,
+                                                                               elevation_deg=10.0)
+    np.testing.assert_allclose(np.linalg.norm(poses[:, :3, 3], axis=-1), 2.0, rtol=1e-6)
+    for c2w in poses:  # every camera looks at the origin: its optical axis passes through it
+        to_origin = -c2w[:3, 3] / np.linalg.norm(c2w[:3, 3])
+        np.testing.assert_allclose(c2w[:3, 2], to_origin, atol=1e-6)

@@ -99,7 +99,9 @@ def write_data_record(workdir: Path, ds: Dataset, data_path) -> None:
            "split": ds.meta.get("split"), "items": len(ds), "image_size": list(ds.image_size),
            "intrinsics": np.asarray(ds.intrinsics[0], np.float64).tolist(),
            "median_depth": (float(np.median(ds.depths[ds.depths > 0]))
-                            if ds.depths is not None and np.any(ds.depths > 0) else None)}
+                            if ds.depths is not None and np.any(ds.depths > 0) else None),
+           # how far the training cameras are from the world origin (pose-driven renders orbit at it)
+           "camera_distance": float(np.median(np.linalg.norm(np.asarray(ds.c2w)[:, :3, 3], axis=-1)))}
     if jax.process_index() == 0:
         atomic_write_bytes(workdir / DATA_FILE, (json.dumps(rec, indent=1) + "\n").encode())
 
