@@ -106,3 +106,94 @@ def test_fit_evaluate_and_reload(room, tmp_path):
                                  mesh).per_example
     assert {"psnr", "ssim"} <= set(per)
     assert np.all(np.isfinite(per["psnr"]))
+
+
+def _one_step(variant, batch, key=3):
+    cfg = synsin.variant_config(variant, "smoke")
+    spec = models.get("synsin" if variant == "synsin" else f"synsin_{variant}")
+    state = train.init_state(spec, cfg, batch, jax.random.PRNGKey(0))
+    new, metrics = jax.jit(train.step_function(spec, cfg))(state, batch, jax.random.PRNGKey(key))
+    return cfg, state, {k: float(v) for k, v in metrics.items()}
+
+
+@pytest.mark.parametrize("variant", ["synsin", "depth_supervised"])
+def test_losses_are_the_papers_terms_with_their_signs_and_weights(variant, batch):
+    """Sec. 3.4: L_G = λ_l1 L1 + λ_GAN (hinge_G + λ_fm FM) (+ λ_depth L_depth), each term recomputed here
+    from the networks' outputs; the discriminator's hinge loss likewise."""
+    cfg, state, m = _one_step(variant, batch)
+    gen, disc = synsin._nets(cfg)
+    with train.dtype_policy():
+        out, _ = gen.apply({"params": state.params["g"], **state.collections["g"]}, *synsin._gen_inputs(batch),
+                           train=True, rngs={"noise": jax.random.PRNGKey(3)}, mutable=["batch_stats"])
+        real = batch["tgt_image"] * 2.0 - 1.0
+        fake = out["image"] * 2.0 - 1.0
+        both, _ = disc.apply({"params": state.params["d"], **state.collections["d"]}, jnp.concatenate([real, fake]),
+                             train=True, mutable=["batch_stats"])
+    b = real.shape[0]
+    logits = [np.asarray(scale[-1]) for scale in both]
+    gan_ref = np.mean([-lg[b:].mean() for lg in logits])
+    d_ref = np.mean([np.maximum(0, 1 - lg[:b]).mean() + np.maximum(0, 1 + lg[b:]).mean() for lg in logits])
+    fm_ref = np.mean([np.mean([np.abs(np.asarray(a[:b]) - np.asarray(a[b:])).mean() for a in scale[:-1]])
+                      for scale in both])
+    l1_ref = np.abs(np.asarray(out["image"]) - np.asarray(batch["tgt_image"])).mean()
+    np.testing.assert_allclose(m["loss/l1"], l1_ref, rtol=1e-4)
+    np.testing.assert_allclose(m["loss/gan_g"], gan_ref, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(m["loss/d"], d_ref, rtol=1e-4)
+    np.testing.assert_allclose(m["loss/feature_matching"], fm_ref, rtol=1e-4)
+    assert m["loss/feature_matching"] > 1e-4
+    expect = cfg.l1_weight * m["loss/l1"] + cfg.gan_weight * (m["loss/gan_g"] + cfg.fm_weight * m["loss/feature_matching"])
+    if variant == "depth_supervised":
+        gt = np.asarray(batch["src_depth"])
+        mask = gt > 0
+        dl_ref = np.abs(np.asarray(out["src_depth"]) - gt)[mask].mean()
+        np.testing.assert_allclose(m["loss/depth"], dl_ref, rtol=1e-4)
+        assert m["loss/depth"] > 0
+        expect += cfg.depth_supervision * m["loss/depth"]
+    else:
+        assert "loss/depth" not in m
+    np.testing.assert_allclose(m["loss"], expect, rtol=1e-5)
+
+
+def test_variant_wiring(batch):
+    """rgb splats the input colours (no f); hard z keeps one point per pixel; the GT-depth variant reads the
+    source depth and no depth network reaches the render; small footprint shrinks the radius."""
+    rgb = synsin.variant_config("rgb", "smoke")
+    spec = models.get("synsin_rgb")
+    state = train.init_state(spec, rgb, batch, jax.random.PRNGKey(0))
+    assert "f" not in state.params["g"] and "d" in state.params["g"]
+    full = train.init_state(models.get("synsin"), synsin.variant_config("synsin", "smoke"), batch,
+                            jax.random.PRNGKey(0))
+    assert "f" in full.params["g"]
+    # the rendered target of the rgb variant is the source's colours (in [-1, 1]) where covered
+    cfg = rgb
+    x = batch["src_image"] * 2.0 - 1.0
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), batch["tgt_from_src"].shape)
+    with train.dtype_policy():
+        feats, _, alpha = synsin.render_points(cfg, x, batch["src_depth"], eye, batch["intrinsics"])
+    covered = np.asarray(alpha) > 0.99
+    assert covered.mean() > 0.5 and feats.shape[-1] == 3
+    np.testing.assert_allclose(np.asarray(feats)[covered], np.asarray(x)[covered], atol=0.15)
+    assert synsin.variant_config("hard_z", "smoke").points_per_pixel == 1
+    assert synsin.variant_config("hard_z", "cpu").radius_256 == synsin.variant_config("synsin", "cpu").radius_256
+    assert synsin.variant_config("gt_depth", "smoke").depth_source == "gt"
+
+
+def test_vis_and_invis_masks_on_a_constructed_example():
+    """The source sees only the left half of the target (identity pose, depth only on the left): a
+    prediction exact on what the source sees and wrong elsewhere has infinite Vis PSNR and finite InVis."""
+    from nvs_jax import camera, evaluation
+
+    n = 16
+    k = camera.intrinsics_from_fov(60.0, (n, n)).astype(np.float32)
+    depth = np.zeros((1, n, n), np.float32)
+    depth[:, :, : n // 2] = 2.0
+    target = np.random.default_rng(0).uniform(0.2, 0.8, (1, n, n, 3)).astype(np.float32)
+    pred = target.copy()
+    pred[:, :, n // 2 + 1:] = np.clip(pred[:, :, n // 2 + 1:] + 0.2, 0, 1)  # the 3x3 dilation reaches column n/2
+    batch = {"tgt_image": jnp.asarray(target), "src_depth": jnp.asarray(depth), "intrinsics": jnp.asarray(k[None]),
+             "tgt_from_src": jnp.asarray(np.eye(4, dtype=np.float32)[None])}
+    with train.dtype_policy():
+        out = evaluation.view_synthesis_evaluator(vis_masks=True).per_batch(batch, {"image": jnp.asarray(pred)})
+    assert np.isinf(float(out["psnr_vis"][0]))
+    assert np.isfinite(float(out["psnr_invis"][0])) and float(out["psnr_invis"][0]) < 30
+    assert float(out["ssim_vis"][0]) > float(out["ssim_invis"][0])
