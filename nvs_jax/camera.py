@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nvs_jax.checks import check_last as _check_last
+
 __all__ = [
     "check_image_size",
     "check_intrinsics",
@@ -114,12 +116,6 @@ def check_pose(pose, name: str = "c2w", *, atol: float = 1e-4) -> None:
         raise ValueError(f"{name}'s rotation has determinant -1 (a reflection, not a camera)")
     if not np.allclose(p[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=atol):
         raise ValueError(f"{name} must have last row [0, 0, 0, 1], got {p[..., 3, :].tolist()}")
-
-
-def _check_last(x, size: int, name: str) -> None:
-    shape = np.shape(x)
-    if len(shape) < 1 or shape[-1] != size:
-        raise ValueError(f"{name} must have shape [..., {size}], got {shape}")
 
 
 def check_image_size(image_size) -> tuple[int, int]:

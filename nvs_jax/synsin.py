@@ -41,7 +41,7 @@ import optax
 
 from nvs_jax import camera, evaluation, losses, models, train
 from nvs_jax.nets import vgg
-from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, UNet3D, resample
+from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, resample
 from nvs_jax.render import voxels
 from nvs_jax.render.splat import splat_points
 
@@ -201,7 +201,7 @@ class SynSinGenerator(nn.Module):
         if c.renderer == "points":
             rendered, tgt_depth, alpha = render_points(c, feats, depth, tgt_from_src, intrinsics)
         else:
-            occlusion = UNet3D(c.occlusion_features, 1, name="occlusion")  # 3D occlusion net (appendix C)
+            occlusion = UNet(c.occlusion_features, 1, dim=3, name="occlusion")  # 3D occlusion net (appendix C)
             rendered, tgt_depth, alpha = render_voxels(c, feats, tgt_from_src, intrinsics,
                                                        lambda fr: occlusion(fr, train=train)[..., 0])
         out = self._g(rendered, train)

@@ -46,7 +46,7 @@ def test_noise_batchnorm_is_plain_bn_at_evaluation_and_noisy_in_training():
 def test_unets_and_discriminator_shapes():
     _, y = _init_apply(blocks.UNet((4, 8, 8), 2), jnp.ones((1, 16, 24, 3)))
     assert y.shape == (1, 16, 24, 2)
-    _, y = _init_apply(blocks.UNet3D((4, 8), 1), jnp.ones((1, 8, 8, 8, 3)))
+    _, y = _init_apply(blocks.UNet((4, 8), 1, dim=3), jnp.ones((1, 8, 8, 8, 3)))
     assert y.shape == (1, 8, 8, 8, 1)
     _, outs = _init_apply(blocks.MultiscaleDiscriminator(4, 2, 2), jnp.ones((2, 32, 32, 3)))
     assert len(outs) == 2 and all(len(o) == 4 for o in outs)

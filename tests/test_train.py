@@ -132,6 +132,22 @@ def test_pose_code_is_the_row_major_rt_of_tgt_from_src():
 # Exact resumption after SIGKILL
 
 
+def kill_after_checkpoint(cmd, env, ckdir: Path, step: int) -> int:
+    """Run ``cmd``, SIGKILL it as soon as a checkpoint of ``step`` or later exists in ``ckdir``; return
+    the latest checkpointed step."""
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        done = [int(p.name) for p in ckdir.glob("*") if p.name.isdigit()] if ckdir.exists() else []
+        if any(s >= step for s in done):
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    return max(int(p.name) for p in ckdir.glob("*") if p.name.isdigit())
+
+
 def _cli(*args):
     return [sys.executable, "-m", "nvs_jax.cli", *args]
 
@@ -159,18 +175,7 @@ def test_resume_after_sigkill_gives_the_uninterrupted_parameters(tmp_path, refer
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla_cache"),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}
     work = tmp_path / "killed"
-    proc = subprocess.Popen(_cli(*argv), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ckdir = work / "checkpoints"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        done = [int(p.name) for p in ckdir.glob("*") if p.name.isdigit()] if ckdir.exists() else []
-        if any(s >= STEPS // 2 for s in done):
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.005)
-    proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
-    killed_at = max(int(p.name) for p in ckdir.glob("*") if p.name.isdigit())
+    killed_at = kill_after_checkpoint(_cli(*argv), env, work / "checkpoints", STEPS // 2)
     assert STEPS // 2 <= killed_at < STEPS
 
     res = subprocess.run(_cli(*argv), env=env, capture_output=True, text=True, timeout=300)

@@ -1,5 +1,5 @@
 """Shared flax blocks: spectrally normalised convolutions, batch norm with injected noise, BigGAN-style
-ResNet blocks (up / down / identity), a 2D U-Net, a small 3D U-Net and multi-scale patch discriminators.
+ResNet blocks (up / down / identity), a U-Net on images or volumes and multi-scale patch discriminators.
 
 Every module takes images ``[B, H, W, C]`` (volumes ``[B, D, H, W, C]``) and a keyword-only ``train``
 flag. Batch statistics and spectral-norm power-iteration vectors live in the ``batch_stats`` collection
@@ -14,7 +14,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Conv", "NoiseBatchNorm", "ResBlock", "ResNetStack", "UNet", "UNet3D", "PatchDiscriminator",
+from nvs_jax.nets.conv3d import Conv3D
+
+__all__ = ["Conv", "NoiseBatchNorm", "ResBlock", "ResNetStack", "UNet", "PatchDiscriminator",
            "MultiscaleDiscriminator", "resample"]
 
 
@@ -118,15 +120,26 @@ class ResNetStack(nn.Module):
 
 
 class UNet(nn.Module):
-    """The pix2pix-style U-Net of SynSin's depth regressor (appendix, Fig. 17).
+    """The pix2pix-style U-Net of SynSin's depth regressor (appendix, Fig. 17), on images (``dim=2``,
+    ``[B, H, W, C]``) or volumes (``dim=3``, ``[B, D, H, W, C]``: SynSin's appendix Fig. 20 and the voxel
+    baselines' occlusion network).
 
-    Encoder blocks: LeakyReLU(0.2), 4x4 stride-2 conv, BN. Decoder blocks: ReLU, bilinear x2, 3x3 conv,
-    BN (none after the last), with skip connections. H and W must be divisible by 2**len(features).
-    Output [B, H, W, out_features] without activation.
+    Encoder blocks: LeakyReLU(0.2), 4^dim stride-2 conv, BN. Decoder blocks: ReLU, (bi/tri)linear x2,
+    3^dim conv, BN (none after the last), with skip connections. The spatial sizes must be divisible by
+    2**len(features). Output ``out_features`` channels without activation. 3D convolutions are
+    `nvs_jax.nets.conv3d.Conv3D` (depth-stacked 2D convolutions on CPU, XLA's 3D conv elsewhere).
     """
 
     features: Sequence[int]
     out_features: int
+    dim: int = 2
+
+    def _conv(self, f: int, k: int, stride: int = 1):
+        if self.dim == 2:
+            return nn.Conv(f, (k, k), strides=stride, padding="SAME")
+        if self.dim == 3:
+            return Conv3D(f, (k, k, k), strides=stride, padding="SAME")
+        raise ValueError(f"dim must be 2 or 3, got {self.dim}")
 
     @nn.compact
     def __call__(self, x, *, train: bool):
@@ -135,7 +148,7 @@ class UNet(nn.Module):
         for i, f in enumerate(self.features):
             if i > 0:
                 h = nn.leaky_relu(h, 0.2)
-            h = nn.Conv(f, (4, 4), strides=2, padding="SAME")(h)
+            h = self._conv(f, 4, 2)(h)
             if i > 0:
                 h = nn.BatchNorm(use_running_average=not train, momentum=0.9)(h)
             skips.append(h)
@@ -143,39 +156,12 @@ class UNet(nn.Module):
         outs = list(reversed(self.features[:-1])) + [self.out_features]
         for i, f in enumerate(outs):
             h = nn.relu(h)
-            h = resample(h, "up")
-            h = nn.Conv(f, (3, 3), padding="SAME")(h)
-            if i < len(outs) - 1:
-                h = nn.BatchNorm(use_running_average=not train, momentum=0.9)(h)
-                h = jnp.concatenate([h, skips.pop()], axis=-1)
-        return h
-
-
-class UNet3D(nn.Module):
-    """A small 3D U-Net over ``[B, D, H, W, C]`` (SynSin appendix Fig. 20, DeepVoxels' occlusion network):
-    stride-2 4x4x4 convs down, trilinear x2 + 3x3x3 convs up with skips. Output ``out_features`` channels."""
-
-    features: Sequence[int]
-    out_features: int
-
-    @nn.compact
-    def __call__(self, x, *, train: bool):
-        skips = []
-        h = x
-        for i, f in enumerate(self.features):
-            if i > 0:
-                h = nn.leaky_relu(h, 0.2)
-            h = nn.Conv(f, (4, 4, 4), strides=2, padding="SAME")(h)
-            if i > 0:
-                h = nn.BatchNorm(use_running_average=not train, momentum=0.9)(h)
-            skips.append(h)
-        skips.pop()
-        outs = list(reversed(self.features[:-1])) + [self.out_features]
-        for i, f in enumerate(outs):
-            h = nn.relu(h)
-            b, d, hh, ww, c = h.shape
-            h = jax.image.resize(h, (b, 2 * d, 2 * hh, 2 * ww, c), "trilinear")
-            h = nn.Conv(f, (3, 3, 3), padding="SAME")(h)
+            if self.dim == 2:
+                h = resample(h, "up")
+            else:
+                b, d, hh, ww, c = h.shape
+                h = jax.image.resize(h, (b, 2 * d, 2 * hh, 2 * ww, c), "trilinear")
+            h = self._conv(f, 3)(h)
             if i < len(outs) - 1:
                 h = nn.BatchNorm(use_running_average=not train, momentum=0.9)(h)
                 h = jnp.concatenate([h, skips.pop()], axis=-1)

@@ -19,20 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nvs_jax.checks import check_last as _check_last
+from nvs_jax.checks import float_dtype as _float_dtype
+
 __all__ = ["bilinear_sample", "trilinear_sample"]
-
-
-def _float_dtype(x, name: str):
-    dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
-    if not jnp.issubdtype(dtype, jnp.floating):
-        raise ValueError(f"{name} must be a floating-point array, got dtype {dtype}")
-    return dtype
-
-
-def _check_last(x, size: int, name: str) -> None:
-    shape = np.shape(x)
-    if len(shape) < 1 or shape[-1] != size:
-        raise ValueError(f"{name} must have shape [..., {size}], got {shape}")
 
 
 def _wider(a, b):

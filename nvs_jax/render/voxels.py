@@ -40,7 +40,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera
-from nvs_jax.render.sampling import _check_last, _float_dtype, bilinear_sample, trilinear_sample
+from nvs_jax.checks import check_last as _check_last
+from nvs_jax.checks import float_dtype as _float_dtype
+from nvs_jax.checks import positive_int as _check_positive_int
+from nvs_jax.render.sampling import bilinear_sample, trilinear_sample
 
 __all__ = [
     "VoxelGrid",
@@ -172,12 +175,6 @@ def _check_near_far(near, far) -> None:
     n, f = float(near), float(far)
     if not (np.isfinite(n) and np.isfinite(f) and 0.0 < n < f):
         raise ValueError(f"near and far must satisfy 0 < near < far (finite), got near={near}, far={far}")
-
-
-def _check_positive_int(x, name: str) -> int:
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x < 1:
-        raise ValueError(f"{name} must be a positive int, got {x!r}")
-    return int(x)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera
+from nvs_jax.checks import check_ndim as _check_ndim
 from nvs_jax.render.sampling import _wider, bilinear_sample
 
 __all__ = [
@@ -51,16 +52,6 @@ __all__ = [
 
 # --------------------------------------------------------------------------------------------------
 # Validation (shapes always; values only where `nvs_jax.camera` checks them on concrete arrays)
-
-
-def _check_ndim(x, ndim: int, name: str, letters: str) -> tuple[int, ...]:
-    shape = np.shape(x)
-    if len(shape) != ndim:
-        raise ValueError(f"{name} must have shape [{letters}], got {shape}")
-    dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
-    if not jnp.issubdtype(dtype, jnp.floating):
-        raise ValueError(f"{name} must be a floating-point array, got dtype {dtype}")
-    return shape
 
 
 def _check_transform(t, name: str) -> None:
