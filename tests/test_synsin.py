@@ -158,12 +158,12 @@ def test_variant_wiring(batch):
     """rgb splats the input colours (no f); hard z keeps one point per pixel; the GT-depth variant reads the
     source depth and no depth network reaches the render; small footprint shrinks the radius."""
     rgb = synsin.variant_config("rgb", "smoke")
-    spec = models.get("synsin_rgb")
-    state = train.init_state(spec, rgb, batch, jax.random.PRNGKey(0))
+    def shapes(name, cfg):  # the parameter tree without computing (or compiling) anything
+        return jax.eval_shape(lambda b, k: train.init_state(models.get(name), cfg, b, k), batch, jax.random.PRNGKey(0))
+
+    state = shapes("synsin_rgb", rgb)
     assert "f" not in state.params["g"] and "d" in state.params["g"]
-    full = train.init_state(models.get("synsin"), synsin.variant_config("synsin", "smoke"), batch,
-                            jax.random.PRNGKey(0))
-    assert "f" in full.params["g"]
+    assert "f" in shapes("synsin", synsin.variant_config("synsin", "smoke")).params["g"]
     # the rendered target of the rgb variant is the source's colours (in [-1, 1]) where covered
     cfg = rgb
     x = batch["src_image"] * 2.0 - 1.0

@@ -94,16 +94,17 @@ SCHEDULES: dict[str, dict[str, dict[str, Any]]] = {
     },
     # DeepVoxels and its baselines: one model per scene, batch 1 (the official code), 512² in the paper.
     "object": {
-        "smoke": dict(steps=3, batch_size=1, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
+        # image_size fixed per preset: DeepVoxels renders from a pose alone, so its nets are built for one size.
+        "smoke": dict(steps=3, batch_size=1, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
                       eval_batches=2, keep=2),
-        "cpu": dict(steps=2000, batch_size=1, log_every=50, image_every=500, ckpt_every=500, eval_every=500,
-                    eval_batches=8),
+        "cpu": dict(steps=2000, batch_size=1, image_size=64, log_every=50, image_every=500, ckpt_every=500,
+                    eval_every=500, eval_batches=8),
         "paper": dict(steps=190000, batch_size=1, image_size=512, log_every=100, image_every=5000,
                       ckpt_every=5000, eval_every=5000, eval_batches=16),
     },
     # RGBD-GAN: unconditional generation of one category; the paper trains 128² at batch 32.
     "category": {
-        "smoke": dict(steps=3, batch_size=4, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
+        "smoke": dict(steps=3, batch_size=4, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
                       eval_batches=1, keep=2),
         "cpu": dict(steps=3000, batch_size=16, image_size=32, log_every=50, image_every=500, ckpt_every=500,
                     eval_every=500, eval_batches=4),

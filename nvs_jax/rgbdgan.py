@@ -1,0 +1,543 @@
+"""RGBD-GAN (Noguchi & Harada, ICLR 2020): unconditional, camera-conditioned RGBD generation.
+
+A generator G(z, c) renders an RGB image and a depth map of the object z seen from camera c; a
+discriminator sees the RGB only (Sec. 2.2.3). Besides the GAN loss, G is trained so that two RGBD
+views of one z at two cameras agree when one is warped into the other (the 3D consistency loss,
+Eq. 5), and so that depth stays above a floor (Eq. 6). Nothing tells G what depth is: the depth
+emerges because only a consistent RGBD pair satisfies Eq. 5 across camera changes.
+
+Reading order, as in Fig. 3 of the paper:
+
+1. the camera prior (`nvs_jax.camera.sample_camera_pair`): azimuth over the full circle for cars,
+   elevation ±17.5°, distance 1, looking at the origin (Sec. 3.1 / 3.2); pairs share z;
+2. the generators: `PGGANGenerator` (Sec. 3.1, "PGGAN": [z, 10 θ] -> 4x4, nearest ×2 + convs per
+   level) and `StyleSynthesis` + `StyleMapping` (Sec. 3.1, "StyleGAN": a mapping net, AdaIN, the
+   camera entering only the 4² and 8² styles through an MLP on [w, 16 θ]); both end in `RGBDHead`
+   (linear RGB, depth = 1 / (softplus(h) + 1e-4), initialised to 1);
+3. the discriminator (`nvs_jax.nets.style.ResNetDiscriminator`, on RGB only, no normalisation);
+4. the losses in `train_step`: non-saturating GAN (Sec. 2.2.3), R1 on reals, and after a warm-up
+   L_G += λ_3D (L_3D + λ_d mean(relu(d_min - d)²)) (Eq. 5, 6, 7).
+
+Where the paper and the official code (nogu-atsu/RGBD-GAN, Chainer) differ, the code is the recipe:
+
+* Eq. 5 writes squared norms; the code uses the L1 norm (``LossFuncRotate``, ``norm="l1"``), with
+  the depth term weighted by λ_geo (``lambda_geometric``: 1 for PGGAN, 2 for StyleGAN) and both
+  directions of the warp summed. The code averages over *all* pixels with the invalid ones (out of
+  the image, or occluded once occlusion-aware) counted as 0, so the loss shrinks with the valid
+  share; `consistency_loss` does the same (from `nvs_jax.render.warp.rgbd_consistency_terms`, whose
+  own mean runs over the valid pixels only) so that λ_3D keeps the official scale.
+* Eq. 6 sums over pixels; the code takes the mean over pixels and batch (``F.mean(F.relu(d_min -
+  d) ** 2)``), as here.
+* The 3D loss and the depth floor start at iteration 2,000 (``start_rotation``), the occlusion
+  masking at 2,000 too (``start_occlusion_aware``), out of 300k at 128²; here both switch on at the
+  training fraction ``warmup`` (0.1 on the cpu preset: 300 of 3,000 steps, long enough for G to draw
+  a car-like blob before its depth is asked to be consistent).
+* R1: 1.0 × the batch mean of ‖∇D(x)‖² (no ½), `nvs_jax.losses.r1_penalty`.
+* Optimisers: Adam β = (0, 0.999); G 1e-3, D 3e-3; the mapping network and the camera MLP 1e-5;
+  the official code clips every gradient norm at 5 (here ``optax.clip_by_global_norm(5)`` per
+  network).
+* Camera code θ: the official code feeds [cos, sin] of its three rotation angles and the three
+  translations (9 numbers, five of them constant for cars); here θ = (cos el, sin el, cos az,
+  sin az) -- the same information without the constants.
+* The StyleGAN car config sets ``focal_loss_gamma: 1`` (G's loss softplus(-y) σ(-y)); this module
+  uses the plain non-saturating loss for both generators.
+
+Official bugs not reproduced: the warp sampler's horizontal bilinear taps both use u0 (so sampling
+truncates columns and passes no horizontal gradient) -- `nvs_jax.render.warp` samples correctly; the
+DeepVoxels generator's frustum row index is a true division (``tmp / W``); the
+``lambda_loss_rotatec`` typo that fixes λ_3D at 0.3 for the DeepVoxels generator; ``EqualizedConv3d``
+scaling its weights with ksize² Cin (`nvs_jax.nets.style.EqualizedConv` uses the 3D fan-in). (The
+last two concern the DeepVoxels-based generator, which is not implemented here.)
+
+Other choices: the StyleGAN-like generator's per-pixel noise is drawn per example from a key that
+both views of a pair share (the official code draws it independently), so the 3D loss compares the
+same object; predict draws z and noise from ``fold_in(key(0), seed)``, so one seed is one object at
+every camera. Images are in [-1, 1] inside the model (the data's [0, 1] is mapped on entry), and
+predict maps back to [0, 1].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from nvs_jax import camera, evaluation, losses, metrics, models, train
+from nvs_jax.nets import style
+from nvs_jax.render import warp
+
+__all__ = ["RGBDGANConfig", "PGGANGenerator", "StyleMapping", "StyleSynthesis", "RGBDHead", "camera_code",
+           "angles_from_c2w", "generate", "sample_cameras", "consistency_loss", "depth_floor", "batch", "init",
+           "optimizers", "train_step", "predict", "evaluator", "variant_config", "VARIANTS", "INPUTS"]
+
+DEPTH_BIAS = math.log(math.e - 1.0)  # softplus⁻¹(1): with a zero weight the depth head starts at 1 / (1 + 1e-4)
+DEPTH_EPS = 1e-4
+INPUTS = ("tgt_c2w", "seed")
+
+
+@dataclasses.dataclass(frozen=True)
+class RGBDGANConfig:
+    """Hyperparameters of RGBD-GAN (defaults: the paper's 128² car recipe from the official configs).
+
+    generator: ``"pggan"`` or ``"stylegan"``. widths: G's channels at 4², 8², ... (one per level, the
+    last level is ``image_size``). d_widths: D's from-RGB width then one width per residual block (the
+    last block must leave 4² for the conv head). use_3d: train with the 3D loss and the depth floor.
+    lambda_geo: weight of the depth term inside L_3D (0 = the generator's default: 1 PGGAN, 2 StyleGAN).
+    """
+
+    generator: str = "stylegan"
+    use_3d: bool = True
+    image_size: int = 128
+    z_dim: int = 256
+    widths: Sequence[int] = (256, 256, 256, 256, 128, 64)
+    d_widths: Sequence[int] = (64, 128, 256, 256, 256, 256)
+    mapping_layers: int = 8
+    mapping_width: int = 256
+    lr_g: float = 1e-3
+    lr_d: float = 3e-3
+    lr_mapping: float = 1e-5
+    beta1: float = 0.0
+    beta2: float = 0.999
+    clip_norm: float = 5.0
+    r1_weight: float = 1.0
+    lambda_3d: float = 2.0
+    lambda_geo: float = 0.0
+    lambda_depth: float = 10.0
+    depth_min: float = 0.6
+    warmup: float = 2000 / 300000
+    occlusion_tolerance: float = 0.0
+    azimuth_range: tuple = (-math.pi, math.pi)
+    elevation_range: tuple = camera.RGBD_GAN_ELEVATION_RANGE
+    camera_radius: float = 1.0
+    ema_decay: float = 0.999
+    eval_swd_patches: int = 64
+
+    def __post_init__(self):
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        object.__setattr__(self, "d_widths", tuple(int(w) for w in self.d_widths))
+        object.__setattr__(self, "azimuth_range", tuple(float(a) for a in self.azimuth_range))
+        object.__setattr__(self, "elevation_range", tuple(float(a) for a in self.elevation_range))
+        if self.generator not in ("pggan", "stylegan"):
+            raise ValueError(f"generator must be 'pggan' or 'stylegan', got {self.generator!r}")
+        if self.image_size < 4 or self.image_size & (self.image_size - 1):
+            raise ValueError(f"image_size must be a power of two >= 4, got {self.image_size}")
+        levels = int(round(math.log2(self.image_size))) - 1
+        if len(self.widths) != levels or min(self.widths) < 1:
+            raise ValueError(f"widths must give {levels} positive channel counts for 4² .. {self.image_size}², "
+                             f"got {self.widths}")
+        if len(self.d_widths) < 1 or 4 * 2 ** (len(self.d_widths) - 1) != self.image_size:
+            raise ValueError(f"d_widths must hold 1 + log2(image_size / 4) widths (the conv head needs a 4x4 map), "
+                             f"got {len(self.d_widths)} for image_size {self.image_size}")
+        for name in ("z_dim", "mapping_layers", "mapping_width", "eval_swd_patches"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("lr_g", "lr_d", "lr_mapping", "clip_norm", "camera_radius"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("r1_weight", "lambda_3d", "lambda_geo", "lambda_depth", "depth_min", "occlusion_tolerance"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("beta1", "beta2", "ema_decay", "warmup"):
+            if not 0.0 <= getattr(self, name) < 1.0 + (name == "warmup"):
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        # The camera sampler's own checks (ranges in radians, elevation within ±90°).
+        camera.sample_camera_pair(jax.random.key(0), 1, azimuth_range=self.azimuth_range,
+                                  elevation_range=self.elevation_range)
+
+    @property
+    def geo_weight(self) -> float:
+        """λ_geo of L_3D: the configured value, or the official default of the generator."""
+        return self.lambda_geo or (1.0 if self.generator == "pggan" else 2.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Camera code
+
+
+def camera_code(azimuth, elevation):
+    """θ [B, 4] = (cos el, sin el, cos az, sin az) from [B] angles in radians (see the module docstring)."""
+    return jnp.stack([jnp.cos(elevation), jnp.sin(elevation), jnp.cos(azimuth), jnp.sin(azimuth)], axis=-1)
+
+
+def angles_from_c2w(c2w):
+    """(azimuth [...], elevation [...]) of OpenCV cameras ``c2w`` [..., 4, 4] looking at the origin of the
+    z-up world: the inverse of `nvs_jax.camera.spherical_pose_jax` (the camera centre's direction)."""
+    p = c2w[..., :3, 3]
+    r = jnp.sqrt(jnp.sum(jnp.square(p), axis=-1))
+    return jnp.arctan2(p[..., 1], p[..., 0]), jnp.arcsin(jnp.clip(p[..., 2] / jnp.maximum(r, 1e-12), -1.0, 1.0))
+
+
+# --------------------------------------------------------------------------------------------------
+# Generators (Sec. 3.1, Fig. 3)
+
+
+def _upsample2(x):
+    """Nearest-neighbour ×2 of x [B, H, W, C] (the official generators' ``F.unpooling_2d``)."""
+    return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+
+
+def _lrelu(x):
+    return jax.nn.leaky_relu(x, 0.2)
+
+
+class RGBDHead(nn.Module):
+    """Features [B, H, W, C] -> (rgb [B, H, W, 3] linear, depth [B, H, W] > 0).
+
+    RGB is an equalised 1x1 convolution with gain 1 (official ``toRGB``). Depth is
+    ``1 / (softplus(h) + 1e-4)`` of a 1x1 convolution whose weight starts at 0 and bias at
+    softplus⁻¹(1), so every generated depth starts at ~1 -- the camera's distance to the origin,
+    i.e. a surface through the look-at point (official ``EqualizedConv2d`` for the depth channel).
+    """
+
+    @nn.compact
+    def __call__(self, h):
+        rgb = style.EqualizedConv(3, (1, 1), gain=1.0, name="to_rgb")(h)
+        c = h.shape[-1]
+        kernel = self.param("depth_kernel", nn.initializers.zeros, (c, 1), jnp.float32)
+        bias = self.param("depth_bias", nn.initializers.constant(DEPTH_BIAS), (1,), jnp.float32)
+        # Equalised like the other layers (run-time scale), so Adam moves it at the same speed.
+        logit = jnp.matmul(h, kernel * style.he_constant(c, 1.0))[..., 0] + bias[0]
+        return rgb, 1.0 / (jax.nn.softplus(logit) + DEPTH_EPS)
+
+
+class PGGANGenerator(nn.Module):
+    """RGBD-GAN's PGGAN-like generator (Sec. 3.1): z [B, Z], θ [B, 4] -> (rgb, depth).
+
+    [z, 10 θ] -> equalised dense to 4x4 x widths[0] -> 3x3 conv; then per level nearest ×2 and two 3x3
+    convolutions; each layer a leaky ReLU (0.2) and unit-L2 normalisation of the feature vectors
+    (official ``DCGANBlock``). The camera enters only at the input. No progressive growing: the
+    networks are trained at their final resolution (the cpu preset's 32² needs no fade-in).
+    """
+
+    widths: Sequence[int]
+
+    @nn.compact
+    def __call__(self, z, theta):
+        b = z.shape[0]
+        h = jnp.concatenate([style.pixel_norm(z), 10.0 * theta], axis=-1)
+        c0 = self.widths[0]
+        h = style.EqualizedDense(16 * c0, name="dense")(h).reshape(b, 4, 4, c0)
+        h = style.l2_normalize(_lrelu(h))
+        h = style.l2_normalize(_lrelu(style.EqualizedConv(c0, (3, 3), name="conv4")(h)))
+        for i, c in enumerate(self.widths[1:]):
+            h = _upsample2(h)
+            h = style.l2_normalize(_lrelu(style.EqualizedConv(c, (3, 3), name=f"conv{i}a")(h)))
+            h = style.l2_normalize(_lrelu(style.EqualizedConv(c, (3, 3), name=f"conv{i}b")(h)))
+        return RGBDHead(name="head")(h)
+
+
+class StyleMapping(nn.Module):
+    """The StyleGAN-like generator's MLPs (trained at 1e-5): z [B, Z], θ [B, 4] -> (w, w_cam), both [B, W].
+
+    w = the mapping network of z; w_cam = an MLP on [w, 16 θ] (two equalised layers), the style of
+    the 4² and 8² blocks -- the only place the camera enters (Sec. 3.1).
+    """
+
+    width: int
+    num_layers: int
+
+    @nn.compact
+    def __call__(self, z, theta):
+        w = style.MappingNetwork(self.width, self.num_layers, name="mapping")(z)
+        h = jnp.concatenate([w, 16.0 * theta], axis=-1)
+        h = _lrelu(style.EqualizedDense(self.width, name="camera0")(h))
+        w_cam = _lrelu(style.EqualizedDense(self.width, name="camera1")(h))
+        return w, w_cam
+
+
+class StyleSynthesis(nn.Module):
+    """The StyleGAN-like synthesis network: (w, w_cam, noise keys [B]) -> (rgb, depth).
+
+    A learned 4x4 constant, then per level (nearest ×2 from 8² on) two 3x3 equalised convolutions,
+    each followed by noise, a leaky ReLU and AdaIN; the styles of the 4² and 8² levels come from
+    w_cam, the finer ones from w. The noise of example b at layer l is drawn from
+    ``fold_in(noise_keys[b], l)``, so it depends on that example's key alone.
+    """
+
+    widths: Sequence[int]
+
+    @nn.compact
+    def __call__(self, w, w_cam, noise_keys):
+        b = w.shape[0]
+        c0 = self.widths[0]
+        const = self.param("const", nn.initializers.ones, (1, 4, 4, c0), jnp.float32)
+        h = jnp.broadcast_to(const, (b, 4, 4, c0))
+        layer = 0
+        for i, c in enumerate(self.widths):
+            s = w_cam if i < 2 else w
+            if i > 0:
+                h = _upsample2(h)
+            for j in range(2):
+                if not (i == 0 and j == 0):
+                    h = style.EqualizedConv(c, (3, 3), name=f"conv{i}_{j}")(h)
+                shape = h.shape[1:3] + (1,)
+                noise = jax.vmap(lambda k, l=layer, sh=shape: jax.random.normal(jax.random.fold_in(k, l), sh))(
+                    noise_keys)
+                h = style.NoiseInjection(name=f"noise{i}_{j}")(h, noise=noise)
+                h = style.AdaIN(name=f"style{i}_{j}")(_lrelu(h), s)
+                layer += 1
+        return RGBDHead(name="head")(h)
+
+
+def _networks(cfg: RGBDGANConfig):
+    d = style.ResNetDiscriminator(widths=cfg.d_widths, head="conv")
+    if cfg.generator == "pggan":
+        return {"gen": PGGANGenerator(cfg.widths)}, d
+    return {"gen": StyleSynthesis(cfg.widths), "map": StyleMapping(cfg.mapping_width, cfg.mapping_layers)}, d
+
+
+def generate(cfg: RGBDGANConfig, g_params, z, azimuth, elevation, noise_keys):
+    """G(z, c): z [B, Z], angles [B] radians, noise_keys [B] typed keys -> (rgb [B, H, W, 3] in ~[-1, 1],
+    depth [B, H, W]). ``g_params`` is ``{"gen": ..., "map": ...}`` (no "map" for PGGAN)."""
+    nets, _ = _networks(cfg)
+    theta = camera_code(azimuth, elevation)
+    if cfg.generator == "pggan":
+        return nets["gen"].apply({"params": g_params["gen"]}, z, theta)
+    w, w_cam = nets["map"].apply({"params": g_params["map"]}, z, theta)
+    return nets["gen"].apply({"params": g_params["gen"]}, w, w_cam, noise_keys)
+
+
+def _discriminate(cfg, d_params, rgb):
+    _, d = _networks(cfg)
+    return d.apply({"params": d_params}, rgb)[..., 0]
+
+
+# --------------------------------------------------------------------------------------------------
+# Losses (Eq. 5, 6)
+
+
+def consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, occlusion_aware, depth_weight,
+                     occlusion_tolerance: float = 0.0):
+    """L_3D of the official code for a batch of pairs: rgb [B, H, W, C], depth [B, H, W], c2w [B, 4, 4],
+    intrinsics [3, 3] -> scalar.
+
+    Per pair and direction (view 1 with view 2 warped into it, and the reverse; Eq. 5):
+    Σ_valid |rgb - warped rgb| / (H W C) + depth_weight Σ_valid |projected depth - warped depth| / (H W),
+    i.e. the mean over all pixels with invalid ones counted as 0 (official ``LossFuncRotate``); summed
+    over the two directions and averaged over the pairs.
+    """
+    h, w = depth1.shape[1:3]
+
+    def one(r1, d1, r2, d2, a, b):
+        t = warp.rgbd_consistency_terms(r1, d1, r2, d2, intrinsics, a, b, occlusion_aware=occlusion_aware,
+                                        occlusion_tolerance=occlusion_tolerance)
+        share = t.count / (h * w)  # the op's means run over valid pixels; rescale to all pixels
+        return jnp.sum(t.rgb * share) + depth_weight * jnp.sum(t.depth * share)
+
+    return jnp.mean(jax.vmap(one)(rgb1, depth1, rgb2, depth2, c2w1, c2w2))
+
+
+def depth_floor(depth, d_min):
+    """The official Eq. 6: mean over batch and pixels of relu(d_min - d)² (the paper writes a sum)."""
+    return jnp.mean(jnp.square(jax.nn.relu(d_min - depth)))
+
+
+# --------------------------------------------------------------------------------------------------
+# The trainer's interface
+
+
+def sample_cameras(cfg, key, pairs: int) -> camera.CameraPair:
+    """G's camera pairs (Sec. 2.2.2, App. A): the first camera from the prior (azimuth ``cfg.azimuth_range``,
+    elevation ``cfg.elevation_range``), the second within 0.5 rad azimuth and half the elevation range's
+    half-width, towards the centre (official ``CameraParamPrior``; `camera.sample_camera_pair`)."""
+    return camera.sample_camera_pair(key, pairs, azimuth_range=cfg.azimuth_range,
+                                     elevation_range=cfg.elevation_range)
+
+
+def batch(cfg, ds, indices, *, rng):
+    """Real images only for training (plus the intrinsics the 3D loss warps with, and an item ``seed``);
+    evaluation splits add ``tgt_c2w`` -- the data's cameras, so evaluation generates at the split's
+    camera distribution. Training poses and depth are never put in a training batch."""
+    del cfg, rng
+    idx = np.asarray(indices, np.int64)
+    out = {"image": ds.images[idx], "intrinsics": ds.intrinsics[idx], "seed": idx.astype(np.int32)}
+    if ds.meta.get("split", "train") != "train":
+        out["tgt_c2w"] = ds.c2w[idx]
+    return out
+
+
+def _latents(cfg, seed):
+    """(z [B, Z], noise keys [B]) of item seeds [B]: one seed is one object (``fold_in(key(0), seed)``)."""
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(0), s))(seed)
+    z = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 0), (cfg.z_dim,)))(keys)
+    noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    return z, noise_keys
+
+
+def init(cfg, batch, *, key):
+    b, h, w = batch["image"].shape[:3]
+    if (h, w) != (cfg.image_size, cfg.image_size):
+        raise ValueError(f"RGBD-GAN with image_size {cfg.image_size} got {h}x{w} images: set the model's "
+                         f"image_size to the data's (or the train config's image_size)")
+    nets, d = _networks(cfg)
+    kg, km, kd = jax.random.split(key, 3)
+    z, nk = _latents(cfg, jnp.zeros((1,), jnp.int32))
+    theta = jnp.zeros((1, 4), jnp.float32)
+    g = {}
+    if cfg.generator == "pggan":
+        g["gen"] = nets["gen"].init(kg, z, theta)["params"]
+    else:
+        g["map"] = nets["map"].init(km, z, theta)["params"]
+        wv, wc = nets["map"].apply({"params": g["map"]}, z, theta)
+        g["gen"] = nets["gen"].init(kg, wv, wc, nk)["params"]
+    d_params = d.init(kd, jnp.zeros((1, h, w, 3), jnp.float32))["params"]
+    params = {**g, "dis": d_params, "gen_ema": jax.tree.map(jnp.copy, g)}
+    return params, {}
+
+
+def optimizers(cfg):
+    def adam(lr):
+        return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(lr, b1=cfg.beta1, b2=cfg.beta2))
+
+    opts = {"gen": adam(cfg.lr_g), "dis": adam(cfg.lr_d)}
+    if cfg.generator == "stylegan":
+        opts["map"] = adam(cfg.lr_mapping)
+    return opts
+
+
+def train_step(cfg, state, batch, *, key, fraction, optimizers):
+    """One simultaneous G / D update (as the official updater: D's loss uses the fakes of the G that
+    was just differentiated, before its update)."""
+    real = 2.0 * batch["image"] - 1.0
+    b = real.shape[0]
+    if b % 2:
+        raise ValueError(f"RGBD-GAN needs an even batch (pairs share z), got {b}")
+    half = b // 2
+    k_cam, k_z, k_noise = jax.random.split(key, 3)
+    cams = sample_cameras(cfg, k_cam, half)
+    az = jnp.concatenate([cams.azimuth1, cams.azimuth2])
+    el = jnp.concatenate([cams.elevation1, cams.elevation2])
+    c2w1, c2w2 = cams.poses(cfg.camera_radius)
+    z = jax.random.normal(k_z, (half, cfg.z_dim))
+    z = jnp.concatenate([z, z])  # the two views of a pair render the same object
+    nk = jax.random.split(k_noise, half)
+    nk = jnp.concatenate([nk, nk])
+    k = batch["intrinsics"][0]
+    on = (fraction >= cfg.warmup)
+    g_names = [n for n in ("gen", "map") if n in state.params]
+    g_params = {n: state.params[n] for n in g_names}
+    d_params = state.params["dis"]
+
+    def g_loss(gp):
+        rgb, depth = generate(cfg, gp, z, az, el, nk)
+        adv = losses.nonsaturating_g(_discriminate(cfg, d_params, rgb))
+        terms = {"adv": adv}
+        loss = adv
+        if cfg.use_3d:
+            l3d = consistency_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2,
+                                   occlusion_aware=on, depth_weight=cfg.geo_weight,
+                                   occlusion_tolerance=cfg.occlusion_tolerance)
+            floor = depth_floor(depth, cfg.depth_min)
+            loss = loss + on.astype(jnp.float32) * cfg.lambda_3d * (l3d + cfg.lambda_depth * floor)
+            terms.update({"3d": l3d, "depth_floor": floor})
+        return loss, (terms, rgb, depth)
+
+    (lg, (terms, fake_rgb, fake_depth)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(g_params)
+    fake_rgb = jax.lax.stop_gradient(fake_rgb)
+
+    def d_loss(dp):
+        adv = losses.nonsaturating_d(_discriminate(cfg, dp, real), _discriminate(cfg, dp, fake_rgb))
+        r1 = losses.r1_penalty(lambda x: _discriminate(cfg, dp, x), real, weight=cfg.r1_weight)
+        return adv + r1, (adv, r1)
+
+    (ld, (d_adv, r1)), d_grads = jax.value_and_grad(d_loss, has_aux=True)(d_params)
+    state, norms = train.apply_gradients(state, {**g_grads, "dis": d_grads}, optimizers)
+    ema = jax.tree.map(lambda e, p: cfg.ema_decay * e + (1.0 - cfg.ema_decay) * p, state.params["gen_ema"],
+                       {n: state.params[n] for n in g_names})
+    state = state.replace(params={**state.params, "gen_ema": ema})
+    out = {"loss": lg + ld, "loss/g": lg, "loss/d": ld, "loss/d_adv": d_adv, "loss/r1": r1,
+           **{f"loss/g_{n}": v for n, v in terms.items()}, "warmup_on": on.astype(jnp.float32),
+           "depth_mean": jnp.mean(fake_depth), **norms}
+    return state, out
+
+
+def predict(cfg, state, inputs):
+    """The EMA generator at cameras ``tgt_c2w`` [B, 4, 4] (azimuth and elevation read from the camera
+    centre; distance and roll are ignored: G only knows the two angles) for objects ``seed`` [B].
+    Without ``tgt_c2w`` (training-split batches) the cameras are drawn from the prior by seed."""
+    seed = inputs["seed"].astype(jnp.int32)
+    z, nk = _latents(cfg, seed)
+    if "tgt_c2w" in inputs:
+        az, el = angles_from_c2w(inputs["tgt_c2w"].astype(jnp.float32))
+    else:
+        cam = jax.vmap(lambda s: camera.sample_camera_pair(jax.random.fold_in(jax.random.key(1), s), 1,
+                                                           azimuth_range=cfg.azimuth_range,
+                                                           elevation_range=cfg.elevation_range))(seed)
+        az, el = cam.azimuth1[:, 0], cam.elevation1[:, 0]
+    rgb, depth = generate(cfg, state.params["gen_ema"], z, az, el, nk)
+    return {"image": jnp.clip(0.5 * (rgb + 1.0), 0.0, 1.0), "depth": depth}
+
+
+def evaluator(cfg):
+    """SWD (PGGAN's multi-scale sliced Wasserstein distance, × 10³, levels averaged) between the images
+    generated at the split's cameras and the split's real images, accumulated over the split ("min",
+    primary); also the generated depth's mean and spread (no direction: there is no target for an
+    unconditional sample's depth)."""
+
+    def per_batch(batch, pred):
+        return {"fake": pred["image"], "real": batch["image"], "depth": pred["depth"]}
+
+    def init():
+        return {"fake": [], "real": [], "depth": []}
+
+    def update(acc, outputs, batch):
+        return {k: acc[k] + [np.asarray(outputs[k])] for k in acc}
+
+    def result(acc):
+        fake, real = np.concatenate(acc["fake"]), np.concatenate(acc["real"])
+        depth = np.concatenate(acc["depth"])
+        swd = metrics.sliced_wasserstein_distance(fake, real, key=jax.random.key(0),
+                                                  patches_per_image=cfg.eval_swd_patches)
+        swd = np.asarray(swd, np.float64) * 1e3
+        summary = {"swd": float(swd.mean()), "depth_mean": float(depth.mean()),
+                   "depth_std_per_image": float(depth.reshape(len(depth), -1).std(axis=1).mean())}
+        for i, v in enumerate(swd):
+            summary[f"swd_level{i}"] = float(v)
+        return summary, {}
+
+    return evaluation.Evaluator(directions={"swd": "min"}, primary="swd", per_batch=per_batch, init=init,
+                                update=update, result=result)
+
+
+# --------------------------------------------------------------------------------------------------
+# Variants and presets
+
+VARIANTS = {
+    "pggan": dict(generator="pggan", use_3d=True),
+    "pggan_no3d": dict(generator="pggan", use_3d=False),
+    "stylegan": dict(generator="stylegan", use_3d=True),
+    "stylegan_no3d": dict(generator="stylegan", use_3d=False),
+}
+
+# CPU: 32², the paper's structure with narrow layers and a 4-layer mapping network.
+_CPU = dict(image_size=32, z_dim=64, widths=(64, 64, 32, 16), d_widths=(16, 32, 64, 64), mapping_layers=4,
+            mapping_width=64, warmup=0.1)
+# Smoke: 16², widths 8, for tests that compile every variant in seconds.
+_SMOKE = dict(image_size=16, z_dim=8, widths=(8, 8, 8), d_widths=(8, 8, 8), mapping_layers=2, mapping_width=8,
+              warmup=0.5, eval_swd_patches=16)
+
+
+def variant_config(variant: str, preset: str = "paper", **overrides) -> RGBDGANConfig:
+    """The `RGBDGANConfig` of ``variant`` at ``preset`` size ("smoke", "cpu" or "paper")."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown RGBD-GAN variant {variant!r}; choose from {sorted(VARIANTS)}")
+    sizes = {"smoke": _SMOKE, "cpu": _CPU, "paper": {}}
+    if preset not in sizes:
+        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(sizes)}")
+    return RGBDGANConfig(**{**sizes[preset], **VARIANTS[variant], **overrides})
+
+
+for _variant in VARIANTS:
+    models.register(models.ModelSpec(
+        name=f"rgbdgan_{_variant}", family="category", config=RGBDGANConfig,
+        presets={p: (train.schedule("category", p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
+        init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,
+        evaluator=evaluator,
+        description=f"RGBD-GAN ({_variant.replace('_', ' ')}): camera-conditioned RGBD generation of one category"),
+        replace=True)

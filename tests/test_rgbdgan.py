@@ -1,0 +1,253 @@
+"""RGBD-GAN (nvs_jax.rgbdgan) and the pose recovery that measures it (nvs_jax.pose_tools).
+
+Tiny sizes (16², widths 8): the smoke preset. Each test names what would break it.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nvs_jax import camera, losses, models, pose_tools, rgbdgan, train
+from nvs_jax.data import Dataset
+
+S = 16
+
+
+def _cfg(variant="pggan_no3d", **kw):
+    return rgbdgan.variant_config(variant, "smoke", **kw)
+
+
+def _params(cfg, key=0):
+    with train.dtype_policy():
+        batch = {"image": np.zeros((2, S, S, 3), np.float32)}
+        return rgbdgan.init(cfg, batch, key=jax.random.key(key))[0]
+
+
+def _g(params):
+    return {n: params[n] for n in ("gen", "map") if n in params}
+
+
+def _gen(cfg, g, seeds, az, el):
+    z, nk = rgbdgan._latents(cfg, jnp.asarray(seeds, jnp.int32))
+    return rgbdgan.generate(cfg, g, z, jnp.asarray(az, jnp.float32), jnp.asarray(el, jnp.float32), nk)
+
+
+@pytest.mark.parametrize("variant", ["pggan", "stylegan"])
+def test_depth_head_starts_at_one(variant):
+    """Depth = 1 / (softplus(h) + 1e-4) with weight 0 and bias softplus⁻¹(1): every pixel starts at
+    1 / (1 + 1e-4), whatever z and the camera (breaks if the bias or the weight init changes)."""
+    cfg = _cfg(variant)
+    with train.dtype_policy():
+        p = _params(cfg)
+        rgb, depth = jax.jit(lambda g: _gen(cfg, g, [0, 1, 2], [0.0, 1.0, -2.0], [0.0, 0.2, -0.3]))(_g(p))
+    assert rgb.shape == (3, S, S, 3) and depth.shape == (3, S, S)
+    np.testing.assert_allclose(np.asarray(depth), 1.0 / (1.0 + 1e-4), rtol=1e-6)
+    assert float(jnp.std(rgb)) > 0  # RGB is not degenerate
+
+
+def test_discriminator_sees_rgb_only_and_the_3d_loss_reaches_depth():
+    """The GAN loss of G has exactly zero gradient into the depth head (D sees RGB only); the 3D loss
+    and the depth floor give it a non-zero one (breaks if D is fed the depth channel)."""
+    cfg = _cfg("pggan")
+    with train.dtype_policy():
+        p = _params(cfg)
+        g = _g(p)
+        half = 2
+        cams = rgbdgan.sample_cameras(cfg, jax.random.key(1), half)
+        az = jnp.concatenate([cams.azimuth1, cams.azimuth2])
+        el = jnp.concatenate([cams.elevation1, cams.elevation2])
+        c1, c2 = cams.poses()
+        k = jnp.asarray(camera.intrinsics_from_fov(40.0, (S, S)), jnp.float32)
+
+        def gan(gp):
+            rgb, _ = _gen(cfg, gp, [0, 1, 0, 1], az, el)
+            return losses.nonsaturating_g(rgbdgan._discriminate(cfg, p["dis"], rgb))
+
+        def geo(gp):
+            rgb, depth = _gen(cfg, gp, [0, 1, 0, 1], az, el)
+            return (rgbdgan.consistency_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c1, c2,
+                                             occlusion_aware=True, depth_weight=cfg.geo_weight)
+                    + rgbdgan.depth_floor(depth + 0.5, 1.6))
+
+        head_gan = jax.jit(jax.grad(gan))(g)["gen"]["head"]
+        head_geo = jax.jit(jax.grad(geo))(g)["gen"]["head"]
+    assert float(jnp.abs(head_gan["to_rgb"]["kernel"]).max()) > 0
+    for name in ("depth_kernel", "depth_bias"):
+        assert np.all(np.asarray(head_gan[name]) == 0.0), name
+        assert float(jnp.abs(head_geo[name]).max()) > 0, name
+
+
+def _np_bilinear(img, u, v):
+    h, w = img.shape[:2]
+    u0, v0 = math.floor(u), math.floor(v)
+    out = np.zeros(img.shape[2:])
+    for du in (0, 1):
+        for dv in (0, 1):
+            uu, vv = u0 + du, v0 + dv
+            wt = (1 - abs(u - uu)) * (1 - abs(v - vv))
+            if 0 <= uu < w and 0 <= vv < h:
+                out = out + wt * img[vv, uu]
+    return out
+
+
+def _np_official_3d_loss(rgb1, d1, rgb2, d2, k, c1, c2, occlusion, lam_geo, near=1e-2):
+    """The official LossFuncRotate with a correct bilinear sampler, looped over pixels: mean over all
+    pixels (invalid = 0) of |colour| and λ_geo |depth| differences, both directions, mean over the batch."""
+    total = 0.0
+    b, h, w, c = rgb1.shape
+    kinv = np.linalg.inv(k)
+    for i in range(b):
+        for ra, da, rb, db, ca, cb in ((rgb1[i], d1[i], rgb2[i], d2[i], c1[i], c2[i]),
+                                       (rgb2[i], d2[i], rgb1[i], d1[i], c2[i], c1[i])):
+            t = np.linalg.inv(cb) @ ca
+            s_rgb = s_d = 0.0
+            for y in range(h):
+                for x in range(w):
+                    p = da[y, x] * (kinv @ np.array([x, y, 1.0]))
+                    q = t[:3, :3] @ p + t[:3, 3]
+                    if q[2] <= near:
+                        continue
+                    u, v = k[0, 0] * q[0] / q[2] + k[0, 2], k[1, 1] * q[1] / q[2] + k[1, 2]
+                    if not (0 <= u <= w - 1 and 0 <= v <= h - 1):
+                        continue
+                    both = _np_bilinear(np.concatenate([rb, db[..., None]], -1), u, v)
+                    if occlusion and not q[2] <= both[-1]:
+                        continue
+                    s_rgb += np.abs(ra[y, x] - both[:c]).sum()
+                    s_d += abs(q[2] - both[-1])
+            total += s_rgb / (h * w * c) + lam_geo * s_d / (h * w)
+    return total / b
+
+
+@pytest.mark.parametrize("occlusion", [False, True])
+def test_3d_loss_matches_the_official_formula(occlusion):
+    """`consistency_loss` equals a pixel-loop NumPy version of the official L_3D (breaks if the mean runs
+    over valid pixels only, a direction is dropped or λ_geo is applied to the colour term)."""
+    rng = np.random.default_rng(0)
+    b, h, w = 2, 6, 7
+    rgb1, rgb2 = rng.uniform(-1, 1, (2, b, h, w, 3)).astype(np.float32)
+    d1, d2 = rng.uniform(0.7, 1.3, (2, b, h, w)).astype(np.float32)
+    k = camera.intrinsics_from_fov(40.0, (h, w)).astype(np.float32)
+    c1 = np.stack([camera.spherical_pose(a, e, 1.0) for a, e in ((0.3, 0.1), (-2.0, -0.2))]).astype(np.float32)
+    c2 = np.stack([camera.spherical_pose(a, e, 1.0) for a, e in ((0.55, 0.0), (-1.7, -0.1))]).astype(np.float32)
+    with train.dtype_policy():
+        got = float(rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, k, c1, c2, occlusion_aware=occlusion,
+                                             depth_weight=2.0))
+    want = _np_official_3d_loss(rgb1.astype(np.float64), d1.astype(np.float64), rgb2.astype(np.float64),
+                                d2.astype(np.float64), k.astype(np.float64), c1.astype(np.float64),
+                                c2.astype(np.float64), occlusion, 2.0)
+    assert want > 0.05
+    np.testing.assert_allclose(got, want, rtol=2e-4)
+
+
+def test_depth_floor_is_the_official_mean():
+    d = jnp.array([[[0.5, 0.6], [0.7, 0.1]]], jnp.float32)
+    np.testing.assert_allclose(float(rgbdgan.depth_floor(d, 0.6)), (0.1 ** 2 + 0.5 ** 2) / 4, rtol=1e-6)
+
+
+def test_r1_penalty_closed_form():
+    """R1 = weight × batch mean of ‖∇ₓD‖², no ½: for a linear D it is ‖w‖²; for D = (w·x)² it is
+    mean_b 4 (w·x_b)² ‖w‖² (breaks with a ½, with the gradient of the batch sum squared, or summed over B)."""
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=(1, 4, 4, 3)), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(5, 4, 4, 3)), jnp.float32)
+    w2 = float(jnp.sum(w * w))
+    lin = losses.r1_penalty(lambda v: jnp.sum(v * w, axis=(1, 2, 3)), x)
+    np.testing.assert_allclose(float(lin), w2, rtol=1e-5)
+    np.testing.assert_allclose(float(losses.r1_penalty(lambda v: jnp.sum(v * w, axis=(1, 2, 3)), x, weight=3.0)),
+                               3.0 * w2, rtol=1e-5)
+    dots = np.asarray(jnp.sum(x * w, axis=(1, 2, 3)))
+    quad = losses.r1_penalty(lambda v: jnp.square(jnp.sum(v * w, axis=(1, 2, 3))), x)
+    np.testing.assert_allclose(float(quad), np.mean(4 * dots ** 2 * w2), rtol=1e-4)
+
+
+def test_camera_sampler_as_the_model_uses_it():
+    """G's cameras: azimuth over the full circle, elevation within ±17.5°, the pair within 0.5 rad azimuth
+    and 0.153 rad elevation, at distance 1 looking at the origin; predict reads the same angles back from
+    c2w (breaks if the ranges or the angle convention change)."""
+    cfg = _cfg("pggan")
+    cams = rgbdgan.sample_cameras(cfg, jax.random.key(0), 4096)
+    az1, el1, az2, el2 = (np.asarray(a, np.float64) for a in cams)
+    lim = np.deg2rad(17.5) + 1e-6
+    assert np.abs(el1).max() <= lim and np.abs(el2).max() <= lim and np.abs(el1).max() > 0.98 * lim
+    assert az1.min() < -3.1 and az1.max() > 3.1 and np.all(np.abs(az1) <= np.pi + 1e-6)
+    daz = np.abs(np.angle(np.exp(1j * (az2 - az1))))
+    assert daz.max() <= 0.5 + 1e-5 and daz.max() > 0.49
+    assert np.abs(el2 - el1).max() <= 0.5 * np.deg2rad(17.5) + 1e-5
+    c1, _ = cams.poses()
+    c1 = np.asarray(c1, np.float64)
+    np.testing.assert_allclose(np.linalg.norm(c1[:, :3, 3], axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.einsum("bi,bi->b", c1[:, :3, 2], c1[:, :3, 3]), -1.0, atol=1e-5)
+    az, el = rgbdgan.angles_from_c2w(jnp.asarray(c1, jnp.float32))
+    np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(az) - az1))), 0.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(el), el1, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def car_views():
+    """One procedural car rendered at azimuth 0.7 and 0.7 + Δ (Δ = 0.2, 0.5), elevation 0.15, 32²."""
+    from nvs_jax.data import scenes
+    from nvs_jax.data.render import Renderer
+
+    s = 32
+    k = camera.intrinsics_from_fov(40.0, (s, s))
+    spec = scenes.car_scene(np.random.default_rng(3))
+    with Renderer((s, s)) as r:
+        views = {d: r.render(spec, camera.spherical_pose(0.7 + d, 0.15, 1.0), k, znear=0.5, zfar=1.5)
+                 for d in (0.0, 0.2, 0.5)}
+    return k, camera.spherical_pose(0.7, 0.15, 1.0), views
+
+
+@pytest.mark.parametrize("delta", [0.2, 0.5])
+def test_pose_recovery_on_ground_truth_renders(car_views, delta):
+    """The azimuth change between two ground-truth RGBD renders is recovered within 2° (breaks if the
+    rotation's sign or the warp direction is wrong, or LM is not run: the grid alone is 0.05 rad coarse)."""
+    k, c1, views = car_views
+    (rgb1, d1), (rgb2, d2) = views[0.0], views[delta]
+    fit = pose_tools.recover_azimuth(rgb1, d1, rgb2, d2, k, c1)
+    assert abs(fit.delta - delta) < np.deg2rad(2.0), fit
+    assert fit.cost <= float(jnp.mean(jnp.square(pose_tools.warp_residual(jnp.float32(fit.coarse), rgb1, d1, rgb2,
+                                                                           d2, k, c1))))
+
+
+def _tiny_category(n, split, seed=0):
+    rng = np.random.default_rng(seed)
+    k = camera.intrinsics_from_fov(40.0, (S, S)).astype(np.float32)
+    poses, _ = camera.sample_azimuth_circle(n, radius=1.0, rng=rng)
+    yy, xx = np.mgrid[:S, :S]
+    blob = (((yy - S / 2) ** 2 + (xx - S / 2) ** 2) < (S / 3) ** 2)[None, ..., None]
+    images = np.where(blob, rng.uniform(0.2, 0.9, (n, 1, 1, 3)), 1.0).astype(np.float32)
+    return Dataset(images, None, np.repeat(k[None], n, 0), poses.astype(np.float32), np.arange(n, dtype=np.int32),
+                   None, {"family": "category", "split": split})
+
+
+def test_smoke_fit_predict_and_evaluate(tmp_path):
+    """A smoke run through train.fit: finite losses, the no-3D variant leaves the depth head at its
+    initial value (D sees RGB only), the evaluator scores SWD at the val split's cameras, predict is
+    deterministic per seed and independent of the batch it is in, and the batch hides training poses."""
+    spec = models.get("rgbdgan_pggan_no3d")
+    tc, mc = train.resolve_config(spec, "smoke", {"progress": "false", "tensorboard": "false"})
+    train_ds, val_ds = _tiny_category(12, "train"), _tiny_category(8, "val", seed=1)
+    b = rgbdgan.batch(mc, train_ds, np.arange(4), rng=np.random.default_rng(0))
+    assert set(b) == {"image", "intrinsics", "seed"}
+    assert "tgt_c2w" in rgbdgan.batch(mc, val_ds, np.arange(4), rng=np.random.default_rng(0))
+    res = train.fit(spec, train_ds, tmp_path / "run", tc, mc, val_ds=val_ds)
+    params = res.state.params
+    assert np.all(np.asarray(params["gen"]["head"]["depth_kernel"]) == 0.0)
+    np.testing.assert_array_equal(np.asarray(params["gen"]["head"]["depth_bias"]), np.float32(rgbdgan.DEPTH_BIAS))
+    assert not np.allclose(np.asarray(params["gen"]["head"]["to_rgb"]["kernel"]),
+                           np.asarray(params["gen_ema"]["gen"]["head"]["to_rgb"]["kernel"]))
+    scored = train.score_run(tmp_path / "run", val_ds, "val")
+    assert np.isfinite(scored.evaluation.summary["swd"]) and scored.evaluation.directions["swd"] == "min"
+    predict = train.make_predict(spec, mc, train.make_mesh(1))
+    c2w = np.stack([camera.spherical_pose(a, 0.0, 1.0) for a in (0.0, 1.0, 0.0, 2.0)]).astype(np.float32)
+    p1 = predict(scored.state, {"tgt_c2w": c2w, "seed": np.array([3, 3, 5, 7], np.int32)})
+    p2 = predict(scored.state, {"tgt_c2w": c2w[[2, 0]], "seed": np.array([5, 3], np.int32)})
+    img1, img2 = np.asarray(p1["image"]), np.asarray(p2["image"])
+    np.testing.assert_allclose(img1[2], img2[0], atol=1e-6)
+    np.testing.assert_allclose(img1[0], img2[1], atol=1e-6)
+    assert not np.allclose(img1[0], img1[2]) and not np.allclose(img1[0], img1[1])
+    assert 0.0 <= img1.min() and img1.max() <= 1.0 and p1["depth"].shape == (4, S, S)
