@@ -359,7 +359,8 @@ def render_command(args) -> int:
                 "src_c2w": np.repeat(c2w_src[None], m, 0).astype(np.float32),
                 "tgt_c2w": c2w_tgt[idx], "tgt_from_src": tgt_from_src[idx], "index": idx.astype(np.int32)}
 
-    _write_video(args, out, _predict_frames(args, spec, train_cfg, model_cfg, batch_of, n, mesh, bs))
+    _write_video(args, out, _predict_frames(args, spec, train_cfg, model_cfg, batch_of, n, mesh, bs,
+                                            example=batch_of(np.zeros(bs, np.int64))))
     return 0
 
 
@@ -406,15 +407,16 @@ def _render_from_poses(args, spec, train_cfg, model_cfg, data: dict, out: Path) 
     return 0
 
 
-def _predict_frames(args, spec, train_cfg, model_cfg, batch_of, n: int, mesh, bs: int) -> np.ndarray:
-    """[n, H, W, 3] uint8: the model's prediction for each batch of the path (only its inputs reach it)."""
+def _predict_frames(args, spec, train_cfg, model_cfg, batch_of, n: int, mesh, bs: int,
+                    example=None) -> np.ndarray:
+    """[n, H, W, 3] uint8: the model's prediction for each batch of the path (only its inputs reach it).
+    The state's shapes come from ``example`` (a host batch) or, when None, the run's recorded batch."""
     import jax
 
     from nvs_jax import train
 
     which = args.checkpoint if args.checkpoint in ("best", "latest") else _int_arg(args.checkpoint, "--checkpoint")
-    state = train.restore_state(spec, train_cfg, model_cfg, args.workdir, batch_of(np.zeros(bs, np.int64)), mesh,
-                                which)
+    state = train.restore_state(spec, train_cfg, model_cfg, args.workdir, example, mesh, which)
     predict = train.make_predict(spec, model_cfg, mesh)
     frames = []
     from tqdm.auto import tqdm

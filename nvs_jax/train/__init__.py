@@ -17,8 +17,8 @@ and resumption. One module per concern:
 
 from nvs_jax.data.dataset import batch_indices, get_batch  # noqa: F401  (re-exported for callers)
 from nvs_jax.train.checkpoints import (  # noqa: F401
-    CONFIG_FILE, DATA_FILE, Checkpoints, WorkdirError, check_workdir, prepare_workdir, read_workdir_config,
-    write_data_record)
+    BATCH_SPEC_FILE, CONFIG_FILE, DATA_FILE, Checkpoints, WorkdirError, check_workdir, example_batch, prepare_workdir,
+    read_workdir_config, write_batch_spec, write_data_record)
 from nvs_jax.train.config import (  # noqa: F401
     RESUMABLE_KEYS, SCHEDULES, ConfigError, TrainConfig, apply_overrides, config_from_dict, config_keys,
     config_to_dict, parse_overrides, resolve_config, schedule)

@@ -22,11 +22,14 @@ from nvs_jax.data.dataset import Dataset, atomic_write_bytes
 from nvs_jax.train.config import RESUMABLE_KEYS, TrainConfig, config_to_dict
 from nvs_jax.train.state import TrainState
 
-__all__ = ["Checkpoints", "WorkdirError", "CONFIG_FILE", "DATA_FILE", "read_workdir_config", "check_workdir",
-           "prepare_workdir", "write_data_record"]
+__all__ = ["Checkpoints", "WorkdirError", "CONFIG_FILE", "DATA_FILE", "BATCH_SPEC_FILE", "read_workdir_config",
+           "check_workdir", "prepare_workdir", "write_data_record", "write_batch_spec", "example_batch"]
 
 CONFIG_FILE = "config.json"
 DATA_FILE = "data.json"
+# Shapes and dtypes of one training batch: what a checkpoint's abstract state is traced from when no
+# data is at hand (a render from a camera path alone).
+BATCH_SPEC_FILE = "batch_spec.json"
 
 
 class WorkdirError(ValueError):
@@ -104,6 +107,22 @@ def write_data_record(workdir: Path, ds: Dataset, data_path) -> None:
            "camera_distance": float(np.median(np.linalg.norm(np.asarray(ds.c2w)[:, :3, 3], axis=-1)))}
     if jax.process_index() == 0:
         atomic_write_bytes(workdir / DATA_FILE, (json.dumps(rec, indent=1) + "\n").encode())
+
+
+def write_batch_spec(workdir: Path, batch) -> None:
+    """``batch_spec.json``: ``{key: {"shape": [...], "dtype": str}}`` of a host batch."""
+    spec = {k: {"shape": list(np.shape(v)), "dtype": str(np.asarray(v).dtype)} for k, v in batch.items()}
+    if jax.process_index() == 0:
+        atomic_write_bytes(workdir / BATCH_SPEC_FILE, (json.dumps(spec, indent=1) + "\n").encode())
+
+
+def example_batch(workdir: Path, batch_size: int) -> dict[str, np.ndarray]:
+    """Zeros shaped like the run's training batch (``batch_spec.json``), with ``batch_size`` rows."""
+    path = Path(workdir) / BATCH_SPEC_FILE
+    if not path.is_file():
+        raise WorkdirError(f"{path} is missing (a run trained before it was recorded); pass data to restore from")
+    spec = json.loads(path.read_text())
+    return {k: np.zeros([batch_size] + v["shape"][1:], v["dtype"]) for k, v in spec.items()}
 
 
 class Checkpoints:

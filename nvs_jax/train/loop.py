@@ -33,8 +33,8 @@ import numpy as np
 
 from nvs_jax import models as models_lib
 from nvs_jax.data.dataset import Dataset, batch_indices, resize_dataset
-from nvs_jax.train.checkpoints import (CONFIG_FILE, Checkpoints, WorkdirError, check_workdir, prepare_workdir,
-                                       read_workdir_config, write_data_record)
+from nvs_jax.train.checkpoints import (CONFIG_FILE, Checkpoints, WorkdirError, check_workdir, example_batch,
+                                       prepare_workdir, read_workdir_config, write_batch_spec, write_data_record)
 from nvs_jax.train.config import ConfigError, TrainConfig, config_from_dict
 from nvs_jax.train.logging import Logger, image_grid, visual_rows
 from nvs_jax.train.sharding import check_batch_size, make_mesh, put_batch, shardings
@@ -334,6 +334,7 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
         raise ConfigError(f"model {spec.name!r}: {e}") from None
     prepare_workdir(workdir, spec, preset, cfg, model_cfg)
     write_data_record(workdir, train_ds, data_path)
+    write_batch_spec(workdir, host_batch(0))
     ckpt = Checkpoints(workdir, cfg.keep)
     repl, _ = shardings(mesh)
     if ckpt.latest_step() is not None:
@@ -453,12 +454,18 @@ def load_run(workdir, model: str | None = None):
     return spec, train_cfg, model_cfg, d
 
 
-def restore_state(spec, train_cfg: TrainConfig, model_cfg, workdir, example_batch: Mapping[str, np.ndarray], mesh,
+def restore_state(spec, train_cfg: TrainConfig, model_cfg, workdir, example: Mapping[str, np.ndarray] | None, mesh,
                   which: str | int = "best") -> TrainState:
-    """The state of a checkpoint (``"best"`` falls back to ``"latest"`` when no best one was saved)."""
+    """The state of a checkpoint (``"best"`` falls back to ``"latest"`` when no best one was saved).
+
+    ``example`` is a host batch the model's ``init`` is traced on for the state's shapes (nothing is
+    computed); None takes zeros shaped like the run's own training batch (``batch_spec.json``).
+    """
     spec = _spec(spec)
     init_key, _ = root_keys(train_cfg.seed)
-    abstract = _abstract_state(spec, model_cfg, put_batch(example_batch, mesh), init_key, mesh)
+    if example is None:
+        example = example_batch(workdir, eval_batch_size(train_cfg, mesh))
+    abstract = _abstract_state(spec, model_cfg, put_batch(example, mesh), init_key, mesh)
     ckpt = Checkpoints(workdir, train_cfg.keep, read_only=True)
     try:
         if which == "best" and ckpt.best.best_step() is None:
