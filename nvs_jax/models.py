@@ -42,7 +42,8 @@ __all__ = ["ModelSpec", "UnknownModelError", "register", "get", "names", "defaul
            "MODEL_MODULES"]
 
 # Modules that define models, imported by `get` / `names` (a module that does not exist yet is skipped).
-MODEL_MODULES = ("nvs_jax.baselines", "nvs_jax.synsin", "nvs_jax.deepvoxels", "nvs_jax.rgbdgan")
+MODEL_MODULES = ("nvs_jax.baselines", "nvs_jax.synsin", "nvs_jax.deepvoxels", "nvs_jax.deepvoxels_baselines",
+                 "nvs_jax.rgbdgan")
 
 _REGISTRY: dict[str, "ModelSpec"] = {}
 

@@ -1,0 +1,244 @@
+"""DeepVoxels and its baselines: the integration GRU, the neighbour sampler, occlusion compositing, the
+persistent grid through checkpoints and resumption, each variant's wiring, and a smoke run that beats a
+constant image."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from nvs_jax import camera, models, train
+from nvs_jax import deepvoxels as dv
+from nvs_jax import deepvoxels_baselines as dvb
+from nvs_jax import metrics
+from nvs_jax.data import generate, load_dataset
+
+
+@pytest.fixture(scope="module")
+def obj(tmp_path_factory):
+    path = generate("object", tmp_path_factory.mktemp("object") / "ds", size=32, views=12, seed=0, progress=False)
+    return path
+
+
+def _poses(n, seed=0):
+    return camera.sample_hemisphere(n, radius=3.0, rng=np.random.default_rng(seed))
+
+
+# --------------------------------------------------------------------------------------------------
+# Integration GRU
+
+
+def _gru_setup(r=4, c=3):
+    gru = dv.IntegrationGRU(c, dropout=0.2, impl="xla")
+    k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
+    obs = jax.random.normal(k1, (1, r, r, r, c))
+    old = jax.random.normal(k2, (1, r, r, r, c))
+    params = gru.init(k3, obs, old, train=False)["params"]
+    return gru, params, obs, old
+
+
+def test_gru_update_gate_zero_keeps_the_grid():
+    gru, params, obs, old = _gru_setup()
+    params = jax.tree.map(lambda x: x, params)
+    params["update"]["Conv3D_0"]["kernel"] = jnp.zeros_like(params["update"]["Conv3D_0"]["kernel"])
+    params["update"]["Conv3D_0"]["bias"] = jnp.full_like(params["update"]["Conv3D_0"]["bias"], -1e4)  # u = 0
+    new, update = gru.apply({"params": params}, obs, old, train=False)
+    assert float(jnp.max(update)) == 0.0
+    np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
+    # with a fully open gate the grid is the candidate h̃ = relu(...) >= 0
+    params["update"]["Conv3D_0"]["bias"] = jnp.full_like(params["update"]["Conv3D_0"]["bias"], 1e4)
+    new, _ = gru.apply({"params": params}, obs, old, train=False)
+    assert float(jnp.min(new)) >= 0.0 and not np.allclose(np.asarray(new), np.asarray(old))
+
+
+def test_gru_takes_no_gradient_into_the_old_grid():
+    gru, params, obs, old = _gru_setup()
+
+    def f(o, x):
+        return jnp.sum(jnp.square(gru.apply({"params": params}, x, o, train=False)[0]))
+
+    g_old, g_obs = jax.grad(f, argnums=(0, 1))(old, obs)
+    assert float(jnp.max(jnp.abs(g_old))) == 0.0
+    assert float(jnp.max(jnp.abs(g_obs))) > 0.0
+
+
+def test_gru_dropout_drops_whole_channels():
+    gru, params, obs, old = _gru_setup(c=16)
+    zero = lambda name: {"kernel": jnp.zeros_like(params[name]["Conv3D_0"]["kernel"]),  # noqa: E731
+                         "bias": jnp.zeros_like(params[name]["Conv3D_0"]["bias"])}
+    params = {**params, "update": zero("update"), "old": zero("old"), "new": zero("new")}
+    params["update"]["bias"] = jnp.full((1,), 1e4)  # u = 1: the grid becomes h̃
+    params["new"]["bias"] = jnp.ones((16,))  # h̃ = relu(dropout(1)): 1 / 0.8 where kept, 0 where dropped
+    params = {k: ({"Conv3D_0": v} if "kernel" in v else v) for k, v in params.items()}
+    new, _ = gru.apply({"params": params}, obs, old, train=True, rngs={"dropout": jax.random.key(3)})
+    v = np.asarray(new)[0].reshape(-1, 16)
+    np.testing.assert_allclose(v, np.broadcast_to(v[:1], v.shape))  # one value per channel over the volume
+    assert set(np.round(v[0], 5)) == {0.0, 1.25}  # kept and dropped channels both occur at p = 0.2
+
+
+# --------------------------------------------------------------------------------------------------
+# The neighbour sampler
+
+
+def test_nearest_views_against_a_numpy_loop():
+    c2w = _poses(15)
+    got = dv.nearest_views(c2w, 4)
+    for q in range(15):
+        cos = []
+        for v in range(15):
+            a, b = c2w[q, :3, 2], c2w[v, :3, 2]
+            cos.append(-np.inf if v == q else float(a @ b / np.linalg.norm(a) / np.linalg.norm(b)))
+        order = sorted(range(15), key=lambda v: (-cos[v], v))[:4]
+        assert list(got[q]) == order
+    # queries from another set of cameras: nothing is excluded
+    q = _poses(3, seed=5)
+    got = dv.nearest_views(c2w, 2, queries=q, exclude_self=False)
+    for i in range(3):
+        cos = [float(q[i, :3, 2] @ c2w[v, :3, 2]) / np.linalg.norm(q[i, :3, 2]) / np.linalg.norm(c2w[v, :3, 2])
+               for v in range(15)]
+        assert list(got[i]) == sorted(range(15), key=lambda v: (-cos[v], v))[:2]
+
+
+def test_neighbour_batch_draws_sources_among_the_nearest(obj):
+    ds = load_dataset(obj, "train")
+    cfg = dv.variant_config("deepvoxels", "smoke", image_size=32)
+    nn4 = dv.nearest_views(ds.c2w, 4)
+    seen = set()
+    for step in range(40):
+        rng = np.random.default_rng([0, 0, step])
+        idx = np.array([step % len(ds.images)])
+        b = dv.neighbour_batch(cfg, ds, idx, rng=rng)
+        src = int(np.flatnonzero(np.all(ds.c2w == b["src_c2w"][0], axis=(1, 2)))[0])
+        second = int(np.flatnonzero(np.all(ds.c2w == b["tgt2_c2w"][0], axis=(1, 2)))[0])
+        assert src in nn4[idx[0]] and src != idx[0] and second != idx[0]
+        seen.add(list(nn4[idx[0]]).index(src))
+        np.testing.assert_array_equal(b["tgt_image"], ds.images[idx])
+        b2 = dv.neighbour_batch(cfg, ds, idx, rng=np.random.default_rng([0, 0, step]))
+        np.testing.assert_array_equal(b2["src_image"], b["src_image"])  # a pure function of the generator
+    assert seen == {0, 1, 2, 3}  # uniform over the 4 nearest: every rank drawn
+
+
+def test_nearest_neighbour_baseline_against_a_loop():
+    c2w = _poses(9)
+    images = np.random.default_rng(0).uniform(size=(9, 4, 4, 3)).astype(np.float32)
+    q = _poses(4, seed=2)
+    got = dvb.nearest_neighbour(c2w, images, q)
+    for i in range(4):
+        best = max(range(9), key=lambda v: float(q[i, :3, 3] @ c2w[v, :3, 3])
+                   / np.linalg.norm(q[i, :3, 3]) / np.linalg.norm(c2w[v, :3, 3]))
+        np.testing.assert_array_equal(got[i], images[best])
+
+
+# --------------------------------------------------------------------------------------------------
+# Occlusion and depth
+
+
+def test_plane_depths_are_one_voxel_apart_from_near():
+    cfg = dv.variant_config("deepvoxels", "smoke")
+    c2w = jnp.asarray(camera.look_at((0.0, -3.0, 1.0)), jnp.float32)
+    z = np.asarray(dv.plane_depths(cfg, c2w))
+    assert z.shape == (2 * cfg.grid_resolution,)
+    np.testing.assert_allclose(np.diff(z), cfg.grid.voxel_size, rtol=1e-5)
+    np.testing.assert_allclose(z[0], np.sqrt(10.0) - 0.5 * np.sqrt(3.0) * cfg.grid_side, rtol=1e-5)
+
+
+def test_one_hot_occlusion_logits_give_the_planes_depth():
+    d, s, c = 8, 3, 2
+    cfg = dv.variant_config("deepvoxels", "smoke", grid_resolution=4)
+    depths = dv.plane_depths(cfg, jnp.asarray(camera.look_at((0.0, -3.0, 0.0)), jnp.float32))
+    frustum = jax.random.normal(jax.random.key(0), (d, s, s, c))
+    plane = np.array([[0, 3, 7], [1, 1, 2], [5, 6, 4]])
+    logits = 1e4 * jax.nn.one_hot(jnp.asarray(plane), d, axis=0)  # [D, s, s]
+    feats, depth = dv.collapse(frustum, logits, depths)
+    np.testing.assert_allclose(np.asarray(depth), np.asarray(depths)[plane], rtol=1e-6)
+    pick = np.take_along_axis(np.asarray(frustum), plane[None, :, :, None], axis=0)[0]
+    np.testing.assert_allclose(np.asarray(feats), pick / d, rtol=1e-6)  # the official mean over depth
+
+
+# --------------------------------------------------------------------------------------------------
+# Wiring of every variant (traced, not compiled)
+
+
+def _abstract_step(spec, mc, batch):
+    state = jax.eval_shape(lambda: train.init_state(spec, mc, batch, jax.random.key(0, impl="rbg")))
+    step = train.step_function(spec, mc)
+    new, m = jax.eval_shape(lambda s, b: step(s, b, jax.random.key(1, impl="rbg")), state, batch)
+    with train.dtype_policy():
+        pred = jax.eval_shape(lambda s, i: spec.predict(mc, s, i), state, train.strip_inputs(spec, batch))
+    return state, new, m, pred
+
+
+@pytest.mark.parametrize("name", ["deepvoxels", "deepvoxels_no_occlusion", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"])
+def test_wiring(obj, name):
+    spec = models.get(name)
+    tc, mc = train.resolve_config(spec, "smoke", {"num_devices": "1"})
+    ds = load_dataset(obj, "train", image_size=tc.image_size)
+    batch = train.train_batch(spec, mc, ds, tc, 0)
+    assert "tgt_image" not in spec.inputs and "tgt_depth" not in spec.inputs
+    state, new, m, pred = _abstract_step(spec, mc, batch)
+    assert pred["image"].shape == (1, 16, 16, 3)
+    assert jax.tree.structure(new) == jax.tree.structure(state)
+    assert "loss" in m and "loss/l1" in m and "grad_norm/g" in m
+    if name.startswith("deepvoxels"):
+        assert spec.inputs == ("tgt_c2w", "intrinsics")
+        r, c = mc.grid_resolution, mc.grid_features
+        assert state.collections["grid"]["volume"].shape == (r, r, r, c)
+        assert ("depth" in pred) == (name == "deepvoxels")
+        assert "grad_norm/d" in m
+    else:
+        assert "src_image" in spec.inputs and "depth" not in pred
+        assert ("d" in state.params) == (name == "dv_pix2pix")
+
+
+def test_baseline_pose_codes():
+    c2w = jnp.asarray(_poses(2), jnp.float32)
+    code = dvb.pose_code(c2w, c2w)
+    np.testing.assert_allclose(np.asarray(code), np.tile(np.eye(4)[:3].reshape(1, 12), (2, 1)), atol=1e-5)
+    rot = dvb.relative_rotation(c2w[:1], c2w[1:])
+    want = np.linalg.inv(np.asarray(c2w[1])) @ np.asarray(c2w[0])
+    np.testing.assert_allclose(np.asarray(rot[0]), want[:3, :3], atol=1e-5)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="powers of 2"):
+        dv.DeepVoxelsConfig(image_size=48)
+    with pytest.raises(ValueError, match="grid_resolution"):
+        dv.DeepVoxelsConfig(grid_resolution=10)
+    with pytest.raises(ValueError, match="kind"):
+        dvb.BaselineConfig(kind="vae")
+    assert dv.border_pixels(512) == 5 and dv.border_pixels(64) == 1 and dv.border_pixels(16) == 1
+
+
+# --------------------------------------------------------------------------------------------------
+# The persistent grid through train.fit: checkpointed, resumed bit-identically; a smoke run that learns
+
+
+def test_grid_resumes_bit_identically_and_the_model_beats_a_constant(obj, tmp_path):
+    spec = models.get("deepvoxels")
+    ds = load_dataset(obj, "train", image_size=16)
+    quiet = {"progress": "false", "tensorboard": "false", "num_devices": "1", "eval_every": "0", "image_every": "0",
+             "log_every": "20", "ckpt_every": "40"}
+    steps = 160
+    tc, mc = train.resolve_config(spec, "smoke", {**quiet, "steps": str(steps)})
+    full = train.fit(spec, ds, tmp_path / "full", tc, mc, preset="smoke")
+    tc_half, _ = train.resolve_config(spec, "smoke", {**quiet, "steps": str(steps // 2)})
+    train.fit(spec, ds, tmp_path / "resumed", tc_half, mc, preset="smoke")
+    resumed = train.fit(spec, ds, tmp_path / "resumed", tc, mc, preset="smoke")
+    assert resumed.start_step == steps // 2
+    grid = np.asarray(full.state.collections["grid"]["volume"])
+    assert np.abs(grid).max() > 0  # the grid was integrated into
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), full.state, resumed.state)
+    assert all(jax.tree.leaves(same)), same
+
+    # the checkpoint holds the grid: a scored run renders from it
+    scored = train.score_run(tmp_path / "full", obj, "test", checkpoint="latest")
+    ckpt_grid = np.asarray(scored.state.collections["grid"]["volume"])
+    np.testing.assert_array_equal(ckpt_grid, grid)
+    test = load_dataset(obj, "test", image_size=16)
+    constant = np.broadcast_to(ds.images.mean(axis=(0, 1, 2)), test.images.shape)
+    b = dv.border_pixels(16)
+    crop = lambda x: jnp.asarray(x[:, b:-b, b:-b])  # noqa: E731
+    psnr_constant = float(np.mean(np.asarray(metrics.psnr(crop(constant.astype(np.float32)), crop(test.images)))))
+    assert scored.evaluation.summary["psnr"] > psnr_constant + 0.2, (scored.evaluation.summary["psnr"], psnr_constant)
+    assert np.isfinite(scored.evaluation.summary["abs_rel"])
