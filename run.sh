@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Set everything up, then run the main job, all under out/ (or the directory given as $1):
 #   1. render the three synthetic dataset families at 64x64 and write a contact sheet for each;
-#   2. a short SynSin run on the room data beside the Im2Im baseline (a few minutes on 2 cores),
-#      scored on held-out rooms and compared in one table with an image grid (nvs-jax report).
+#   2. short runs of SynSin and its Im2Im baseline (room), DeepVoxels (object) and RGBD-GAN (category),
+#      each scored on its held-out split, one report table with image grids (nvs-jax report), a
+#      DeepVoxels spiral and an RGBD-GAN turntable GIF.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 bash setup.sh
@@ -17,12 +18,19 @@ for family in object room category; do
   $NVS inspect "$OUT/data/$family" --split train --out "$OUT/contact_sheet_$family.png" > "$OUT/summary_$family.json"
 done
 
-# A short run: the cpu preset's networks for a few hundred steps (the full cpu schedule is 1,000 steps).
+# Short runs: each paper's cpu preset networks for a few hundred steps (the full cpu schedules are
+# 1,000 (SynSin), 2,000 (DeepVoxels) and 3,000 (RGBD-GAN) steps).
 STEPS="${NVS_DEMO_STEPS:-150}"
-for model in synsin im2im; do
-  $NVS train "$model" --data "$OUT/data/room" --workdir "$OUT/runs/$model" --preset cpu steps="$STEPS" tensorboard=false
-  $NVS evaluate "$model" --workdir "$OUT/runs/$model" --data "$OUT/data/room" --split test
-done
-$NVS report "$OUT/runs/synsin/eval_test" "$OUT/runs/im2im/eval_test" --out "$OUT/report.md"
+run() {  # model, data family
+  $NVS train "$1" --data "$OUT/data/$2" --workdir "$OUT/runs/$1" --preset cpu steps="$STEPS" tensorboard=false
+  $NVS evaluate "$1" --workdir "$OUT/runs/$1" --data "$OUT/data/$2" --split test
+}
+run synsin room
+run im2im room
+run deepvoxels object
+run rgbdgan_pggan category
+$NVS render deepvoxels --workdir "$OUT/runs/deepvoxels" --path spiral --frames 24 --out "$OUT/deepvoxels_spiral.gif"
+$NVS render rgbdgan_pggan --workdir "$OUT/runs/rgbdgan_pggan" --path orbit --frames 24 --out "$OUT/rgbdgan_turntable.gif"
+$NVS report "$OUT"/runs/{synsin,im2im,deepvoxels,rgbdgan_pggan}/eval_test --out "$OUT/report.md"
 cat "$OUT/report.md"
-echo "main job done: datasets in $OUT/data, contact sheets $OUT/contact_sheet_*.png, report $OUT/report.md"
+echo "main job done: datasets in $OUT/data, contact sheets $OUT/contact_sheet_*.png, report $OUT/report.md, GIFs $OUT/*.gif"
