@@ -265,15 +265,8 @@ def _flatten_batch(x):
     return x.reshape((-1,) + x.shape[-4:]), lead
 
 
-class Conv3D(nn.Module):
-    """Drop-in for ``nn.Conv(features, kernel_size, strides, padding)`` on volumes, computed by
-    `conv3d`. Parameters: ``kernel`` ``[kd, kh, kw, Cin, features]`` (lecun normal) and ``bias``
-    ``[features]`` (zeros), as in ``nn.Conv``.
-
-    Input ``[..., D, H, W, Cin]`` with any number of leading batch axes (as ``nn.Conv``); output
-    ``[..., Do, Ho, Wo, features]``. ``padding``: ``"SAME"``, ``"VALID"`` or 3 (lo, hi) pairs (not
-    flax's ``"CIRCULAR"`` or int forms); no kernel dilation, feature groups or masks.
-    """
+class _VolumeConv(nn.Module):
+    """The parameters and batching shared by `Conv3D` and `ConvTranspose3D`; ``_op`` is the convolution."""
 
     features: int
     kernel_size: int | Sequence[int] = (3, 3, 3)
@@ -287,6 +280,10 @@ class Conv3D(nn.Module):
     kernel_init: nn.initializers.Initializer = nn.initializers.lecun_normal()
     bias_init: nn.initializers.Initializer = nn.initializers.zeros_init()
 
+    @staticmethod
+    def _op(x, kernel, **kw):
+        raise NotImplementedError
+
     @nn.compact
     def __call__(self, x):
         x, lead = _flatten_batch(x)
@@ -294,13 +291,26 @@ class Conv3D(nn.Module):
         kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features), self.param_dtype)
         bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype) if self.use_bias else None
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        y = conv3d(x, kernel, stride=self.strides, padding=self.padding, impl=self.impl, precision=self.precision)
+        y = self._op(x, kernel, stride=self.strides, padding=self.padding, impl=self.impl, precision=self.precision)
         if bias is not None:
             y = y + bias.reshape((1, 1, 1, 1, -1))
         return y.reshape(lead + y.shape[1:])
 
 
-class ConvTranspose3D(nn.Module):
+class Conv3D(_VolumeConv):
+    """Drop-in for ``nn.Conv(features, kernel_size, strides, padding)`` on volumes, computed by
+    `conv3d`. Parameters: ``kernel`` ``[kd, kh, kw, Cin, features]`` (lecun normal) and ``bias``
+    ``[features]`` (zeros), as in ``nn.Conv``.
+
+    Input ``[..., D, H, W, Cin]`` with any number of leading batch axes (as ``nn.Conv``); output
+    ``[..., Do, Ho, Wo, features]``. ``padding``: ``"SAME"``, ``"VALID"`` or 3 (lo, hi) pairs (not
+    flax's ``"CIRCULAR"`` or int forms); no kernel dilation, feature groups or masks.
+    """
+
+    _op = staticmethod(conv3d)
+
+
+class ConvTranspose3D(_VolumeConv):
     """Drop-in for ``nn.ConvTranspose(features, kernel_size, strides, padding)`` on volumes (its default
     ``transpose_kernel=False``), computed by `conv3d_transpose`. Defaults are DeepVoxels' upsampling
     layer: 4x4x4, stride 2, SAME (output 2·D x 2·H x 2·W). Parameters: ``kernel``
@@ -311,27 +321,6 @@ class ConvTranspose3D(nn.Module):
     ``padding``: ``"SAME"``, ``"VALID"`` or 3 (lo, hi) pairs; no kernel dilation or masks.
     """
 
-    features: int
     kernel_size: int | Sequence[int] = (4, 4, 4)
     strides: int | Sequence[int] = 2
-    padding: Padding = "SAME"
-    use_bias: bool = True
-    impl: str = "auto"
-    dtype: jnp.dtype | None = None
-    param_dtype: jnp.dtype = jnp.float32
-    precision: lax.Precision | None = None
-    kernel_init: nn.initializers.Initializer = nn.initializers.lecun_normal()
-    bias_init: nn.initializers.Initializer = nn.initializers.zeros_init()
-
-    @nn.compact
-    def __call__(self, x):
-        x, lead = _flatten_batch(x)
-        ks = _triple(self.kernel_size, "kernel_size")
-        kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features), self.param_dtype)
-        bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype) if self.use_bias else None
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        y = conv3d_transpose(x, kernel, stride=self.strides, padding=self.padding, impl=self.impl,
-                             precision=self.precision)
-        if bias is not None:
-            y = y + bias.reshape((1, 1, 1, 1, -1))
-        return y.reshape(lead + y.shape[1:])
+    _op = staticmethod(conv3d_transpose)
