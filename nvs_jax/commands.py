@@ -139,7 +139,6 @@ def jax_process_index() -> int:
 
 def evaluate_command(args) -> int:
     from nvs_jax import train
-    from nvs_jax.evaluation import IMAGE_DIRECTIONS
 
     if args.limit is not None and args.limit < 1:
         raise UsageError(f"--limit must be >= 1, got {args.limit}")
@@ -158,7 +157,8 @@ def evaluate_command(args) -> int:
         "workdir": str(Path(args.workdir).absolute()), "num_examples": int(per["index"].size),
         "metrics": {k: (_stats(per[k]) if k in per else {"mean": _finite_or_none(ev.summary[k]), "std": None,
                                                           "median": None, "count": None}) for k in order},
-        "directions": {k: ev.directions.get(k, IMAGE_DIRECTIONS.get(k, "max")) for k in order},
+        # a metric the evaluator reports without a direction (a statistic such as mean depth) has none
+        "directions": {k: ev.directions[k] for k in order if k in ev.directions},
         "samples": "samples.png", "per_example": "per_example.csv",
         "model_config": stored.get("model_config"), "train": stored.get("train"),
     }
@@ -480,16 +480,17 @@ def report_command(args) -> int:
             row[c + "_std"] = None if m is None else m.get("std")
         rows.append(row)
     out.parent.mkdir(parents=True, exist_ok=True)
-    higher = {c for c in columns if directions.get(c, "max") == "max"}
+    higher = {c for c in columns if directions.get(c) == "max"}
+    lower = {c for c in columns if directions.get(c) == "min"}
     best = {}
     for c in columns:
         vals = [r[c] for r in rows if r[c] is not None]
-        if vals:
+        if vals and (c in higher or c in lower):
             best[c] = max(vals) if c in higher else min(vals)
     lines = ["# nvs-jax results", "",
-             "Mean ± standard deviation over the examples of each split; best value of each column in bold "
-             "(↑ higher is better, ↓ lower is better).", "",
-             "| model | preset | step | split | n | " + " | ".join(f"{c} {'↑' if c in higher else '↓'}"
+             "Mean ± standard deviation over the examples of each split (a metric of the whole split, such as "
+             "SWD, has no ±); best value of each column in bold (↑ higher is better, ↓ lower is better).", "",
+             "| model | preset | step | split | n | " + " | ".join(c + (" ↑" if c in higher else " ↓" if c in lower else "")
                                                           for c in columns) + " |",
              "|" + "---|" * (5 + len(columns))]
     for r in rows:
@@ -498,8 +499,8 @@ def report_command(args) -> int:
             if r[c] is None:
                 cells.append("–")
                 continue
-            cell = f"{r[c]:.4g} ± {r[c + '_std']:.2g}"
-            cells.append(f"**{cell}**" if math.isclose(r[c], best[c]) else cell)
+            cell = f"{r[c]:.4g}" if r[c + "_std"] is None else f"{r[c]:.4g} ± {r[c + '_std']:.2g}"
+            cells.append(f"**{cell}**" if c in best and math.isclose(r[c], best[c]) else cell)
         lines.append(f"| {r['model']} | {r['preset']} | {r['step']} | {r['split']} | {r['examples']} | "
                      + " | ".join(cells) + " |")
     plot = out.with_name(out.stem + "_metrics.png")
