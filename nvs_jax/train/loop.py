@@ -113,7 +113,7 @@ def strip_inputs(spec: models_lib.ModelSpec, batch: Mapping) -> dict:
 def _abstract_state(spec, model_cfg, batch, key, mesh) -> TrainState:
     """Shapes and dtypes of the initial state (by `jax.eval_shape`, nothing computed), replicated."""
     repl, _ = shardings(mesh)
-    shapes = jax.eval_shape(lambda b, k: _init_state(spec, model_cfg, b, k), batch, key)
+    shapes = jax.eval_shape(lambda b, k: init_state(spec, model_cfg, b, k), batch, key)
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=repl), shapes)
 
 
@@ -124,8 +124,6 @@ def init_state(spec, model_cfg, batch, key) -> TrainState:
         params, collections = spec.init(model_cfg, batch, key=key)
     return create_state(params, model_optimizers(spec, model_cfg), collections=collections)
 
-
-_init_state = init_state
 
 
 def step_function(spec, model_cfg):
@@ -146,7 +144,7 @@ def step_function(spec, model_cfg):
 def make_init(spec: models_lib.ModelSpec, model_cfg, mesh):
     """``init(batch, init_key, loop_key_data) -> TrainState``, jitted, the state replicated over ``mesh``."""
     repl, _ = shardings(mesh)
-    return jax.jit(lambda b, k, lk: _init_state(spec, model_cfg, b, k).replace(key=lk), out_shardings=repl)
+    return jax.jit(lambda b, k, lk: init_state(spec, model_cfg, b, k).replace(key=lk), out_shardings=repl)
 
 
 def _watched(name: str) -> bool:
@@ -327,14 +325,16 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
         return train_batch(spec, model_cfg, train_ds, cfg, step)
 
     init_key, loop_key = root_keys(cfg.seed)
-    first = put_batch(host_batch(0), mesh)
+    first_host = host_batch(0)
+    first = put_batch(first_host, mesh)
     try:  # traces the model on the data: a config the data cannot satisfy fails here, before any write
         abstract = _abstract_state(spec, model_cfg, first, init_key, mesh)
     except ValueError as e:
         raise ConfigError(f"model {spec.name!r}: {e}") from None
     prepare_workdir(workdir, spec, preset, cfg, model_cfg)
     write_data_record(workdir, train_ds, data_path)
-    write_batch_spec(workdir, host_batch(0))
+    write_batch_spec(workdir, first_host)
+    del first_host
     ckpt = Checkpoints(workdir, cfg.keep)
     repl, _ = shardings(mesh)
     if ckpt.latest_step() is not None:
