@@ -13,8 +13,6 @@ trainer saved what is needed to debug it.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import math
 import os
@@ -149,55 +147,23 @@ def evaluate_command(args) -> int:
     scored = train.score_run(args.workdir, args.data, args.split, model=args.model, checkpoint=which,
                              limit=args.limit, keep_predictions=8, progress=True)
     ev, spec, ds, stored = scored.evaluation, scored.spec, scored.dataset, scored.stored
+    from nvs_jax import results
+
     per = ev.per_example
-    order = list(ev.directions) + [k for k in ev.summary if k not in ev.directions]
-    summary = {
-        "model": spec.name, "preset": stored.get("preset"), "step": scored.step, "checkpoint": str(which),
-        "split": args.split, "data": str(Path(args.data).absolute()), "family": ds.family,
-        "workdir": str(Path(args.workdir).absolute()), "num_examples": int(per["index"].size),
-        "metrics": {k: (_stats(per[k]) if k in per else {"mean": _finite_or_none(ev.summary[k]), "std": None,
-                                                          "median": None, "count": None}) for k in order},
-        # a metric the evaluator reports without a direction (a statistic such as mean depth) has none
-        "directions": {k: ev.directions[k] for k in order if k in ev.directions},
-        "samples": "samples.png", "per_example": "per_example.csv",
-        "model_config": stored.get("model_config"), "train": stored.get("train"),
-    }
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "metrics.json", (json.dumps(summary, indent=1) + "\n").encode())
-    names = [k for k in order if k in per]
-    rows = io.StringIO()
-    w = csv.writer(rows)
-    extra = ["src", "tgt"] if ds.pairs is not None else []
-    w.writerow(["index"] + extra + names)
-    for r, idx in enumerate(per["index"]):
-        pair = ds.pairs[idx].tolist() if ds.pairs is not None else []
-        w.writerow([int(idx)] + pair + [_fmt(per[k][r]) for k in names])
-    atomic_write_bytes(out / "per_example.csv", rows.getvalue().encode())
+    summary_only = {k: v for k, v in ev.summary.items() if k not in per}
+    results.write_record(out, model=spec.name, per_example=per, directions=ev.directions, summary=summary_only,
+                         pairs=ds.pairs, preset=stored.get("preset"), step=scored.step, checkpoint=str(which),
+                         split=args.split, data=str(Path(args.data).absolute()), family=ds.family,
+                         workdir=str(Path(args.workdir).absolute()), samples="samples.png",
+                         model_config=stored.get("model_config"), train=stored.get("train"))
+    summary = json.loads((out / "metrics.json").read_text())
+    order = list(summary["metrics"])
     save_png(out / "samples.png", image_grid(train.visual_rows(ev.batch, ev.predictions)))
     means = ", ".join(f"{k} {summary['metrics'][k]['mean']:.4g}" for k in order[:6]
                       if summary["metrics"][k]["mean"] is not None)
     print(f"{spec.name} step {summary['step']} on {args.split} ({summary['num_examples']} examples): {means}")
     print(f"wrote {out / 'metrics.json'} and {out / 'per_example.csv'}")
     return 0
-
-
-def _finite_or_none(v) -> float | None:
-    return float(v) if v is not None and np.isfinite(v) else None
-
-
-def _fmt(v: float) -> str:
-    return "nan" if not np.isfinite(v) else f"{float(v):.6g}"
-
-
-def _stats(v: np.ndarray) -> dict:
-    """Mean / std / median over the finite values (NaN marks an empty mask; +inf an exact PSNR)."""
-    from nvs_jax.evaluation import finite_mean
-
-    finite = v[np.isfinite(v)]
-    if finite.size == 0:
-        return {"mean": None, "std": None, "median": None, "count": 0}
-    return {"mean": finite_mean(finite), "std": float(finite.std()), "median": float(np.median(finite)),
-            "count": int(finite.size)}
 
 
 def _int_arg(text: str, name: str) -> int:
