@@ -80,19 +80,27 @@ def per_example_evaluator(per_batch: Callable, directions: Mapping[str, str], pr
                      result=result)
 
 
-def view_synthesis_evaluator(*, vis_masks: bool = True, border: int = 0) -> Evaluator:
+def view_synthesis_evaluator(*, vis_masks: bool = True, border: int = 0, ssim_padding: str = "zero") -> Evaluator:
     """PSNR / SSIM of the prediction against the target view (``tgt_image``, or ``image`` for frame
     batches); with ``vis_masks`` and a pair batch that carries the source depth, SynSin's Vis / InVis
     variants (`nvs_jax.render.warp.visibility_mask`: the input's ground-truth depth z-buffer-splatted
     into the target, dilated 3×3); where the model predicts depth and the data has it, depth errors,
-    raw and after median scaling (`nvs_jax.metrics.depth_errors`). ``border`` pixels at each edge are
-    left out of every metric (DeepVoxels crops 5 px at 512²).
+    raw and after median scaling (`nvs_jax.metrics.depth_errors`).
+
+    ``border`` pixels at each edge are left out of every metric (DeepVoxels crops 5 px at 512²): the
+    images, masks and depth maps are cropped first, so the left-out pixels influence no value.
+    ``ssim_padding`` is `nvs_jax.metrics.ssim`'s ``padding``: ``"zero"`` (SynSin's evaluation, the
+    default) averages the same-size SSIM map over every pixel of the (cropped) image or mask, its
+    windows seeing zeros beyond the (cropped) edge; ``"valid"`` is scikit-image's value, which leaves a
+    further 5 px out of SSIM alone.
     """
     from nvs_jax import metrics as M
     from nvs_jax.render.warp import visibility_mask
 
     if border < 0:
         raise ValueError(f"border must be >= 0, got {border}")
+    if ssim_padding not in ("zero", "valid"):
+        raise ValueError(f"ssim_padding must be 'zero' or 'valid', got {ssim_padding!r}")
 
     def crop(x, spatial_from: int):
         if not border:
@@ -110,7 +118,7 @@ def view_synthesis_evaluator(*, vis_masks: bool = True, border: int = 0) -> Eval
             vis = jax.vmap(lambda d, k, t: visibility_mask(d, k, t, size))(
                 batch["src_depth"], batch["intrinsics"], batch["tgt_from_src"])
             vis = crop(vis, 1)
-        out = dict(M.image_metrics(crop(image, 1), crop(target, 1), vis))
+        out = dict(M.image_metrics(crop(image, 1), crop(target, 1), vis, padding=ssim_padding))
         gt_depth = batch.get("tgt_depth", batch.get("depth"))
         if "depth" in pred and gt_depth is not None:
             for suffix, med in (("", False), ("_med", True)):

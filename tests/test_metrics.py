@@ -7,10 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.ndimage
 import skimage.data
 from skimage.metrics import peak_signal_noise_ratio as sk_psnr
 from skimage.metrics import structural_similarity as sk_ssim
 
+from nvs_jax import evaluation
 from nvs_jax import metrics as M
 
 SK_SSIM = dict(gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0, channel_axis=-1)
@@ -38,6 +40,13 @@ def _random(shape, seed):
     return np.clip(t + 0.2 * rng.standard_normal(shape), 0, 1), t
 
 
+def _frame(h, w, width=5):
+    """The pixels within ``width`` of the image border: what scikit-image's valid SSIM leaves out."""
+    m = np.ones((h, w), bool)
+    m[width : h - width, width : w - width] = False
+    return m
+
+
 # --------------------------------------------------------------------------------------------------
 # Naive references
 
@@ -56,12 +65,16 @@ def naive_psnr(p, t, mask=None):
     return math.inf if num == 0 else 10 * math.log10(cnt / num)
 
 
+def _naive_gaussian11():
+    g = [math.exp(-(x * x) / (2 * 1.5**2)) for x in range(-5, 6)]
+    s = sum(g)
+    return [v / s for v in g]
+
+
 def naive_ssim_map(p, t):
     """Valid-region SSIM map [H-10, W-10] averaged over channels, one window at a time."""
     h, w, c = p.shape
-    g = [math.exp(-(x * x) / (2 * 1.5**2)) for x in range(-5, 6)]
-    s = sum(g)
-    g = [v / s for v in g]
+    g = _naive_gaussian11()
     out = np.zeros((h - 10, w - 10))
     for i in range(5, h - 5):
         for j in range(5, w - 5):
@@ -85,8 +98,63 @@ def naive_ssim_map(p, t):
     return out
 
 
+def naive_ssim_zero_map(p, t):
+    """SynSin's evaluation SSIM map [H, W] averaged over channels, one window at a time: a tap that
+    falls outside the image reads 0 (zero padding, the weights are not renormalised), raw moments."""
+    h, w, c = p.shape
+    g = _naive_gaussian11()
+    out = np.zeros((h, w))
+    for i in range(h):
+        for j in range(w):
+            acc = 0.0
+            for k in range(c):
+                mx = my = sxx = syy = sxy = 0.0
+                for a in range(11):
+                    for b in range(11):
+                        ii, jj = i - 5 + a, j - 5 + b
+                        inside = 0 <= ii < h and 0 <= jj < w
+                        x = float(p[ii, jj, k]) if inside else 0.0
+                        y = float(t[ii, jj, k]) if inside else 0.0
+                        wt = g[a] * g[b]
+                        mx += wt * x
+                        my += wt * y
+                        sxx += wt * x * x
+                        syy += wt * y * y
+                        sxy += wt * x * y
+                vx, vy, vxy = sxx - mx * mx, syy - my * my, sxy - mx * my
+                c1, c2 = 0.01**2, 0.03**2
+                acc += (2 * mx * my + c1) * (2 * vxy + c2) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+            out[i, j] = acc / c
+    return out
+
+
+def naive_masked_mean(values, mask):
+    """Sum over the mask's pixels divided by their count (NaN for an empty mask)."""
+    total, count = 0.0, 0
+    for i in range(values.shape[0]):
+        for j in range(values.shape[1]):
+            if mask[i, j]:
+                total += float(values[i, j])
+                count += 1
+    return total / count if count else math.nan
+
+
+def scipy_ssim_zero_map(p, t):
+    """The zero-padded map in float64, vectorised with scipy.ndimage (mode 'constant', cval 0)."""
+    g = np.array(_naive_gaussian11())
+
+    def blur(a):
+        return scipy.ndimage.correlate1d(scipy.ndimage.correlate1d(a, g, axis=0, mode="constant"), g, axis=1,
+                                         mode="constant")
+
+    mx, my = blur(p), blur(t)
+    vx, vy, vxy = blur(p * p) - mx * mx, blur(t * t) - my * my, blur(p * t) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * mx * my + c1) * (2 * vxy + c2) / ((mx * mx + my * my + c1) * (vx + vy + c2))).mean(-1)
+
+
 # --------------------------------------------------------------------------------------------------
-# PSNR and SSIM against scikit-image
+# PSNR and SSIM against scikit-image (padding="valid") and the zero-padded references
 
 
 @pytest.mark.parametrize("shape", [(37, 52, 3), (64, 29, 1), (11, 11, 3)])
@@ -96,7 +164,7 @@ def test_psnr_ssim_match_skimage(shape):
     preds = np.stack([p for p, _ in cases])
     targets = np.stack([t for _, t in cases])
     got_psnr = np.asarray(M.psnr(f32(preds), f32(targets)))
-    got_ssim = np.asarray(M.ssim(f32(preds), f32(targets)))
+    got_ssim = np.asarray(M.ssim(f32(preds), f32(targets), padding="valid"))
     assert got_psnr.shape == got_ssim.shape == (2,)
     for b, (p, t) in enumerate(cases):
         # scikit-image in float64 on the float32 inputs our code sees
@@ -109,12 +177,27 @@ def test_ssim_map_matches_skimage_full_and_naive():
     p, t = _structured(23, 17, 3, 2)
     p, t = np.float64(np.float32(p)), np.float64(np.float32(t))
     _, full = sk_ssim(p, t, full=True, **SK_SSIM)
-    got_full = np.asarray(M.ssim_map(f32(p), f32(t), crop=False))
+    got_full = np.asarray(M.ssim_map(f32(p), f32(t), padding="reflect"))
     np.testing.assert_allclose(got_full, full, atol=1e-5)  # reflect-padded border included
-    got_crop = np.asarray(M.ssim_map(f32(p), f32(t), crop=True))
+    got_crop = np.asarray(M.ssim_map(f32(p), f32(t), padding="valid"))
     assert got_crop.shape == (13, 7, 3)
     np.testing.assert_allclose(got_crop, full[5:-5, 5:-5], atol=1e-5)
     np.testing.assert_allclose(got_crop.mean(-1), naive_ssim_map(p, t), atol=1e-5)
+    # zero padding (the default): the same size, every pixel against the naive loop; the interior,
+    # where no window reaches outside, is the valid map
+    got_zero = np.asarray(M.ssim_map(f32(p), f32(t)))
+    assert got_zero.shape == (23, 17, 3)
+    np.testing.assert_allclose(got_zero.mean(-1), naive_ssim_zero_map(p, t), atol=2e-6)
+    np.testing.assert_allclose(got_zero[5:-5, 5:-5], got_crop, atol=1e-6)  # float32 rounding of two programs
+    assert np.abs(got_zero[:5] - full[:5]).max() > 1e-2  # not scikit-image's reflect-padded border
+
+
+def test_zero_padded_ssim_of_images_smaller_than_the_window():
+    p, t = _random((4, 6, 2), 40)
+    ref = naive_ssim_zero_map(p, t)
+    np.testing.assert_allclose(np.asarray(M.ssim_map(f32(p), f32(t))).mean(-1), ref, atol=2e-6)
+    assert abs(float(M.ssim(f32(p), f32(t))) - ref.mean()) <= 2e-6
+    assert abs(float(M.ssim(f32(t), f32(t))) - 1.0) <= 1e-6
 
 
 def test_psnr_matches_naive_loop():
@@ -124,13 +207,18 @@ def test_psnr_matches_naive_loop():
 
 
 def test_large_image_float32_accuracy():
-    """256² RGB: float32 accumulation still within 1e-4 of scikit-image in float64."""
+    """256² RGB: float32 accumulation still within 1e-4 of scikit-image and of the zero-padded map in
+    float64 (scipy.ndimage)."""
     t = skimage.data.astronaut()[:256, 128:384] / 255.0
     rng = np.random.default_rng(4)
     p = np.clip(t + 0.05 * rng.standard_normal(t.shape), 0, 1)
     p64, t64 = np.float64(np.float32(p)), np.float64(np.float32(t))
-    assert abs(float(M.ssim(f32(p), f32(t))) - sk_ssim(p64, t64, **SK_SSIM)) <= 1e-4
+    assert abs(float(M.ssim(f32(p), f32(t), padding="valid")) - sk_ssim(p64, t64, **SK_SSIM)) <= 1e-4
     assert abs(float(M.psnr(f32(p), f32(t))) - sk_psnr(t64, p64, data_range=1.0)) <= 1e-4
+    ref = scipy_ssim_zero_map(p64, t64)
+    got = np.asarray(M.ssim_map(f32(p), f32(t))).mean(-1)
+    assert np.abs(got - ref).max() <= 1e-4
+    assert abs(float(M.ssim(f32(p), f32(t))) - ref.mean()) <= 1e-5
 
 
 # --------------------------------------------------------------------------------------------------
@@ -140,11 +228,14 @@ def test_large_image_float32_accuracy():
 def test_identical_images():
     _, t = _structured(20, 24, 3, 5)
     assert float(M.psnr(f32(t), f32(t))) == math.inf
-    assert abs(float(M.ssim(f32(t), f32(t))) - 1.0) <= 1e-6
     mask = np.zeros((20, 24), bool)
     mask[3:9, 4:10] = True
     assert float(M.psnr(f32(t), f32(t), jnp.asarray(mask))) == math.inf
-    assert abs(float(M.ssim(f32(t), f32(t), jnp.asarray(mask))) - 1.0) <= 1e-6
+    for padding in ("zero", "valid"):
+        assert abs(float(M.ssim(f32(t), f32(t), padding=padding)) - 1.0) <= 1e-6
+        assert abs(float(M.ssim(f32(t), f32(t), jnp.asarray(mask), padding=padding)) - 1.0) <= 1e-6
+    black = jnp.zeros((20, 24, 3), jnp.float32)  # zero variance and zero mean everywhere, the pad included
+    assert abs(float(M.ssim(black, black)) - 1.0) <= 1e-6
 
 
 def test_constant_shift_closed_form():
@@ -165,21 +256,33 @@ def test_constant_shift_closed_form():
 
 
 def test_ssim_of_constant_images_closed_form():
-    """Two constant images a, b: variances vanish and SSIM is the luminance term alone."""
+    """Two constant images a, b. Inside (valid): variances vanish and SSIM is the luminance term alone.
+    Zero padding: with W the window mass inside the image, μ = aW and σ² = a²W(1 − W), σ_ab = abW(1 − W)."""
     a, b = 0.3, 0.5
-    got = float(M.ssim(jnp.full((12, 15, 1), a, jnp.float32), jnp.full((12, 15, 1), b, jnp.float32)))
-    c1 = 0.01**2
+    h, w = 12, 15
+    pa, pb = jnp.full((h, w, 1), a, jnp.float32), jnp.full((h, w, 1), b, jnp.float32)
+    c1, c2 = 0.01**2, 0.03**2
+    got = float(M.ssim(pa, pb, padding="valid"))
     np.testing.assert_allclose(got, (2 * a * b + c1) / (a * a + b * b + c1), atol=1e-6)
-    # zero variance everywhere: the gradient stays finite
-    g = jax.grad(lambda x: M.ssim(x, jnp.full((12, 15, 1), b, jnp.float32)))(jnp.full((12, 15, 1), a, jnp.float32))
-    assert np.all(np.isfinite(np.asarray(g)))
+    g = np.array(_naive_gaussian11())
+    rows = [sum(g[k] for k in range(11) if 0 <= i + k - 5 < h) for i in range(h)]
+    cols = [sum(g[k] for k in range(11) if 0 <= j + k - 5 < w) for j in range(w)]
+    mass = np.outer(rows, cols)
+    ref = ((2 * a * b * mass**2 + c1) * (2 * a * b * mass * (1 - mass) + c2)
+           / (((a * a + b * b) * mass**2 + c1) * ((a * a + b * b) * mass * (1 - mass) + c2)))
+    np.testing.assert_allclose(np.asarray(M.ssim_map(pa, pb))[..., 0], ref, atol=1e-6)
+    np.testing.assert_allclose(float(M.ssim(pa, pb)), ref.mean(), atol=1e-6)
+    # zero variance inside the image: the gradient stays finite with both paddings
+    for padding in ("zero", "valid"):
+        grad = jax.grad(lambda x, padding=padding: M.ssim(x, pb, padding=padding))(pa)
+        assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_low_precision_inputs_are_computed_in_float32():
     p, t = _random((20, 24, 3), 31)
     p16, t16 = jnp.asarray(p, jnp.bfloat16), jnp.asarray(t, jnp.bfloat16)
     exact = np.float64(np.asarray(p16.astype(jnp.float32))), np.float64(np.asarray(t16.astype(jnp.float32)))
-    assert abs(float(M.ssim(p16, t16)) - sk_ssim(*exact, **SK_SSIM)) <= 1e-4
+    assert abs(float(M.ssim(p16, t16, padding="valid")) - sk_ssim(*exact, **SK_SSIM)) <= 1e-4
     assert abs(float(M.psnr(p16, t16)) - sk_psnr(exact[1], exact[0], data_range=1.0)) <= 1e-4
     assert M.ssim(p16, t16).dtype == jnp.float32
 
@@ -188,7 +291,25 @@ def test_low_precision_inputs_are_computed_in_float32():
 # Masked variants
 
 
-def test_masked_psnr_ssim_against_references():
+def test_masked_ssim_averages_the_zero_padded_map_over_every_mask_pixel():
+    """SynSin's evaluation: mean over the masked pixels of the channel-averaged zero-padded map."""
+    p, t = _structured(15, 17, 3, 7)
+    p, t = np.float32(p), np.float32(t)
+    rng = np.random.default_rng(8)
+    mask = rng.random((15, 17)) < 0.4
+    mask[0, :3] = mask[-1, -2:] = True  # corners and edges count too
+    ref_map = naive_ssim_zero_map(p, t)
+    got = float(M.ssim(f32(p), f32(t), jnp.asarray(mask)))
+    assert abs(got - naive_masked_mean(ref_map, mask)) <= 2e-6
+    out = M.image_metrics(f32(p), f32(t), jnp.asarray(mask))
+    assert abs(float(out["ssim_vis"]) - naive_masked_mean(ref_map, mask)) <= 2e-6
+    assert abs(float(out["ssim_invis"]) - naive_masked_mean(ref_map, ~mask)) <= 2e-6
+    assert abs(float(out["ssim"]) - ref_map.mean()) <= 2e-6
+    assert abs(float(out["psnr_vis"]) - naive_psnr(p, t, mask)) <= 1e-4
+    assert abs(float(out["psnr_invis"]) - naive_psnr(p, t, ~mask)) <= 1e-4
+
+
+def test_masked_valid_ssim_matches_skimage_crop():
     p, t = _structured(26, 31, 3, 7)
     p, t = np.float32(p), np.float32(t)
     rng = np.random.default_rng(8)
@@ -198,22 +319,67 @@ def test_masked_psnr_ssim_against_references():
     _, full = sk_ssim(np.float64(p), np.float64(t), full=True, **SK_SSIM)
     crop = full[5:-5, 5:-5].mean(-1)
     ref = crop[mask[5:-5, 5:-5]].mean()
-    assert abs(float(M.ssim(f32(p), f32(t), jnp.asarray(mask))) - ref) <= 1e-5
-    # all-true masks reproduce the unmasked metrics
+    assert abs(float(M.ssim(f32(p), f32(t), jnp.asarray(mask), padding="valid")) - ref) <= 1e-5
+
+
+@pytest.mark.parametrize("padding", ["zero", "valid"])
+def test_all_true_mask_gives_both(padding):
+    p, t = _structured(26, 31, 3, 7)
     ones = jnp.ones((26, 31), bool)
     assert abs(float(M.psnr(f32(p), f32(t), ones)) - float(M.psnr(f32(p), f32(t)))) <= 1e-5
-    assert abs(float(M.ssim(f32(p), f32(t), ones)) - float(M.ssim(f32(p), f32(t)))) <= 1e-6
+    both = float(M.ssim(f32(p), f32(t), padding=padding))
+    assert abs(float(M.ssim(f32(p), f32(t), ones, padding=padding)) - both) <= 1e-6
+    out = M.image_metrics(f32(p), f32(t), ones, padding=padding)
+    assert abs(float(out["ssim_vis"]) - both) <= 1e-6 and abs(float(out["ssim"]) - both) <= 1e-6
+    assert math.isnan(float(out["ssim_invis"]))
 
 
-def test_empty_mask_is_nan():
+def test_vis_and_invis_partition_both():
+    """With zero padding Vis and InVis split the pixels Both averages: N·Both = N_vis·Vis + N_invis·InVis,
+    for SSIM as for the MSE under PSNR."""
+    p, t = _random((3, 16, 19, 3), 41)
+    vis = np.random.default_rng(42).random((3, 16, 19)) < 0.3
+    vis[0] = _frame(16, 19)  # one image whose Vis pixels all lie in the 5-px border
+    out = {k: np.asarray(v, np.float64) for k, v in M.image_metrics(f32(p), f32(t), jnp.asarray(vis)).items()}
+    n_vis = vis.sum(axis=(1, 2))
+    n = 16 * 19
+    np.testing.assert_allclose(n * out["ssim"], n_vis * out["ssim_vis"] + (n - n_vis) * out["ssim_invis"],
+                               rtol=1e-5)
+    mse = 10.0 ** (-out["psnr"] / 10)
+    mse_split = (n_vis * 10.0 ** (-out["psnr_vis"] / 10) + (n - n_vis) * 10.0 ** (-out["psnr_invis"] / 10)) / n
+    np.testing.assert_allclose(mse, mse_split, rtol=1e-5)
+
+
+def test_border_masks_are_counted():
+    """A mask confined to the 5-px border scikit-image's SSIM drops: finite with zero padding, equal to
+    the naive map there; NaN (nothing left) with padding="valid"."""
+    p, t = _random((2, 16, 18, 3), 9)
+    frame = _frame(16, 18)
+    corner = np.zeros((16, 18), bool)
+    corner[0, 0] = True
+    masks = jnp.asarray(np.stack([frame, corner]))
+    got = np.asarray(M.ssim(f32(p), f32(t), masks))
+    assert np.all(np.isfinite(got))
+    ref0 = naive_ssim_zero_map(np.float32(p[0]), np.float32(t[0]))
+    ref1 = naive_ssim_zero_map(np.float32(p[1]), np.float32(t[1]))
+    np.testing.assert_allclose(got, [naive_masked_mean(ref0, frame), ref1[0, 0]], atol=2e-6)
+    assert np.all(np.isnan(np.asarray(M.ssim(f32(p), f32(t), masks, padding="valid"))))
+    grad = np.asarray(jax.grad(lambda x: jnp.sum(M.ssim(x, f32(t), masks)))(f32(p)))
+    assert np.all(np.isfinite(grad)) and np.any(grad[0] != 0) and np.any(grad[1] != 0)
+    # the corner pixel's window covers rows and columns 0..5 only
+    assert np.all(grad[1, 6:] == 0) and np.all(grad[1, :, 6:] == 0)
+
+
+def test_empty_mask_is_nan_with_a_zero_gradient():
     p, t = _random((2, 14, 14, 1), 9)
     empty = jnp.zeros((2, 14, 14), bool)
     assert np.all(np.isnan(np.asarray(M.psnr(f32(p), f32(t), empty))))
-    assert np.all(np.isnan(np.asarray(M.ssim(f32(p), f32(t), empty))))
-    border_only = np.zeros((2, 14, 14), bool)
-    border_only[:, :5, :] = True  # every masked pixel falls in the cropped border
-    assert np.all(np.isnan(np.asarray(M.ssim(f32(p), f32(t), jnp.asarray(border_only)))))
-    assert np.all(np.isfinite(np.asarray(M.psnr(f32(p), f32(t), jnp.asarray(border_only)))))
+    for padding in ("zero", "valid"):
+        assert np.all(np.isnan(np.asarray(M.ssim(f32(p), f32(t), empty, padding=padding))))
+        grad = jax.grad(lambda x, padding=padding: jnp.sum(M.ssim(x, f32(t), empty, padding=padding)))(f32(p))
+        assert np.all(np.asarray(grad) == 0)
+    border_only = jnp.asarray(np.broadcast_to(_frame(14, 14), (2, 14, 14)))
+    assert np.all(np.isfinite(np.asarray(M.psnr(f32(p), f32(t), border_only))))
 
 
 def test_image_metrics_vis_invis():
@@ -227,7 +393,37 @@ def test_image_metrics_vis_invis():
     np.testing.assert_allclose(out["psnr_vis"], M.psnr(f32(p), f32(t), vis), atol=1e-6)
     np.testing.assert_allclose(out["ssim_invis"], M.ssim(f32(p), f32(t), ~vis), atol=1e-6)
     np.testing.assert_allclose(out["ssim"], M.ssim(f32(p), f32(t)), atol=1e-6)
+    valid = M.image_metrics(f32(p), f32(t), vis, padding="valid")
+    np.testing.assert_allclose(valid["ssim_vis"], M.ssim(f32(p), f32(t), vis, padding="valid"), atol=1e-6)
     assert set(M.image_metrics(f32(p), f32(t))) == {"psnr", "ssim"}
+
+
+def test_masked_ssim_sees_exactly_the_window_neighbourhood_of_the_mask():
+    """The SSIM map at a pixel is a function of pred and target within Chebyshev distance 5 of it, masked
+    or not (zero padding beyond the image). So masked SSIM depends on exactly the mask dilated by the
+    11×11 window: changing both images everywhere outside it leaves the value unchanged up to rounding
+    (float64: 1e-12; the images' means, a shift that cancels exactly, change), while changing one
+    unmasked pixel at distance 5 changes it."""
+    h, w = 30, 28
+    mask = np.zeros((h, w), bool)
+    mask[12:15, 10:14] = True
+    mask[0:2, 20:23] = True  # on the top edge: its windows reach into the zero padding
+    near = scipy.ndimage.binary_dilation(mask, np.ones((11, 11), bool))
+    assert near.sum() < h * w / 2
+    p, t = _random((h, w, 3), 43)
+    q, u = _random((h, w, 3), 44)
+    far = ~near[..., None]
+    with jax.enable_x64(True):
+        pp, tt = jnp.asarray(p), jnp.asarray(t)
+        base = float(M.ssim(pp, tt, jnp.asarray(mask)))
+        moved = float(M.ssim(jnp.asarray(np.where(far, q, p)), jnp.asarray(np.where(far, u, t)), jnp.asarray(mask)))
+        assert abs(moved - base) <= 1e-12
+        for (i, j), changes in (((12 - 5, 11), True), ((12 - 6, 11), False), ((14, 13 + 5), True)):
+            assert not mask[i, j]
+            p2 = p.copy()
+            p2[i, j] = 1.0 - p2[i, j]
+            diff = abs(float(M.ssim(jnp.asarray(p2), tt, jnp.asarray(mask))) - base)
+            assert (diff > 1e-6) if changes else (diff <= 1e-12), ((i, j), diff)
 
 
 def test_masked_gradients_are_exactly_zero_outside_the_mask():
@@ -245,20 +441,50 @@ def test_masked_gradients_are_exactly_zero_outside_the_mask():
     assert np.any(g_ssim[near] != 0)
 
 
-def test_gradients_match_finite_differences():
+@pytest.mark.parametrize("padding", ["zero", "valid"])
+def test_gradients_match_finite_differences(padding):
     p, t = _random((13, 14, 2), 13)
     with jax.enable_x64(True):
         pp, tt = jnp.asarray(p, jnp.float64), jnp.asarray(t, jnp.float64)
         mask = jnp.asarray(np.random.default_rng(14).random((13, 14)) < 0.6)
-        for fn in (lambda x: M.ssim(x, tt, mask), lambda x: M.psnr(x, tt, mask)):
+        fns = [lambda x: M.ssim(x, tt, mask, padding=padding), lambda x: M.ssim(x, tt, padding=padding)]
+        if padding == "zero":
+            fns.append(lambda x: M.psnr(x, tt, mask))
+        for fn in fns:
             g = np.asarray(jax.grad(fn)(pp))
             rng = np.random.default_rng(15)
-            for _ in range(4):
-                idx = tuple(rng.integers(0, s) for s in p.shape)
+            idx_list = [tuple(rng.integers(0, s) for s in p.shape) for _ in range(4)] + [(0, 0, 1), (12, 2, 0)]
+            for idx in idx_list:
                 e = np.zeros(p.shape)
                 e[idx] = 1e-6
                 fd = (float(fn(pp + e)) - float(fn(pp - e))) / 2e-6
                 assert abs(fd - g[idx]) <= 1e-6 * max(1.0, abs(fd)), (idx, fd, g[idx])
+
+
+# --------------------------------------------------------------------------------------------------
+# The shared evaluator's SSIM
+
+
+def test_view_synthesis_evaluator_border_and_ssim_padding():
+    """``border`` crops before any metric, so the cropped pixels influence nothing; ``ssim_padding``
+    reaches `metrics.ssim`."""
+    p, t = _random((2, 24, 26, 3), 45)
+    b = 3
+    pred, target = np.array(p), np.array(t)
+    pred2, target2 = pred.copy(), target.copy()
+    edge = _frame(24, 26, b)
+    pred2[:, edge], target2[:, edge] = 1.0 - pred2[:, edge], 0.5  # only the cropped border differs
+    inner = (slice(None), slice(b, -b), slice(b, -b))
+    for padding in ("zero", "valid"):
+        ev = evaluation.view_synthesis_evaluator(vis_masks=False, border=b, ssim_padding=padding)
+        out = ev.per_batch({"image": f32(target)}, {"image": f32(pred)})
+        out2 = ev.per_batch({"image": f32(target2)}, {"image": f32(pred2)})
+        for k in ("psnr", "ssim"):
+            np.testing.assert_allclose(np.asarray(out[k]), np.asarray(out2[k]), atol=1e-6)
+        ref = M.ssim(f32(pred[inner]), f32(target[inner]), padding=padding)
+        np.testing.assert_allclose(np.asarray(out["ssim"]), np.asarray(ref), atol=1e-6)
+    with pytest.raises(ValueError, match="ssim_padding"):
+        evaluation.view_synthesis_evaluator(ssim_padding="reflect")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -297,8 +523,14 @@ def test_bad_inputs_raise_naming_the_argument():
     a = jnp.zeros((16, 16, 3), jnp.float32)
     with pytest.raises(ValueError, match="target"):
         M.psnr(a, jnp.zeros((16, 15, 3), jnp.float32))
+    small = jnp.zeros((10, 16, 3), jnp.float32)
     with pytest.raises(ValueError, match="pred"):
-        M.ssim(jnp.zeros((10, 16, 3), jnp.float32), jnp.zeros((10, 16, 3), jnp.float32))
+        M.ssim(small, small, padding="valid")  # no window fits
+    assert abs(float(M.ssim(small, small)) - 1.0) <= 1e-6  # zero padding needs none to fit
+    with pytest.raises(ValueError, match="padding"):
+        M.ssim(a, a, padding="reflect")
+    with pytest.raises(ValueError, match="padding"):
+        M.ssim_map(a, a, padding="same")
     with pytest.raises(ValueError, match="pred"):
         M.psnr(jnp.zeros((16, 16), jnp.float32), jnp.zeros((16, 16), jnp.float32))
     with pytest.raises(ValueError, match="pred"):

@@ -7,7 +7,9 @@
   uncovered rest filled with the source's mean colour.
 
 Scored by the same evaluator as the models (`nvs_jax.evaluation.view_synthesis_evaluator`: PSNR / SSIM on
-Both, Vis and InVis). Writes ``results/references.json`` and ``results/references_per_example.csv``:
+Both, Vis and InVis; SSIM as SynSin's evaluation computes it, the zero-padded same-size map averaged over
+every pixel of the image or mask, `nvs_jax.metrics.ssim`). Writes ``results/references.json`` and
+``results/references_per_example.csv``:
 
     .venv/bin/python experiments/synsin/references.py            # about a minute on 2 cores
 """
@@ -74,7 +76,7 @@ def main(argv=None) -> int:
     ds = load_dataset(data, args.split)
     h = ds.image_size[0]
     radius = synsin.variant_config("synsin", "cpu").radius_256 * h / 256.0  # SynSin's footprint at this size
-    ev = evaluation.view_synthesis_evaluator(vis_masks=True)
+    ev = evaluation.view_synthesis_evaluator(vis_masks=True, ssim_padding="zero")
     rows, per_rows = {}, {}
     for kind in ("copy_input", "mean_colour", "gt_depth_splat_fill"):
         def score(batch, kind=kind):
@@ -95,6 +97,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rec = {"data": str(data), "split": args.split, "pairs": len(ds), "image_size": list(ds.image_size),
            "splat": {"radius_px": radius, "points_per_pixel": 16, "gamma": 1.0, "compositor": "alpha"},
+           "ssim_padding": "zero",
            "rows": rows}
     atomic_write_bytes(out / "references.json", (json.dumps(rec, indent=1) + "\n").encode())
     buf = io.StringIO()
