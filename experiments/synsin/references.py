@@ -8,8 +8,9 @@
 
 Scored by the same evaluator as the models (`nvs_jax.evaluation.view_synthesis_evaluator`: PSNR / SSIM on
 Both, Vis and InVis; SSIM as SynSin's evaluation computes it, the zero-padded same-size map averaged over
-every pixel of the image or mask, `nvs_jax.metrics.ssim`). Writes ``results/references.json`` and
-``results/references_per_example.csv``:
+every pixel of the image or mask, `nvs_jax.metrics.ssim`). Writes ``results/references.json``,
+``results/references_per_example.csv`` and one evaluation record per row (``results/runs/ref_KIND/seed0/``,
+the format of `nvs_jax.results`, which run.py reads):
 
     .venv/bin/python experiments/synsin/references.py            # about a minute on 2 cores
 """
@@ -108,7 +109,14 @@ def main(argv=None) -> int:
         for i in range(len(ds)):
             w.writerow([kind, i, *ds.pairs[i].tolist()] + [f"{per[m][i]:.6g}" for m in metrics])
     atomic_write_bytes(out / "references_per_example.csv", buf.getvalue().encode())
-    print(f"wrote {out / 'references.json'} and {out / 'references_per_example.csv'}")
+    from nvs_jax import results
+
+    for kind, per in per_rows.items():  # one evaluation record per row, beside the models' (run.py reads them)
+        per = dict(per) if "index" in per else {"index": np.arange(len(ds)), **per}
+        results.write_record(out / "runs" / f"ref_{kind}" / "seed0", model=f"ref_{kind}", per_example=per,
+                             directions=ev.directions, pairs=ds.pairs, split=args.split, seed=0,
+                             data=str(data.absolute()), ssim_padding="zero", reference=True)
+    print(f"wrote {out / 'references.json'}, {out / 'references_per_example.csv'} and {out / 'runs'}/ref_*")
     return 0
 
 
