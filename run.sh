@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Set everything up, then run the main job, all under out/ (or the directory given as $1):
 #   1. render the three synthetic dataset families at 64x64 and write a contact sheet for each;
-#   2. short runs of SynSin and its Im2Im baseline (room), DeepVoxels (object) and RGBD-GAN (category),
-#      each scored on its held-out split, one report table with image grids (nvs-jax report), a
-#      DeepVoxels spiral and an RGBD-GAN turntable GIF.
+#   2. short runs of SynSin and its Im2Im baseline (appearance flow, SynSin's losses; room), DeepVoxels
+#      (object) and RGBD-GAN (category), each scored on its held-out split, one report table with image
+#      grids (nvs-jax report), a DeepVoxels spiral and an RGBD-GAN turntable GIF.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 bash setup.sh

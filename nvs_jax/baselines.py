@@ -1,39 +1,368 @@
-"""Baselines that need no rendering op: SynSin's Im2Im (appendix C, after Zhou et al. 2016).
+"""Baselines on ``room`` pairs that need no 3D rendering op: SynSin's Im2Im (appendix C) and a
+pixel-regression encoder-decoder.
 
-Im2Im is a pose-conditioned encoder-decoder on ``room`` pairs: a convolutional encoder takes the source
-image to a bottleneck, an "angle encoder" maps the change in viewpoint to a code that is tiled over the
-bottleneck's pixels and concatenated with it, and a decoder produces the target image. SynSin's
-appendix C replaces the four angle values of Zhou et al. (cos and sin of azimuth and elevation) by the
-12 values of the relative transform T = [R | t] (``tgt_from_src[:3, :4]``, row-major), since its
-viewpoint changes rotate about every axis and translate.
+``im2im`` — the paper's Im2Im: Zhou et al.'s appearance flow (ECCV 2016) as SynSin's official code
+re-implements it (``models/encoderdecoder.py``, ``ViewAppearanceFlow``). Read top to bottom:
 
-Departures: the appearance-flow output of Zhou et al. is replaced by direct pixel regression (SynSin's
-Im2Im predicts pixels), and the model is trained with L1 only here (SynSin trains its baselines with
-its own L1 + content + GAN losses; the content network needs pretrained weights that do not ship).
+1. encoder: the source image I (in [−1, 1]) through 3×3 stride-2 convolutions (16, 32, 64, 128, 256,
+   512 channels at 256², each followed by ReLU and then batch norm), flattened (4 × 4 × 512 = 8192)
+   and through two fully connected layers of 4096 (ReLU, batch norm);
+2. angle encoder: the relative pose T as 12 numbers (``pose_code``) through two fully connected layers
+   (128, 256; ReLU, batch norm) — SynSin's change to Zhou et al., whose discrete azimuth / elevation
+   cannot express its viewpoint changes (rotations about every axis and translations);
+3. decoder: the two codes concatenated (4096 + 256) through two fully connected layers of 4096,
+   reshaped to an 8 × 8 × 64 map, then five times (3×3 conv, ReLU, batch norm, nearest ×2 upsampling)
+   with 256, 128, 64, 32, 16 channels, and a last 3×3 conv to 2 channels with tanh: a flow field
+   [B, H, W, 2] of absolute sampling positions (x, y) in ``grid_sample``'s normalised coordinates;
+4. output: the input image bilinearly sampled at the flow (``grid_sample`` with zero padding and, as
+   in the PyTorch 1.4 the official code pins, ``align_corners=False``: x = −1 is the left edge of the
+   left pixel, x = 1 the right edge of the right pixel). The output holds only input colours, blended.
+
+It trains with SynSin's losses and optimiser (``BaseModel`` and ``options/train_options.py``, which
+every model type shares): L1 + content (λ = 10, only with VGG weights, as `nvs_jax.synsin`) +
+hinge GAN against the two-scale patch discriminators with discriminator feature matching (Σ over
+layers × λ_feat / num_D, λ_feat = 10), Adam β = (0, 0.9) for G and D. The learning rates and loss
+weights of each preset are `nvs_jax.synsin`'s for the same preset, read from it, so the two models'
+table rows share their losses and learning rates.
+
+Choices where the official code does not decide, or cannot be followed:
+* The pose code is the 12 values of ``tgt_from_src[:3, :4]``, the transform SynSin's own model moves its
+  points by. The official ``ViewAppearanceFlow`` multiplies the input's inverse extrinsics by the
+  output's extrinsics, in that order (c2w_src · w2c_tgt, where SynSin's projection uses w2c_tgt ·
+  c2w_src): the change of view conjugated by the input's pose, which depends on that absolute pose.
+* The official encoder and decoder follow their fully connected layers with ``BatchNorm2d`` on [B, 4096]
+  tensors, which PyTorch refuses (it wants 4D input); here they are batch norm over the features (what
+  ``BatchNorm1d`` does), as the angle encoder has.
+* The official code samples the image in [−1, 1], so flow outside the image fades towards 0 there,
+  mid-grey; so does this one (a sample inside the image is the same either way).
+* L1 is measured on [0, 1] images and D sees [−1, 1] ones, as in `nvs_jax.synsin` (the official code
+  measures L1 on [−1, 1] images: a factor 2 on λ_l1 for both models alike).
+* Batch norm uses the batch statistics while training and running averages (PyTorch's momentum 0.1)
+  at evaluation, as PyTorch's ``eval()``; flax's default initialisers replace PyTorch's.
+* The cpu and smoke presets keep the layers' kinds and order with narrower widths and fewer stride-2
+  stages: at 64² the cpu network keeps the paper's 4 × 4 encoder map and 8 × 8 decoder start (two
+  stages fewer on each side); the smoke network, for 16² or 32² test images, is smaller still.
+
+``im2im_pixels`` — a pixel-regression encoder-decoder (not the paper's baseline): convolutional encoder,
+the pose code through two dense layers tiled over the bottleneck, a convolutional decoder that predicts
+the target's pixels (tanh), trained with L1 only. It is the trainer's cheap test model.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
 
-from nvs_jax import evaluation, models, train
+from nvs_jax import evaluation, losses, models, synsin, train
+from nvs_jax.nets import vgg
+from nvs_jax.nets.blocks import MultiscaleDiscriminator
+from nvs_jax.render.sampling import bilinear_sample
 
-__all__ = ["Im2ImConfig", "Im2Im", "pose_code", "IM2IM"]
+__all__ = ["Im2ImConfig", "AppearanceFlow", "Im2ImPixelsConfig", "Im2ImPixels", "pose_code", "identity_flow",
+           "flow_to_pixels", "sample_at_flow", "IM2IM", "IM2IM_PIXELS"]
+
+
+def pose_code(tgt_from_src):
+    """The 12 values of SynSin's Im2Im pose input: ``[R | t]`` of ``tgt_from_src`` [..., 4, 4], row-major.
+
+    Batched over leading axes: returns [..., 12].
+    """
+    t = jnp.asarray(tgt_from_src)
+    if t.shape[-2:] != (4, 4):
+        raise ValueError(f"tgt_from_src must have shape [..., 4, 4], got {t.shape}")
+    return t[..., :3, :4].reshape(t.shape[:-2] + (12,))
+
+
+# --------------------------------------------------------------------------------------------------
+# Flow fields: grid_sample's normalised coordinates and the sampler
+
+
+def flow_to_pixels(flow, image_size):
+    """Normalised sampling positions -> pixel coordinates of an image of ``image_size`` (H, W).
+
+    flow: [..., 2] (x, y), ``grid_sample`` with ``align_corners=False``: x = −1 is the left edge of
+    column 0 and x = 1 the right edge of column W − 1, so u = ((x + 1) W − 1) / 2 (pixel centres at
+    integers, `docs/architecture.md`); likewise v from y and H. Returns [..., 2] (u, v).
+    """
+    h, w = image_size
+    u = ((flow[..., 0] + 1.0) * w - 1.0) * 0.5
+    v = ((flow[..., 1] + 1.0) * h - 1.0) * 0.5
+    return jnp.stack([u, v], axis=-1)
+
+
+def identity_flow(image_size, dtype=jnp.float32):
+    """The flow [H, W, 2] that samples every pixel at its own centre: x_j = (2j + 1) / W − 1."""
+    h, w = image_size
+    x = (2.0 * jnp.arange(w, dtype=dtype) + 1.0) / w - 1.0
+    y = (2.0 * jnp.arange(h, dtype=dtype) + 1.0) / h - 1.0
+    return jnp.stack(jnp.meshgrid(x, y, indexing="xy"), axis=-1)
+
+
+def sample_at_flow(image, flow):
+    """``image`` [B, H, W, C] bilinearly sampled at ``flow`` [B, h, w, 2] (normalised, see
+    `flow_to_pixels`) with zero padding -> [B, h, w, C]: ``F.grid_sample(image, flow)`` of the official
+    code (bilinear, zeros, ``align_corners=False``). Batched over B."""
+    if image.ndim != 4 or flow.ndim != 4 or flow.shape[-1] != 2 or flow.shape[0] != image.shape[0]:
+        raise ValueError(f"need image [B, H, W, C] and flow [B, h, w, 2], got {image.shape} and {flow.shape}")
+    return jax.vmap(bilinear_sample)(image, flow_to_pixels(flow, image.shape[1:3]))
+
+
+# --------------------------------------------------------------------------------------------------
+# im2im: the appearance-flow network
+
+
+def _to_tuple(v):
+    return tuple(_to_tuple(x) for x in v) if isinstance(v, (list, tuple)) else v
 
 
 @dataclasses.dataclass(frozen=True)
 class Im2ImConfig:
-    """Im2Im hyperparameters.
+    """Im2Im (appearance flow) hyperparameters; the defaults are the official code's at 256².
+
+    encoder_features: widths of the stride-2 3×3 convolutions (one halving each).
+    fc_features: width of the encoder's two and the decoder's first fully connected layers.
+    pose_features: widths of the angle encoder's fully connected layers (its last is concatenated).
+    decoder_channels: channels of the map the decoder's second fully connected layer is reshaped to, at
+      1 / 2**len(decoder_features) of the image.
+    decoder_features: widths of the decoder's (3×3 conv, ReLU, BN, ×2 upsampling) stages.
+    l1_weight, content_weight, gan_weight, fm_weight: λ_l1, λ_c, λ_GAN and λ_feat (SynSin's).
+    content_weights: local VGG19 weights for the content loss ("" = no content loss, as SynSin).
+    disc_features, disc_layers: SynSin's two-scale patch discriminators.
+    lr_g, lr_d, b1, b2: Adam for the generator and the discriminators (SynSin's).
+    """
+
+    encoder_features: tuple = (16, 32, 64, 128, 256, 512)
+    fc_features: int = 4096
+    pose_features: tuple = (128, 256)
+    decoder_channels: int = 64
+    decoder_features: tuple = (256, 128, 64, 32, 16)
+    l1_weight: float = 1.0
+    content_weight: float = 10.0
+    gan_weight: float = 1.0
+    fm_weight: float = 10.0
+    content_weights: str = ""
+    disc_features: int = 64
+    disc_layers: int = 3
+    lr_g: float = 1e-4
+    lr_d: float = 1e-2
+    b1: float = 0.0
+    b2: float = 0.9
+
+    def __post_init__(self):
+        for name in ("encoder_features", "pose_features", "decoder_features"):
+            object.__setattr__(self, name, _to_tuple(getattr(self, name)))
+            widths = getattr(self, name)
+            if not widths or not all(isinstance(w, int) and w > 0 for w in widths):
+                raise ValueError(f"{name} must be positive widths, got {widths!r}")
+        for name in ("fc_features", "decoder_channels", "disc_features", "disc_layers", "lr_g", "lr_d"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("l1_weight", "content_weight", "gan_weight", "fm_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not (0 <= self.b1 < 1 and 0 <= self.b2 < 1):
+            raise ValueError(f"Adam betas must lie in [0, 1), got b1={self.b1}, b2={self.b2}")
+        if self.content_weights and not os.path.isfile(self.content_weights):
+            raise ValueError(f"content_weights: no such file {self.content_weights!r}")
+
+    @property
+    def uses_content_loss(self) -> bool:
+        return bool(self.content_weights) and self.content_weight > 0
+
+
+class AppearanceFlow(nn.Module):
+    """I [B, H, W, 3] in [0, 1] + pose code [B, 12] -> (I sampled at the flow [B, H, W, 3] in [0, 1],
+    flow [B, H, W, 2] in (−1, 1)). H and W must be divisible by 2**len(decoder_features)."""
+
+    cfg: Im2ImConfig
+
+    @nn.compact
+    def __call__(self, image, code, *, train: bool):
+        c = self.cfg
+        b, h, w, _ = image.shape
+        # ReLU then batch norm, the official order; momentum 0.9 is PyTorch's 0.1
+        norm = functools.partial(nn.BatchNorm, use_running_average=not train, momentum=0.9, epsilon=1e-5)
+        x = image * 2.0 - 1.0
+        # 1. encoder: stride-2 convs (PyTorch's padding 1 on both sides), flatten, two FC layers
+        e = x
+        for f in c.encoder_features:
+            e = norm()(nn.relu(nn.Conv(f, (3, 3), strides=2, padding=((1, 1), (1, 1)))(e)))
+        e = e.reshape(b, -1)
+        for _ in range(2):
+            e = norm()(nn.relu(nn.Dense(c.fc_features)(e)))
+        # 2. angle encoder: the 12 values of T (SynSin appendix C)
+        p = code
+        for f in c.pose_features:
+            p = norm()(nn.relu(nn.Dense(f)(p)))
+        # 3. decoder: FC bottleneck with the pose code, reshaped to a small map, convs and upsampling
+        z = jnp.concatenate([e, p], axis=-1)
+        levels = len(c.decoder_features)
+        h0, w0 = h // 2 ** levels, w // 2 ** levels
+        z = norm()(nn.relu(nn.Dense(c.fc_features)(z)))
+        z = norm()(nn.relu(nn.Dense(c.decoder_channels * h0 * w0)(z)))
+        d = z.reshape(b, h0, w0, c.decoder_channels)
+        for f in c.decoder_features:
+            d = norm()(nn.relu(nn.Conv(f, (3, 3), padding=((1, 1), (1, 1)))(d)))
+            d = jnp.repeat(jnp.repeat(d, 2, axis=1), 2, axis=2)  # nearest x2
+        flow = jnp.tanh(nn.Conv(2, (3, 3), padding=((1, 1), (1, 1)))(d))
+        # 4. the output is the input sampled at the flow (in [-1, 1], as the official code samples)
+        out = sample_at_flow(x, flow)
+        return (out + 1.0) * 0.5, flow
+
+
+def _im2im_nets(cfg: Im2ImConfig):
+    return AppearanceFlow(cfg), MultiscaleDiscriminator(cfg.disc_features, cfg.disc_layers, scales=2)
+
+
+def im2im_optimizers(cfg: Im2ImConfig):
+    """Adam for the appearance-flow network and for the discriminators (SynSin's optimiser)."""
+    return {"g": optax.adam(cfg.lr_g, b1=cfg.b1, b2=cfg.b2), "d": optax.adam(cfg.lr_d, b1=cfg.b1, b2=cfg.b2)}
+
+
+def _check_im2im_size(cfg: Im2ImConfig, image_shape) -> None:
+    h, w = image_shape[1:3]
+    m = 2 ** len(cfg.decoder_features)
+    if h % m or w % m:
+        raise ValueError(f"image size {h}x{w} must be divisible by {m} for decoder_features={cfg.decoder_features} "
+                         f"(set image_size= or fewer decoder stages)")
+
+
+def im2im_init(cfg: Im2ImConfig, batch, *, key):
+    """``({"g": flow network, "d": discriminators}, {net: {"batch_stats": ...}})`` for pair batches."""
+    _check_im2im_size(cfg, batch["src_image"].shape)
+    gen, disc = _im2im_nets(cfg)
+    kg, kd = jax.random.split(key)
+    vg = jax.jit(lambda k, x, t: gen.init(k, x, pose_code(t), train=False))(kg, batch["src_image"],
+                                                                           batch["tgt_from_src"])
+    vd = jax.jit(lambda k, x: disc.init(k, x, train=False))(kd, batch["src_image"] * 2.0 - 1.0)
+    return ({"g": vg["params"], "d": vd["params"]},
+            {"g": {"batch_stats": vg["batch_stats"]}, "d": {"batch_stats": vd.get("batch_stats", {})}})
+
+
+def im2im_predict(cfg: Im2ImConfig, state: train.TrainState, inputs) -> dict:
+    """``{"image": [B, H, W, 3]}``: the source image sampled at the predicted flow (no depth)."""
+    gen, _ = _im2im_nets(cfg)
+    image, _ = gen.apply({"params": state.params["g"], **state.collections["g"]}, inputs["src_image"],
+                         pose_code(inputs["tgt_from_src"]), train=False)
+    return {"image": image}
+
+
+def _split_halves(outs, b: int):
+    """Per-scale, per-layer activations of D(concat[real, fake]) -> (real part, fake part)."""
+    return [[a[:b] for a in scale] for scale in outs], [[a[b:] for a in scale] for scale in outs]
+
+
+def im2im_train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+    """One generator and one discriminator Adam step on SynSin's losses (Sec. 3.4):
+    L_G = λ_l1 L1 (+ λ_c L_content) + λ_GAN (hinge_G + λ_feat FM), L_D = hinge_D. Real and generated
+    images go through the discriminators as one batch (as `nvs_jax.synsin` and the official code).
+    Besides the losses, ``flow/outside`` is the share of output pixels sampled beyond the outer pixel
+    centres."""
+    del key, fraction  # no noise, constant losses
+    gen, disc = _im2im_nets(cfg)
+    real = batch["tgt_image"] * 2.0 - 1.0
+    b = real.shape[0]
+    code = pose_code(batch["tgt_from_src"])
+
+    def d_apply(params, stats, x):
+        out, upd = disc.apply({"params": params, "batch_stats": stats}, x, train=True, mutable=["batch_stats"])
+        return out, upd["batch_stats"]
+
+    def g_loss(g_params):
+        (image, flow), g_upd = gen.apply({"params": g_params, **state.collections["g"]}, batch["src_image"], code,
+                                         train=True, mutable=["batch_stats"])
+        fake = image * 2.0 - 1.0
+        both, _ = d_apply(state.params["d"], state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
+        real_out, fake_out = _split_halves(both, b)
+        l1 = jnp.mean(jnp.abs(image - batch["tgt_image"]))
+        gan = losses.hinge_g(fake_out)
+        # the official weighting: Σ over D's layers, averaged over the two scales, × λ_feat
+        fm = losses.feature_matching(real_out, fake_out, reduction="sum_layers")
+        loss = cfg.l1_weight * l1 + cfg.gan_weight * (gan + cfg.fm_weight * fm)
+        # share of output pixels sampled beyond the outer pixel centres (they fade towards grey)
+        uv = flow_to_pixels(flow, image.shape[1:3])
+        u, v = uv[..., 0], uv[..., 1]
+        outside = (u < 0.0) | (u > image.shape[2] - 1.0) | (v < 0.0) | (v > image.shape[1] - 1.0)
+        terms = {"loss/l1": l1, "loss/gan_g": gan, "loss/feature_matching": fm,
+                 "flow/outside": jnp.mean(outside.astype(jnp.float32))}
+        if cfg.uses_content_loss:  # weights loaded once per process; constants of the compiled step
+            content = vgg.content_loss(vgg.load_vgg19(cfg.content_weights), image, batch["tgt_image"])
+            loss = loss + cfg.content_weight * content
+            terms["loss/content"] = content
+        return loss, (terms, g_upd["batch_stats"], jax.lax.stop_gradient(fake))
+
+    (loss_g, (terms, g_stats, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
+
+    def d_loss(d_params):
+        both, stats = d_apply(d_params, state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
+        return losses.hinge_d(*_split_halves(both, b)), stats
+
+    (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
+    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
+                                         collections={"g": {"batch_stats": g_stats}, "d": {"batch_stats": d_stats}})
+    return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms}
+
+
+def view_synthesis_evaluator(cfg) -> evaluation.Evaluator:
+    """SynSin's protocol (Both / Vis / InVis), so both baselines sit in SynSin's table."""
+    del cfg
+    return evaluation.view_synthesis_evaluator(vis_masks=True)
+
+
+def _synsin_recipe(preset: str) -> dict:
+    """SynSin's loss weights, discriminators and optimiser at ``preset``, read from `nvs_jax.synsin`."""
+    s = synsin.variant_config("synsin", preset)
+    keys = ("l1_weight", "content_weight", "gan_weight", "fm_weight", "disc_features", "disc_layers", "lr_g", "lr_d",
+            "b1", "b2")
+    return {k: getattr(s, k) for k in keys}
+
+
+IM2IM_PRESETS = {
+    # 16² or 32² test data: a 4 x 4 (8 x 8) encoder map, an 8 x 8 (16 x 16) decoder start.
+    "smoke": Im2ImConfig(encoder_features=(8, 16), fc_features=32, pose_features=(8, 16), decoder_channels=8,
+                         decoder_features=(8,), **_synsin_recipe("smoke")),
+    # 64²: the paper's 4 x 4 encoder map and 8 x 8 decoder start, narrower layers.
+    "cpu": Im2ImConfig(encoder_features=(16, 32, 64, 64), fc_features=512, pose_features=(128, 256),
+                       decoder_channels=16, decoder_features=(64, 32, 16), **_synsin_recipe("cpu")),
+    # 256²: the official network.
+    "paper": Im2ImConfig(**_synsin_recipe("paper")),
+}
+
+IM2IM = models.register(models.ModelSpec(
+    name="im2im",
+    family="room",
+    config=Im2ImConfig,
+    presets={p: (train.schedule("room", p), cfg) for p, cfg in IM2IM_PRESETS.items()},
+    init=im2im_init,
+    optimizers=im2im_optimizers,
+    train_step=im2im_train_step,
+    predict=im2im_predict,
+    inputs=("src_image", "tgt_from_src"),
+    evaluator=view_synthesis_evaluator,
+    needs_pairs=True,
+    description="SynSin's Im2Im baseline: appearance flow (FC bottleneck with the pose, samples the input), "
+                "SynSin's losses",
+))
+
+
+# --------------------------------------------------------------------------------------------------
+# im2im_pixels: a pixel-regression encoder-decoder, L1 only
+
+
+@dataclasses.dataclass(frozen=True)
+class Im2ImPixelsConfig:
+    """Pixel-regression encoder-decoder hyperparameters.
 
     features: encoder widths; each entry is one stride-2 stage, so H and W must be divisible by
       2**len(features). The decoder mirrors them.
-    pose_features: width of the angle encoder (two dense layers) whose output is tiled at the bottleneck.
-    lr, b1, b2: Adam (SynSin's optimiser: beta = (0, 0.9), G learning rate 1e-4).
+    pose_features: width of the pose encoder (two dense layers) whose output is tiled at the bottleneck.
+    lr, b1, b2: Adam.
     """
 
     features: tuple[int, ...] = (16, 32, 64)
@@ -51,18 +380,7 @@ class Im2ImConfig:
             raise ValueError(f"lr must be positive, got {self.lr}")
 
 
-def pose_code(tgt_from_src):
-    """The 12 values of SynSin's Im2Im pose input: ``[R | t]`` of ``tgt_from_src`` [..., 4, 4], row-major.
-
-    Batched over leading axes: returns [..., 12].
-    """
-    t = jnp.asarray(tgt_from_src)
-    if t.shape[-2:] != (4, 4):
-        raise ValueError(f"tgt_from_src must have shape [..., 4, 4], got {t.shape}")
-    return t[..., :3, :4].reshape(t.shape[:-2] + (12,))
-
-
-class Im2Im(nn.Module):
+class Im2ImPixels(nn.Module):
     """Source image [B, H, W, 3] in [0, 1] + pose code [B, 12] -> target image [B, H, W, 3] in [0, 1]."""
 
     features: tuple[int, ...]
@@ -75,7 +393,6 @@ class Im2Im(nn.Module):
         for f in self.features:  # encoder: stride-2 conv + conv per stage
             x = nn.leaky_relu(nn.Conv(f, (4, 4), strides=2)(x), 0.2)
             x = nn.leaky_relu(nn.Conv(f, (3, 3))(x), 0.2)
-        # The angle encoder (SynSin appendix C: 12 values of T in place of Zhou et al.'s 4 angles).
         p = nn.relu(nn.Dense(self.pose_features)(code))
         p = nn.relu(nn.Dense(self.pose_features)(p))
         bh, bw = x.shape[1:3]
@@ -89,15 +406,15 @@ class Im2Im(nn.Module):
         return (jnp.tanh(x) + 1.0) * 0.5
 
 
-def _net(cfg: Im2ImConfig) -> Im2Im:
-    return Im2Im(features=cfg.features, pose_features=cfg.pose_features)
+def _pixels_net(cfg: Im2ImPixelsConfig) -> Im2ImPixels:
+    return Im2ImPixels(features=cfg.features, pose_features=cfg.pose_features)
 
 
-def optimizers(cfg: Im2ImConfig):
+def pixels_optimizers(cfg: Im2ImPixelsConfig):
     return {"g": optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)}
 
 
-def _check_size(cfg: Im2ImConfig, image_shape) -> None:
+def _check_pixels_size(cfg: Im2ImPixelsConfig, image_shape) -> None:
     h, w = image_shape[1:3]
     m = 2 ** len(cfg.features)
     if h % m or w % m:
@@ -105,25 +422,26 @@ def _check_size(cfg: Im2ImConfig, image_shape) -> None:
                          f"(set image_size= or fewer features)")
 
 
-def init(cfg: Im2ImConfig, batch, *, key):
+def pixels_init(cfg: Im2ImPixelsConfig, batch, *, key):
     """Parameters for pair batches (``src_image`` [B, H, W, 3], ``tgt_from_src`` [B, 4, 4]); no collections."""
-    _check_size(cfg, batch["src_image"].shape)
-    params = _net(cfg).init(key, batch["src_image"], pose_code(batch["tgt_from_src"]))["params"]
+    _check_pixels_size(cfg, batch["src_image"].shape)
+    params = _pixels_net(cfg).init(key, batch["src_image"], pose_code(batch["tgt_from_src"]))["params"]
     return {"g": params}, {}
 
 
-def predict(cfg: Im2ImConfig, state: train.TrainState, inputs) -> dict:
-    """``{"image": [B, H, W, 3]}``; Im2Im predicts no depth."""
-    image = _net(cfg).apply({"params": state.params["g"]}, inputs["src_image"], pose_code(inputs["tgt_from_src"]))
+def pixels_predict(cfg: Im2ImPixelsConfig, state: train.TrainState, inputs) -> dict:
+    """``{"image": [B, H, W, 3]}``; no depth."""
+    image = _pixels_net(cfg).apply({"params": state.params["g"]}, inputs["src_image"],
+                                   pose_code(inputs["tgt_from_src"]))
     return {"image": image}
 
 
-def train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+def pixels_train_step(cfg: Im2ImPixelsConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
     """One Adam step on the L1 photometric loss ``mean |I_pred - I_tgt|``."""
     del key, fraction  # deterministic network, constant loss
 
     def loss_fn(params):
-        pred = _net(cfg).apply({"params": params}, batch["src_image"], pose_code(batch["tgt_from_src"]))
+        pred = _pixels_net(cfg).apply({"params": params}, batch["src_image"], pose_code(batch["tgt_from_src"]))
         return jnp.mean(jnp.abs(pred - batch["tgt_image"]))
 
     l1, grads = jax.value_and_grad(loss_fn)(state.params["g"])
@@ -131,31 +449,22 @@ def train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key, fractio
     return state, {"loss": l1, "loss/l1": l1, **norms}
 
 
-def evaluator(cfg: Im2ImConfig) -> evaluation.Evaluator:
-    """SynSin's protocol (Both / Vis / InVis), so Im2Im sits in SynSin's table."""
-    del cfg
-    return evaluation.view_synthesis_evaluator(vis_masks=True)
-
-
-IM2IM = models.register(models.ModelSpec(
-    name="im2im",
+IM2IM_PIXELS = models.register(models.ModelSpec(
+    name="im2im_pixels",
     family="room",
-    config=Im2ImConfig,
+    config=Im2ImPixelsConfig,
     presets={
-        # The schedules SynSin trains with (same batch size and steps in one table).
-        "smoke": (train.schedule("room", "smoke"), Im2ImConfig(features=(8, 16), pose_features=8, lr=1e-3)),
-        "cpu": (train.schedule("room", "cpu"), Im2ImConfig(features=(16, 32, 64), pose_features=32, lr=1e-3)),
-        # SynSin's setting: 256^2, batch 32, 50k iterations, Adam (0, 0.9) at 1e-4; Zhou et al.'s encoder
-        # of six stride-2 stages.
+        "smoke": (train.schedule("room", "smoke"), Im2ImPixelsConfig(features=(8, 16), pose_features=8, lr=1e-3)),
+        "cpu": (train.schedule("room", "cpu"), Im2ImPixelsConfig(features=(16, 32, 64), pose_features=32, lr=1e-3)),
         "paper": (train.schedule("room", "paper"),
-                  Im2ImConfig(features=(16, 32, 64, 128, 256, 512), pose_features=128, lr=1e-4)),
+                  Im2ImPixelsConfig(features=(16, 32, 64, 128, 256, 512), pose_features=128, lr=1e-4)),
     },
-    init=init,
-    optimizers=optimizers,
-    train_step=train_step,
-    predict=predict,
+    init=pixels_init,
+    optimizers=pixels_optimizers,
+    train_step=pixels_train_step,
+    predict=pixels_predict,
     inputs=("src_image", "tgt_from_src"),
-    evaluator=evaluator,
+    evaluator=view_synthesis_evaluator,
     needs_pairs=True,
-    description="SynSin's Im2Im baseline: pose-conditioned encoder-decoder, L1 on room pairs",
+    description="pixel-regression encoder-decoder (pose tiled at the bottleneck), L1 only; not the paper's Im2Im",
 ))

@@ -1,5 +1,6 @@
-"""The shared trainer on the Im2Im baseline: configs, exact resumption after SIGKILL, sharded = unsharded,
-the non-finite guard, no recompilation, and the command line (errors, evaluate, render, report)."""
+"""The shared trainer on the pixel-regression baseline (``im2im_pixels``, the cheapest model): configs,
+exact resumption after SIGKILL, sharded = unsharded, the non-finite guard, no recompilation, and the
+command line (errors, evaluate, render, report)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 
 from nvs_jax import camera, commands, models, train
-from nvs_jax.baselines import Im2ImConfig, pose_code
+from nvs_jax.baselines import Im2ImPixelsConfig, pose_code
 from nvs_jax.data import Dataset, load_dataset
 
 SIZE = 16
@@ -79,7 +80,7 @@ def write_dataset(root: Path, family="room", splits=("train", "val", "test"), v=
 
 
 def smoke(**over):
-    spec = models.get("im2im")
+    spec = models.get("im2im_pixels")
     return spec, *train.resolve_config(spec, "smoke", {**SMOKE, **{k: str(v) for k, v in over.items()}})
 
 
@@ -92,7 +93,7 @@ def leaves(tree):
 
 
 def test_presets_overrides_and_their_errors():
-    spec = models.get("im2im")
+    spec = models.get("im2im_pixels")
     assert set(spec.presets) >= {"smoke", "cpu", "paper"}
     tc, mc = train.resolve_config(spec, "smoke", {"steps": "7", "model.lr": "0.5", "features": "(4, 8)",
                                                   "train.nan_guard": "off"})
@@ -124,8 +125,9 @@ def test_pose_code_is_the_row_major_rt_of_tgt_from_src():
     with pytest.raises(ValueError, match="tgt_from_src"):
         pose_code(np.zeros((3, 3, 4)))
     with pytest.raises(ValueError, match="divisible by 8"):
-        models.get("im2im").init(Im2ImConfig(features=(4, 4, 4)), {"src_image": np.zeros((1, 12, 12, 3)),
-                                                                    "tgt_from_src": np.zeros((1, 4, 4))}, key=None)
+        models.get("im2im_pixels").init(Im2ImPixelsConfig(features=(4, 4, 4)),
+                                        {"src_image": np.zeros((1, 12, 12, 3)), "tgt_from_src": np.zeros((1, 4, 4))},
+                                        key=None)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -167,7 +169,7 @@ def reference(tmp_path_factory):
 
 def test_resume_after_sigkill_gives_the_uninterrupted_parameters(tmp_path, reference):
     data, ref_dir, ref = reference
-    argv = ["train", "im2im", "--data", str(data), "--workdir", str(tmp_path / "killed"), "--preset", "smoke",
+    argv = ["train", "im2im_pixels", "--data", str(data), "--workdir", str(tmp_path / "killed"), "--preset", "smoke",
             f"steps={STEPS}", "ckpt_every=2", "keep=2", *(f"{k}={v}" for k, v in SMOKE.items())]
     # A fresh process on one device: the program the reference ran, compiled anew. The resumed process
     # loads that executable from the persistent cache instead of compiling it a second time.
@@ -212,17 +214,22 @@ def test_sharded_equals_unsharded_and_no_recompile(tmp_path, reference):
     data, _, ref = reference
     ds = load_dataset(data, "train")
     spec, tc, mc = smoke(steps=STEPS, ckpt_every=2, keep=2, num_devices=2)
+    # The jitted step `fit` uses (cached per model, config and mesh); other tests in this process may
+    # have compiled it for other shapes already, so only the entries these calls add are counted.
+    step_fn = train.make_train_step(spec, mc, train.make_mesh(2), nan_guard=True)
+    before = step_fn._cache_size()
     two = train.fit(spec, ds, tmp_path / "two", tc, mc)
+    after = step_fn._cache_size()
+    assert after >= 1 and after - before <= 1  # this step ran, compiled at most once
     assert two.state.params["g"]["Conv_0"]["kernel"].sharding.mesh.size == 2
     assert ref.state.params["g"]["Conv_0"]["kernel"].sharding.mesh.size == 1
     for x, y in zip(leaves(ref.state), leaves(two.state), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
     # A second run with the same shapes reuses the compiled step.
-    step_fn = train.make_train_step(spec, mc, train.make_mesh(2), nan_guard=True)
-    assert step_fn._cache_size() == 1
     _, tc3, _ = smoke(steps=3, num_devices=2)
     train.fit(spec, ds, tmp_path / "again", tc3, mc)
-    assert step_fn._cache_size() == 1
+    assert train.make_train_step(spec, mc, train.make_mesh(2), nan_guard=True) is step_fn
+    assert step_fn._cache_size() == after
 
 
 def test_a_batch_that_does_not_split_over_the_devices_is_refused(tmp_path):
@@ -304,13 +311,15 @@ def test_command_line_errors_are_one_line_with_exit_code_2(tmp_path):
     base = ["--data", str(room), "--workdir", str(tmp_path / "w")]
     cases = [
         (["train", "im2imm", *base], "unknown model 'im2imm'"),
-        (["train", "im2im", *base, "--preset", "laptop"], "unknown preset 'laptop'"),
-        (["train", "im2im", *base, "--preset", "smoke", "lr=1", "widht=3"], "unknown config key 'widht'"),
-        (["train", "im2im", "--data", str(obj), "--workdir", str(tmp_path / "w")],
-         "holds a 'object' dataset; model 'im2im' needs a 'room' dataset"),
-        (["train", "im2im", "--data", str(room), "--workdir", str(other)], "holds a run of model 'deepvoxels'"),
-        (["train", "im2im", "--data", str(tmp_path / "missing"), "--workdir", str(tmp_path / "w")], "not found"),
-        (["evaluate", "im2im", "--workdir", str(other), "--data", str(room)], "holds a run of model 'deepvoxels'"),
+        (["train", "im2im_pixels", *base, "--preset", "laptop"], "unknown preset 'laptop'"),
+        (["train", "im2im_pixels", *base, "--preset", "smoke", "lr=1", "widht=3"], "unknown config key 'widht'"),
+        (["train", "im2im_pixels", "--data", str(obj), "--workdir", str(tmp_path / "w")],
+         "holds a 'object' dataset; model 'im2im_pixels' needs a 'room' dataset"),
+        (["train", "im2im_pixels", "--data", str(room), "--workdir", str(other)], "holds a run of model 'deepvoxels'"),
+        (["train", "im2im_pixels", "--data", str(tmp_path / "missing"), "--workdir", str(tmp_path / "w")],
+         "not found"),
+        (["evaluate", "im2im_pixels", "--workdir", str(other), "--data", str(room)],
+         "holds a run of model 'deepvoxels'"),
         (["report", str(tmp_path / "nothing"), "--out", str(tmp_path / "r.md")], "no metrics.json"),
     ]
     for argv, message in cases:
@@ -324,22 +333,22 @@ def test_train_evaluate_render_report_end_to_end(tmp_path):
     data = write_dataset(tmp_path / "data")
     work = tmp_path / "run"
     common = ["features=8", "pose_features=8", "progress=false", "log_every=1"]
-    code, _, err = _run(["train", "im2im", "--data", str(data), "--workdir", str(work), "--preset", "smoke",
+    code, _, err = _run(["train", "im2im_pixels", "--data", str(data), "--workdir", str(work), "--preset", "smoke",
                          "steps=4", *common])
     assert code == 0, err
     cfg = json.loads((work / "config.json").read_text())
-    assert cfg["model"] == "im2im" and cfg["train"]["steps"] == 4 and cfg["model_config"]["features"] == [8]
+    assert cfg["model"] == "im2im_pixels" and cfg["train"]["steps"] == 4 and cfg["model_config"]["features"] == [8]
     assert sorted(int(p.name) for p in (work / "checkpoints").iterdir()) == [2, 4]  # keep=2 of 0, 2, 4
     assert [p.name for p in (work / "best").iterdir()] and list((work / "images").glob("step_*.png"))
     assert list((work / "tb").glob("events.out.tfevents.*"))
     # A checkpoint of another config is refused; the same config (longer) resumes; a finished run is a no-op.
-    code, _, err = _run(["train", "im2im", "--data", str(data), "--workdir", str(work), "pose_features=16"])
+    code, _, err = _run(["train", "im2im_pixels", "--data", str(data), "--workdir", str(work), "pose_features=16"])
     assert code == 2 and "model.pose_features" in err
-    code, _, err = _run(["train", "im2im", "--data", str(data), "--workdir", str(work), "steps=6"])
+    code, _, err = _run(["train", "im2im_pixels", "--data", str(data), "--workdir", str(work), "steps=6"])
     assert code == 0 and "resumed at step 4, finished at step 6" in err
     assert sorted(int(p.name) for p in (work / "checkpoints").iterdir()) == [4, 6]
 
-    code, out, err = _run(["evaluate", "im2im", "--workdir", str(work), "--data", str(data), "--checkpoint",
+    code, out, err = _run(["evaluate", "im2im_pixels", "--workdir", str(work), "--data", str(data), "--checkpoint",
                            "latest"])
     assert code == 0, err
     res = json.loads((work / "eval_test" / "metrics.json").read_text())
@@ -365,7 +374,7 @@ def test_train_evaluate_render_report_end_to_end(tmp_path):
     np.testing.assert_allclose(res["metrics"]["psnr"]["mean"], psnrs.mean(), rtol=1e-5)
 
     gif = tmp_path / "spin.gif"
-    code, _, err = _run(["render", "im2im", "--workdir", str(work), "--data", str(data), "--input", "test:1",
+    code, _, err = _run(["render", "im2im_pixels", "--workdir", str(work), "--data", str(data), "--input", "test:1",
                          "--path", "orbit", "--frames", "5", "--out", str(gif)])
     assert code == 0, err
     import imageio.v3 as iio
@@ -375,16 +384,16 @@ def test_train_evaluate_render_report_end_to_end(tmp_path):
     # An image file as input (resized to the training size, with the training intrinsics), a spiral path.
     photo = tmp_path / "photo.png"
     iio.imwrite(photo, (np.random.default_rng(1).random((40, 30, 3)) * 255).astype(np.uint8))
-    code, _, err = _run(["render", "im2im", "--workdir", str(work), "--input", str(photo), "--path", "spiral",
+    code, _, err = _run(["render", "im2im_pixels", "--workdir", str(work), "--input", str(photo), "--path", "spiral",
                          "--frames", "3", "--out", str(tmp_path / "photo.gif")])
     assert code == 0, err
     assert iio.imread(tmp_path / "photo.gif", index=None).shape[:3] == (3, SIZE, SIZE)
-    code, _, err = _run(["render", "im2im", "--workdir", str(work), "--input", str(photo), "--out",
+    code, _, err = _run(["render", "im2im_pixels", "--workdir", str(work), "--input", str(photo), "--out",
                          str(tmp_path / "x.avi")])
     assert code == 2 and "--out must end in .gif or .mp4" in err
 
     second = tmp_path / "eval_copy"
-    code, _, _ = _run(["evaluate", "im2im", "--workdir", str(work), "--data", str(data), "--split", "val",
+    code, _, _ = _run(["evaluate", "im2im_pixels", "--workdir", str(work), "--data", str(data), "--split", "val",
                        "--out", str(second)])
     assert code == 0
     report = tmp_path / "rep" / "report.md"
@@ -393,7 +402,7 @@ def test_train_evaluate_render_report_end_to_end(tmp_path):
     text = report.read_text()
     table = json.loads(report.with_suffix(".json").read_text())
     assert len(table["rows"]) == 2 and table["rows"][0]["psnr"] == pytest.approx(res["metrics"]["psnr"]["mean"])
-    assert "| im2im | smoke | 6 | test | 8 |" in text and "psnr_vis" in text
+    assert "| im2im_pixels | smoke | 6 | test | 8 |" in text and "psnr_vis" in text
     assert (tmp_path / "rep" / "report_metrics.png").is_file() and "samples.png" in text
 
 
@@ -458,15 +467,15 @@ def test_evaluation_reports_depth_errors_of_models_that_predict_depth():
 
 
 def test_registry_refuses_a_taken_name_and_bad_specs():
-    spec = models.get("im2im")
+    spec = models.get("im2im_pixels")
     with pytest.raises(ValueError, match="already registered"):
-        models.register(models.ModelSpec(name="im2im", family="room", config=Im2ImConfig, presets={},
+        models.register(models.ModelSpec(name="im2im_pixels", family="room", config=Im2ImPixelsConfig, presets={},
                                          init=None, train_step=None, predict=None))
     assert models.register(spec) is spec  # the same spec again is a no-op
     with pytest.raises(ValueError, match="preset 'x' of model 'bad' is a TrainConfig"):
-        models.ModelSpec(name="bad", family="room", config=Im2ImConfig, presets={"x": ({}, train.TrainConfig())},
+        models.ModelSpec(name="bad", family="room", config=Im2ImPixelsConfig, presets={"x": ({}, train.TrainConfig())},
                          init=None, train_step=None, predict=None)
-    assert "im2im" in models.names()
+    assert "im2im_pixels" in models.names() and "im2im" in models.names()
 
 
 def test_nan_guard_names_a_non_finite_gradient_when_the_loss_is_finite(tmp_path):

@@ -151,7 +151,7 @@ def test_predict_sees_only_the_declared_inputs(tmp_path):
 
 def test_compared_models_share_one_schedule_per_preset():
     room = [n for n in models.names() if models.get(n).family == "room"]
-    assert "im2im" in room and "synsin" in room
+    assert "im2im" in room and "im2im_pixels" in room and "synsin" in room
     for preset in ("smoke", "cpu", "paper"):
         scheds = {n: train.resolve_config(models.get(n), preset)[0] for n in room}
         keys = {(t.steps, t.batch_size, t.image_size, t.eval_every, t.eval_batches) for t in scheds.values()}
@@ -166,7 +166,7 @@ def test_tuple_fields_parse_from_the_command_line():
     with pytest.raises(train.ConfigError, match="f_blocks entries"):
         train.resolve_config(spec, "smoke", {"f_blocks": "((16, 'sideways'),)"})
     with pytest.raises(train.ConfigError, match="features"):
-        train.resolve_config(models.get("im2im"), "smoke", {"features": "(8, 'x')"})
+        train.resolve_config(models.get("im2im_pixels"), "smoke", {"features": "(8, 'x')"})
 
 
 def _run(argv):
@@ -195,7 +195,7 @@ def room64(tmp_path_factory):
 
 
 def test_image_size_through_fit_and_the_command_line(tmp_path, room64):
-    spec = models.get("im2im")
+    spec = models.get("im2im_pixels")
     tc, mc = train.resolve_config(spec, "smoke", {"image_size": "32", "steps": "2", "features": "8",
                                                   "pose_features": "8", "progress": "false",
                                                   "tensorboard": "false", "image_every": "0"})
@@ -206,12 +206,12 @@ def test_image_size_through_fit_and_the_command_line(tmp_path, room64):
     assert int(res.state.step) == 2
     scored = train.score_run(tmp_path / "fit", room64, "test")
     assert scored.dataset.image_size == (32, 32) and scored.evaluation.predictions["image"].shape[1:3] == (32, 32)
-    code, _, err = _run(["train", "im2im", "--data", str(room64), "--workdir", str(tmp_path / "cli"), "--preset",
+    code, _, err = _run(["train", "im2im_pixels", "--data", str(room64), "--workdir", str(tmp_path / "cli"), "--preset",
                          "smoke", "image_size=32", "steps=2", "features=8", "pose_features=8", "progress=false",
                          "tensorboard=false"])
     assert code == 0, err
     assert json.loads((tmp_path / "cli" / "data.json").read_text())["image_size"] == [32, 32]
-    code, out, err = _run(["evaluate", "im2im", "--workdir", str(tmp_path / "cli"), "--data", str(room64)])
+    code, out, err = _run(["evaluate", "im2im_pixels", "--workdir", str(tmp_path / "cli"), "--data", str(room64)])
     assert code == 0, err
     from PIL import Image
 
@@ -245,18 +245,18 @@ def test_bad_config_values_are_refused_before_the_workdir_is_touched(tmp_path, r
 def test_workdir_that_is_a_file_and_evaluate_limit(tmp_path, room64):
     f = tmp_path / "file"
     f.write_text("x")
-    code, _, err = _run(["train", "im2im", "--data", str(room64), "--workdir", str(f), "--preset", "smoke"])
+    code, _, err = _run(["train", "im2im_pixels", "--data", str(room64), "--workdir", str(f), "--preset", "smoke"])
     _one_line_error(code, err, "is a file, not a directory")
-    code, _, err = _run(["evaluate", "im2im", "--workdir", str(f), "--data", str(room64)])
+    code, _, err = _run(["evaluate", "im2im_pixels", "--workdir", str(f), "--data", str(room64)])
     _one_line_error(code, err, "is a file, not a directory")
-    code, _, err = _run(["evaluate", "im2im", "--workdir", str(tmp_path), "--data", str(room64), "--limit", "0"])
+    code, _, err = _run(["evaluate", "im2im_pixels", "--workdir", str(tmp_path), "--data", str(room64), "--limit", "0"])
     _one_line_error(code, err, "--limit must be >= 1")
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory, room64):
     work = tmp_path_factory.mktemp("trained") / "run"
-    code, _, err = _run(["train", "im2im", "--data", str(room64), "--workdir", str(work), "--preset", "smoke",
+    code, _, err = _run(["train", "im2im_pixels", "--data", str(room64), "--workdir", str(work), "--preset", "smoke",
                          "steps=1", "features=8", "pose_features=8", "progress=false", "tensorboard=false",
                          "image_size=32"])
     assert code == 0, err
@@ -275,7 +275,7 @@ def test_render_refuses_bad_arguments_before_any_work(tmp_path, trained):
         (["--input", str(notimg), "--fps", "0"], "--fps must be positive"),
         (["--input", str(notimg), "--frames", "0"], "--frames must be >= 1"),
     ):
-        code, _, err = _run(["render", "im2im", "--workdir", str(trained), "--out", str(gif), *argv])
+        code, _, err = _run(["render", "im2im_pixels", "--workdir", str(trained), "--out", str(gif), *argv])
         _one_line_error(code, err, message)
         assert not gif.exists()
 
@@ -287,7 +287,7 @@ def test_render_crops_an_input_of_another_aspect_ratio_and_says_so(tmp_path, tra
     img = np.zeros((20, 60, 3), np.uint8)
     img[:, 20:40] = 255  # a white centre third: after the centre crop the input is all white
     iio.imwrite(wide, img)
-    code, _, err = _run(["render", "im2im", "--workdir", str(trained), "--input", str(wide), "--frames", "2",
+    code, _, err = _run(["render", "im2im_pixels", "--workdir", str(trained), "--input", str(wide), "--frames", "2",
                          "--out", str(tmp_path / "w.gif")])
     assert code == 0, err
     assert "centre-cropped to 20x20" in err

@@ -80,7 +80,7 @@ def main():
                     "earlier results in results.json")
     ap.add_argument("--repeats", type=int, default=None)
     args = ap.parse_args()
-    spec = models.get("im2im")
+    spec = models.get("im2im_pixels")
     settings = [("smoke 16px B2 (8,16)", 16, "smoke", {"features": "8,16", "pose_features": "8", "batch_size": "2"}),
                 ("cpu 64px B8 (16,32,64)", 64, "cpu", {})]
     if args.only:
