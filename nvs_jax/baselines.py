@@ -59,8 +59,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from nvs_jax import evaluation, losses, models, synsin, train
-from nvs_jax.nets import vgg
+from nvs_jax import evaluation, models, synsin, train
 from nvs_jax.nets.blocks import MultiscaleDiscriminator
 from nvs_jax.render.sampling import bilinear_sample
 
@@ -225,17 +224,17 @@ def im2im_optimizers(cfg: Im2ImConfig):
     return {"g": optax.adam(cfg.lr_g, b1=cfg.b1, b2=cfg.b2), "d": optax.adam(cfg.lr_d, b1=cfg.b1, b2=cfg.b2)}
 
 
-def _check_im2im_size(cfg: Im2ImConfig, image_shape) -> None:
+def _check_size(image_shape, levels: int, what: str) -> None:
+    """H and W of ``image_shape`` [B, H, W, C] divisible by 2**levels (``what`` names the field)."""
     h, w = image_shape[1:3]
-    m = 2 ** len(cfg.decoder_features)
+    m = 2 ** levels
     if h % m or w % m:
-        raise ValueError(f"image size {h}x{w} must be divisible by {m} for decoder_features={cfg.decoder_features} "
-                         f"(set image_size= or fewer decoder stages)")
+        raise ValueError(f"image size {h}x{w} must be divisible by {m} for {what} (set image_size= or fewer stages)")
 
 
 def im2im_init(cfg: Im2ImConfig, batch, *, key):
     """``({"g": flow network, "d": discriminators}, {net: {"batch_stats": ...}})`` for pair batches."""
-    _check_im2im_size(cfg, batch["src_image"].shape)
+    _check_size(batch["src_image"].shape, len(cfg.decoder_features), f"decoder_features={cfg.decoder_features}")
     gen, disc = _im2im_nets(cfg)
     kg, kd = jax.random.split(key)
     vg = jax.jit(lambda k, x, t: gen.init(k, x, pose_code(t), train=False))(kg, batch["src_image"],
@@ -253,60 +252,27 @@ def im2im_predict(cfg: Im2ImConfig, state: train.TrainState, inputs) -> dict:
     return {"image": image}
 
 
-def _split_halves(outs, b: int):
-    """Per-scale, per-layer activations of D(concat[real, fake]) -> (real part, fake part)."""
-    return [[a[:b] for a in scale] for scale in outs], [[a[b:] for a in scale] for scale in outs]
-
-
 def im2im_train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
-    """One generator and one discriminator Adam step on SynSin's losses (Sec. 3.4):
-    L_G = λ_l1 L1 (+ λ_c L_content) + λ_GAN (hinge_G + λ_feat FM), L_D = hinge_D. Real and generated
-    images go through the discriminators as one batch (as `nvs_jax.synsin` and the official code).
-    Besides the losses, ``flow/outside`` is the share of output pixels sampled beyond the outer pixel
-    centres."""
+    """One generator and one discriminator Adam step on SynSin's losses (Sec. 3.4,
+    `nvs_jax.synsin.synthesis_step`) with the official feature-matching weight (Σ over D's layers,
+    averaged over the two scales, × λ_feat). Besides the losses, ``flow/outside`` is the share of output
+    pixels sampled beyond the outer pixel centres (they fade towards grey)."""
     del key, fraction  # no noise, constant losses
     gen, disc = _im2im_nets(cfg)
-    real = batch["tgt_image"] * 2.0 - 1.0
-    b = real.shape[0]
     code = pose_code(batch["tgt_from_src"])
 
-    def d_apply(params, stats, x):
-        out, upd = disc.apply({"params": params, "batch_stats": stats}, x, train=True, mutable=["batch_stats"])
-        return out, upd["batch_stats"]
-
-    def g_loss(g_params):
+    def generate(g_params):
         (image, flow), g_upd = gen.apply({"params": g_params, **state.collections["g"]}, batch["src_image"], code,
                                          train=True, mutable=["batch_stats"])
-        fake = image * 2.0 - 1.0
-        both, _ = d_apply(state.params["d"], state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
-        real_out, fake_out = _split_halves(both, b)
-        l1 = jnp.mean(jnp.abs(image - batch["tgt_image"]))
-        gan = losses.hinge_g(fake_out)
-        # the official weighting: Σ over D's layers, averaged over the two scales, × λ_feat
-        fm = losses.feature_matching(real_out, fake_out, reduction="sum_layers")
-        loss = cfg.l1_weight * l1 + cfg.gan_weight * (gan + cfg.fm_weight * fm)
-        # share of output pixels sampled beyond the outer pixel centres (they fade towards grey)
         uv = flow_to_pixels(flow, image.shape[1:3])
         u, v = uv[..., 0], uv[..., 1]
         outside = (u < 0.0) | (u > image.shape[2] - 1.0) | (v < 0.0) | (v > image.shape[1] - 1.0)
-        terms = {"loss/l1": l1, "loss/gan_g": gan, "loss/feature_matching": fm,
-                 "flow/outside": jnp.mean(outside.astype(jnp.float32))}
-        if cfg.uses_content_loss:  # weights loaded once per process; constants of the compiled step
-            content = vgg.content_loss(vgg.load_vgg19(cfg.content_weights), image, batch["tgt_image"])
-            loss = loss + cfg.content_weight * content
-            terms["loss/content"] = content
-        return loss, (terms, g_upd["batch_stats"], jax.lax.stop_gradient(fake))
+        outside = jnp.mean(outside.astype(jnp.float32))
+        return image, {"batch_stats": g_upd["batch_stats"]}, 0.0, {"flow/outside": outside}
 
-    (loss_g, (terms, g_stats, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
-
-    def d_loss(d_params):
-        both, stats = d_apply(d_params, state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
-        return losses.hinge_d(*_split_halves(both, b)), stats
-
-    (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
-    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
-                                         collections={"g": {"batch_stats": g_stats}, "d": {"batch_stats": d_stats}})
-    return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms}
+    state, metrics, _ = synsin.synthesis_step(cfg, state, batch, generate, disc, optimizers,
+                                              fm_reduction="sum_layers")
+    return state, metrics
 
 
 def view_synthesis_evaluator(cfg) -> evaluation.Evaluator:
@@ -414,17 +380,9 @@ def pixels_optimizers(cfg: Im2ImPixelsConfig):
     return {"g": optax.adam(cfg.lr, b1=cfg.b1, b2=cfg.b2)}
 
 
-def _check_pixels_size(cfg: Im2ImPixelsConfig, image_shape) -> None:
-    h, w = image_shape[1:3]
-    m = 2 ** len(cfg.features)
-    if h % m or w % m:
-        raise ValueError(f"image size {h}x{w} must be divisible by {m} for features={cfg.features} "
-                         f"(set image_size= or fewer features)")
-
-
 def pixels_init(cfg: Im2ImPixelsConfig, batch, *, key):
     """Parameters for pair batches (``src_image`` [B, H, W, 3], ``tgt_from_src`` [B, 4, 4]); no collections."""
-    _check_pixels_size(cfg, batch["src_image"].shape)
+    _check_size(batch["src_image"].shape, len(cfg.features), f"features={cfg.features}")
     params = _pixels_net(cfg).init(key, batch["src_image"], pose_code(batch["tgt_from_src"]))["params"]
     return {"g": params}, {}
 

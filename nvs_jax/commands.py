@@ -151,12 +151,11 @@ def evaluate_command(args) -> int:
 
     per = ev.per_example
     summary_only = {k: v for k, v in ev.summary.items() if k not in per}
-    results.write_record(out, model=spec.name, per_example=per, directions=ev.directions, summary=summary_only,
-                         pairs=ds.pairs, preset=stored.get("preset"), step=scored.step, checkpoint=str(which),
-                         split=args.split, data=str(Path(args.data).absolute()), family=ds.family,
-                         workdir=str(Path(args.workdir).absolute()), samples="samples.png",
-                         model_config=stored.get("model_config"), train=stored.get("train"))
-    summary = json.loads((out / "metrics.json").read_text())
+    summary = results.write_record(
+        out, model=spec.name, per_example=per, directions=ev.directions, summary=summary_only, pairs=ds.pairs,
+        preset=stored.get("preset"), step=scored.step, checkpoint=str(which), split=args.split,
+        data=str(Path(args.data).absolute()), family=ds.family, workdir=str(Path(args.workdir).absolute()),
+        samples="samples.png", model_config=stored.get("model_config"), train=stored.get("train"))
     order = list(summary["metrics"])
     save_png(out / "samples.png", image_grid(train.visual_rows(ev.batch, ev.predictions)))
     means = ", ".join(f"{k} {summary['metrics'][k]['mean']:.4g}" for k in order[:6]

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Evaluator", "per_example_evaluator", "view_synthesis_evaluator", "finite_mean", "paired_bootstrap",
+__all__ = ["Evaluator", "per_example_evaluator", "view_synthesis_evaluator", "finite_mean",
            "IMAGE_DIRECTIONS"]
 
 # Directions of the metrics `view_synthesis_evaluator` can report (display order).
@@ -127,21 +127,3 @@ def view_synthesis_evaluator(*, vis_masks: bool = True, border: int = 0, ssim_pa
         return out
 
     return per_example_evaluator(per_batch, IMAGE_DIRECTIONS, "psnr")
-
-
-def paired_bootstrap(a, b, *, num_samples: int = 10000, confidence: float = 0.95, seed: int = 0) -> dict:
-    """Paired bootstrap of the mean difference ``mean(a − b)`` over examples scored by both (finite in
-    both): ``{"mean", "lo", "hi", "n"}`` with the ``confidence`` percentile interval. A difference is
-    *held* when the interval excludes zero."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if a.shape != b.shape or a.ndim != 1:
-        raise ValueError(f"a and b must be [N] arrays of the same examples, got {a.shape} and {b.shape}")
-    keep = np.isfinite(a) & np.isfinite(b)
-    d = a[keep] - b[keep]
-    if d.size == 0:
-        return {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "n": 0}
-    rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, d.size, (num_samples, d.size))].mean(axis=1)
-    tail = 100 * (1 - confidence) / 2
-    return {"mean": float(d.mean()), "lo": float(np.percentile(means, tail)),
-            "hi": float(np.percentile(means, 100 - tail)), "n": int(d.size)}

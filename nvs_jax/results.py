@@ -51,13 +51,13 @@ def _fmt(v) -> str:
 
 def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], directions: Mapping[str, str],
                  summary: Mapping[str, float] | None = None, pairs: np.ndarray | None = None,
-                 **meta) -> Path:
+                 **meta) -> dict:
     """Write an evaluation record into directory ``out`` (created; files replaced atomically).
 
     per_example: ``{"index": [N] int, metric: [N] float, ...}``; summary: metrics of the whole split
     (no per-example values, e.g. SWD) as floats; pairs: the dataset's ``[num_pairs, 2]`` (src, tgt)
     view table, so each row names its views; meta: anything else for ``metrics.json`` (preset, step,
-    split, data, seed, ...). Returns ``out``.
+    split, data, seed, ...). Returns the record written to ``metrics.json``.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -94,7 +94,7 @@ def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], dire
         pair = [int(x) for x in pairs[int(idx)]] if pairs is not None else []
         w.writerow([int(idx)] + pair + [_fmt(per_example[k][r]) for k in cols])
     atomic_write_bytes(out / "per_example.csv", rows.getvalue().encode())
-    return out
+    return record
 
 
 def read_per_example(path) -> dict[str, np.ndarray]:

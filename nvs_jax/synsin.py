@@ -45,7 +45,8 @@ from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, resa
 from nvs_jax.render import voxels
 from nvs_jax.render.splat import splat_points
 
-__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "INPUTS", "init", "optimizers", "train_step", "predict",
+__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "INPUTS", "init", "optimizers", "train_step",
+           "synthesis_step", "predict",
            "evaluator", "variant_config", "render_points", "render_voxels"]
 
 
@@ -336,11 +337,18 @@ def _tree_norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in leaves)) if leaves else jnp.zeros(())
 
 
-def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
-    """One generator and one discriminator Adam step (Sec. 3.4). Real and generated images go through
-    the discriminators as one batch, so each network is traced once per loss."""
-    del fraction  # SynSin's losses do not change over the schedule
-    gen, disc = _nets(cfg)
+def synthesis_step(cfg, state: train.TrainState, batch, generate, disc, optimizers, *,
+                   fm_reduction: str = "mean_layers"):
+    """One generator and one discriminator Adam step on SynSin's losses (Sec. 3.4), for any generator:
+    L_G = λ_l1 L1 (+ λ_c L_content) + λ_GAN (hinge_G + λ_feat FM) + the generator's own terms,
+    L_D = hinge_D. Real and generated images go through the discriminators as one batch, so each
+    network is traced once per loss.
+
+    cfg: any config with SynSin's loss fields (l1_weight, gan_weight, fm_weight, content_weight,
+    content_weights, uses_content_loss). generate(g_params) -> (image [B, H, W, 3] in [0, 1], the
+    generator's updated collections, extra loss, extra logged terms). disc: the discriminators (with
+    batch stats). Returns (state, logged metrics, the generator's gradients).
+    """
     real = batch["tgt_image"] * 2.0 - 1.0
     b = real.shape[0]
 
@@ -349,40 +357,56 @@ def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key, fracti
         return out, upd["batch_stats"]
 
     def g_loss(g_params):
-        out, g_upd = gen.apply({"params": g_params, **state.collections["g"]}, *_gen_inputs(batch),
-                               train=True, rngs={"noise": key}, mutable=["batch_stats"])
-        fake = out["image"] * 2.0 - 1.0
+        image, g_collections, extra, extra_terms = generate(g_params)
+        fake = image * 2.0 - 1.0
         both, _ = d_apply(state.params["d"], state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
         real_out, fake_out = _split_halves(both, b)
-        l1 = jnp.mean(jnp.abs(out["image"] - batch["tgt_image"]))
+        l1 = jnp.mean(jnp.abs(image - batch["tgt_image"]))
         gan = losses.hinge_g(fake_out)
-        fm = losses.feature_matching(real_out, fake_out)
+        fm = losses.feature_matching(real_out, fake_out, reduction=fm_reduction)
         loss = cfg.l1_weight * l1 + cfg.gan_weight * (gan + cfg.fm_weight * fm)
         terms = {"loss/l1": l1, "loss/gan_g": gan, "loss/feature_matching": fm}
         if cfg.uses_content_loss:  # weights loaded once per process; constants of the compiled step
-            content = vgg.content_loss(vgg.load_vgg19(cfg.content_weights), out["image"], batch["tgt_image"])
+            content = vgg.content_loss(vgg.load_vgg19(cfg.content_weights), image, batch["tgt_image"])
             loss = loss + cfg.content_weight * content
             terms["loss/content"] = content
-        if cfg.depth_supervision > 0:
-            gt = batch["src_depth"]
-            mask = (gt > 0).astype(gt.dtype)
-            dl = jnp.sum(jnp.abs(out["src_depth"] - gt) * mask) / jnp.maximum(jnp.sum(mask), 1.0)
-            loss = loss + cfg.depth_supervision * dl
-            terms["loss/depth"] = dl
-        return loss, (terms, g_upd["batch_stats"], jax.lax.stop_gradient(fake))
+        loss = loss + extra
+        terms.update(extra_terms)
+        return loss, (terms, g_collections, jax.lax.stop_gradient(fake))
 
-    (loss_g, (terms, g_stats, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
+    (loss_g, (terms, g_collections, fake)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
 
     def d_loss(d_params):
         both, stats = d_apply(d_params, state.collections["d"]["batch_stats"], jnp.concatenate([real, fake]))
         return losses.hinge_d(*_split_halves(both, b)), stats
 
     (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
+    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
+                                         collections={"g": g_collections, "d": {"batch_stats": d_stats}})
+    return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms}, g_grads
+
+
+def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+    """One generator and one discriminator Adam step (Sec. 3.4, `synthesis_step`), with d's L1 against
+    ground-truth depth when ``depth_supervision`` > 0."""
+    del fraction  # SynSin's losses do not change over the schedule
+    gen, disc = _nets(cfg)
+
+    def generate(g_params):
+        out, g_upd = gen.apply({"params": g_params, **state.collections["g"]}, *_gen_inputs(batch),
+                               train=True, rngs={"noise": key}, mutable=["batch_stats"])
+        extra, terms = 0.0, {}
+        if cfg.depth_supervision > 0:
+            gt = batch["src_depth"]
+            mask = (gt > 0).astype(gt.dtype)
+            dl = jnp.sum(jnp.abs(out["src_depth"] - gt) * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+            extra, terms = cfg.depth_supervision * dl, {"loss/depth": dl}
+        return out["image"], {"batch_stats": g_upd["batch_stats"]}, extra, terms
+
+    state, metrics, g_grads = synthesis_step(cfg, state, batch, generate, disc, optimizers)
     # per sub-network gradient norms: which of f, d, g the loss reaches
     parts = {f"grad_norm/g_{k}": _tree_norm(v) for k, v in g_grads.items() if k in ("f", "d", "g", "occlusion")}
-    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
-                                         collections={"g": {"batch_stats": g_stats}, "d": {"batch_stats": d_stats}})
-    return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms, **parts}
+    return state, {**metrics, **parts}
 
 
 # --------------------------------------------------------------------------------------------------

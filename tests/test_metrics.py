@@ -72,30 +72,10 @@ def _naive_gaussian11():
 
 
 def naive_ssim_map(p, t):
-    """Valid-region SSIM map [H-10, W-10] averaged over channels, one window at a time."""
-    h, w, c = p.shape
-    g = _naive_gaussian11()
-    out = np.zeros((h - 10, w - 10))
-    for i in range(5, h - 5):
-        for j in range(5, w - 5):
-            acc = 0.0
-            for k in range(c):
-                mx = my = sxx = syy = sxy = 0.0
-                for a in range(11):
-                    for b in range(11):
-                        wt = g[a] * g[b]
-                        x = float(p[i - 5 + a, j - 5 + b, k])
-                        y = float(t[i - 5 + a, j - 5 + b, k])
-                        mx += wt * x
-                        my += wt * y
-                        sxx += wt * x * x
-                        syy += wt * y * y
-                        sxy += wt * x * y
-                vx, vy, vxy = sxx - mx * mx, syy - my * my, sxy - mx * my
-                c1, c2 = 0.01**2, 0.03**2
-                acc += (2 * mx * my + c1) * (2 * vxy + c2) / ((mx * mx + my * my + c1) * (vx + vy + c2))
-            out[i - 5, j - 5] = acc / c
-    return out
+    """Valid-region SSIM map [H-10, W-10]: the windows that lie wholly inside the image, i.e. the interior
+    of `naive_ssim_zero_map` (no tap of those windows reads the padding)."""
+    h, w, _ = p.shape
+    return naive_ssim_zero_map(p, t)[5:h - 5, 5:w - 5]
 
 
 def naive_ssim_zero_map(p, t):

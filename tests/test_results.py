@@ -11,9 +11,11 @@ from nvs_jax import results
 def test_record_round_trip_with_pairs_nan_and_a_whole_split_metric(tmp_path):
     per = {"index": np.array([2, 0, 1]), "psnr": np.array([20.0, np.nan, 22.5]), "ssim": np.array([0.5, 0.25, 1.0])}
     pairs = np.array([[0, 1], [2, 3], [4, 5]])
-    out = results.write_record(tmp_path / "rec", model="m", per_example=per, directions={"psnr": "max", "swd": "min"},
-                               summary={"swd": 3.5}, pairs=pairs, seed=7, split="test")
-    rec = results.read_record(out)
+    written = results.write_record(tmp_path / "rec", model="m", per_example=per,
+                                   directions={"psnr": "max", "swd": "min"}, summary={"swd": 3.5}, pairs=pairs,
+                                   seed=7, split="test")
+    rec = results.read_record(tmp_path / "rec")
+    assert written == {k: v for k, v in rec.items() if k != "per_example_values"}
     assert rec["model"] == "m" and rec["seed"] == 7 and rec["num_examples"] == 3
     assert rec["metrics"]["psnr"] == {"mean": 21.25, "std": 1.25, "median": 21.25, "count": 2}  # NaN left out
     assert rec["metrics"]["swd"] == {"mean": 3.5, "std": None, "median": None, "count": None}
