@@ -18,14 +18,65 @@ in the source camera frame (`nvs_jax.render.voxels.lift`), resampled onto the ta
 (`sample_frustum`), weighted by a 3D occlusion network with a softmax over depth (`composite_depth`)
 and decoded by g — with ResNet blocks (``vox_ours``) or U-Nets (``vox_unet``) for f and g.
 
+Presets: ``paper`` is the paper's recipe at 256² (Sec. 4: Adam 1e-4 for G, 1e-2 for D); ``released``
+is the same network, data and schedule with the learning rates the released code's optimisers
+actually use (G 5e-4, D 2e-3: its ``--lr 0.0001`` flag never reaches them, ``lr_g`` / ``lr_d``
+keep their defaults); ``cpu`` (64²) and ``smoke`` shrink widths, not structure (cpu: f and d at half
+the released widths, g at 3/8 so that a step keeps the time the cpu schedule is sized for; see ``_CPU``).
+
+Where the released code (facebookresearch/synsin) is followed over the paper's text or figures:
+* Feature matching: the L1 distances of every intermediate discriminator layer are summed and the
+  sum is averaged over the two scales, times λ_feat = 10 (``Σ_layers λ_feat / num_D``), not averaged
+  over layers.
+* Noise-injected batch norm is used in f's blocks as well as g's; its projections W_g, W_b are
+  spectrally normalised linear layers with an ordinary (non-zero) initialisation, so the noise acts
+  from the first step; BN has no affine of its own (`nvs_jax.nets.blocks.NoiseBatchNorm`). The noise
+  is drawn at test time too: `predict` has no key, so it draws from a fixed key (0) — a real draw,
+  repeatable from run to run as the released evaluation's ``torch.manual_seed(0)``. The draw belongs to
+  an example's position in its batch, so a different batch size gives an example other noise.
+* ResNet blocks resample at the end of both branches, after the second conv (down: 3x3 stride-2
+  average pool with padding 1; up: bilinear), and the shortcut has a 1x1 conv whenever the block
+  resamples or changes width; f and g end with their last block (f: 64 channels, g: 3 channels, then
+  tanh), no extra head. Widths are those of ``resnet_256W8UpDown64``: f 32, 32, 32, 64 × 5; g 64,
+  128 (down), 256 (down), 256, 128 (up), 128 (up), 128, 3.
+* d is the released 8-level U-Net (256² down to 1 × 1; widths 32, 64, 128, 256 × 5) with spectral
+  norm on every conv and no batch norm on the innermost level; vox_unet's 2D U-Nets have spectral norm
+  too. The cpu preset's d goes down to 1 × 1 at 64² with 6 levels.
+* Discriminators: the first and the last conv plain, the others spectrally normalised and followed by
+  instance norm (``norm_D = spectralinstance``); the second scale sees a 3x3 stride-2 average pool of
+  the image that does not count the padding (`nvs_jax.nets.blocks.PatchDiscriminator`).
+
 Departures, each for a stated reason:
 * The content (perceptual) loss needs pretrained VGG weights, which cannot be downloaded here; with
   ``content_weights=""`` (the default) λ_c is not applied and results say so. A user with weights
   passes ``content_weights=/path/vgg19.npz`` (see `nvs_jax.nets.vgg`).
 * The splat radius is given at 256² (the paper's 4 px) and scaled with the image, so a 64² model uses
   1 px: the same footprint relative to the image.
-* Noise in g's batch norm is drawn while training; evaluation uses its mean (zero), so `predict` is
-  deterministic.
+* Except the small footprint's: what that ablation tests is a footprint that leaves holes, and the
+  holes depend on the radius in pixels, not relative to the image. Splatting the ground-truth depth of
+  30 room pairs rendered at 256² and at 64² (the same scenes and poses; K = 128; coverage: alpha >
+  0.01, over the target's Vis pixels), r = 0.5 px at 256² covers 67.7 % of Vis. At 64² the same pairs
+  give 65.8 % at r = 0.50 px, 67.7 % at 0.51 and 69.5 % at 0.52, and 4.3 % at the scaled 0.125 px (the
+  64 training pairs of a 64² cpu dataset: 66.5 % at 0.50, 68.4 % at 0.51, 4.6 % at 0.125). So the
+  smoke and cpu presets use ``radius_px = 0.51`` (a radius in pixels at every image size) and the
+  paper preset keeps 0.5 px at 256². The hard z-buffer ablation keeps K = 1 and the scaled r = 4 at
+  every preset.
+* The released splatter (its ``RasterizePointsXYsBlending``, the path every SynSin model renders
+  through) clamps d²/r² ≥ 1e-3, so ρ ≤ 0.968 and a point never fully hides what is behind it. The
+  paper's ρ has no clamp and the default follows the paper; ``synsin_clamp=True`` applies the released
+  clamp (`splat_points`' ``synsin_clamp``). PyTorch3D's strict d < r there is d ≤ r here.
+* L1 is measured on [0, 1] images and D sees [−1, 1] ones; the released code measures L1 on [−1, 1]
+  images (a factor 2 on λ_l1).
+* The discriminators' convs use SAME padding (every map exactly half the size) where pix2pixHD pads
+  4x4 convs by 2 (one extra row and column per layer); flax's default initialisers replace PyTorch's
+  (the released D is re-initialised Xavier-normal with gain 0.02 where it is not spectrally normalised).
+* Vox w/ ours and Vox w/ UNet lift features at a quarter of the image (``voxel_scale = 4``: 64² features
+  at 256², the appendix's "C × 64 × 64") at the paper preset. The cpu preset keeps 2 (32² features
+  into its 16³ grid), the paper's ratio of two feature pixels per voxel. The appendix gives Vox w/ ours
+  "a larger capacity" and lr 0.0004 "as opposed to 0.001 in our model"; neither is specified further
+  (the widths are in a figure only; 0.001 is the released ``--lr`` flag, which no optimiser reads, and
+  matches neither the paper's 1e-4 / 1e-2 nor the released 5e-4 / 2e-3), so Vox w/ ours has SynSin's
+  widths and learning rates at every preset.
 """
 
 from __future__ import annotations
@@ -45,27 +96,32 @@ from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, resa
 from nvs_jax.render import voxels
 from nvs_jax.render.splat import splat_points
 
-__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "INPUTS", "init", "optimizers", "train_step", "predict",
-           "evaluator", "variant_config", "render_points", "render_voxels"]
+__all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "PRESETS", "INPUTS", "EVAL_NOISE_SEED", "init", "optimizers",
+           "train_step", "predict", "evaluator", "variant_config", "render_points", "render_voxels",
+           "feature_matching"]
 
 
 @dataclasses.dataclass(frozen=True)
 class SynSinConfig:
-    """SynSin's hyperparameters; the defaults are the paper's (Sec. 3-4, appendix).
+    """SynSin's hyperparameters; the defaults are the paper's recipe as the released code builds it.
 
     renderer: ``"points"`` (SynSin) or ``"voxels"`` (the Vox baselines).
     nets: ``"resnet"`` (SynSin, Vox w/ ours) or ``"unet"`` (Vox w/ UNet) for f and g.
     f_unet_features / g_unet_features: encoder widths of f's and g's U-Nets when ``nets="unet"``.
     use_features: False is the ``rgb`` ablation: the point cloud carries the input colours.
-    f_blocks / g_blocks: ((width, "id" | "down" | "up"), ...) ResNet blocks of f and g.
+    f_blocks / g_blocks: ((width, "id" | "down" | "up"), ...) ResNet blocks of f and g; the last block
+      of f is ``feature_dim`` wide and the last of g is 3 wide (its output, before tanh).
     depth_features: widths of d's U-Net encoder (each one stride-2 level).
     depth_source: ``"predicted"`` or ``"gt"`` (the source view's ground-truth depth).
     depth_supervision: weight of an L1 loss between d's depth and the ground truth (0: none).
     min_depth, max_depth: range of d's sigmoid (the dataset's).
     radius_256: splat radius in pixels at 256² (scaled to the image size).
+    radius_px: when > 0, the splat radius in pixels at every image size, in place of ``radius_256``.
     points_per_pixel, gamma, compositor: `splat_points`' K, γ and compositor.
-    voxel_*: the Vox baselines' grid (in the source camera frame), its frustum and occlusion net.
-    l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, feature matching).
+    synsin_clamp: the released splatter's d²/r² ≥ 1e-3 clamp (off: the paper's ρ).
+    voxel_*: the Vox baselines' grid (in the source camera frame), its frustum and occlusion net;
+      voxel_scale: the image is voxel_scale times the lifted feature maps' size.
+    l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, λ_feat).
     content_weights: path of local VGG19 weights for the content loss ("" = no content loss).
     disc_features, disc_layers: the patch discriminators.
     lr_g, lr_d, b1, b2: Adam for the generator (f, d, g) and the discriminators.
@@ -75,11 +131,11 @@ class SynSinConfig:
     nets: str = "resnet"
     use_features: bool = True
     feature_dim: int = 64
-    f_blocks: tuple = ((32, "id"), (32, "id"), (64, "id"), (64, "id"), (64, "id"), (64, "id"), (64, "id"),
+    f_blocks: tuple = ((32, "id"), (32, "id"), (32, "id"), (64, "id"), (64, "id"), (64, "id"), (64, "id"),
                        (64, "id"))
-    g_blocks: tuple = ((64, "id"), (64, "id"), (128, "down"), (128, "down"), (128, "up"), (128, "up"),
-                       (64, "id"), (64, "id"))
-    depth_features: tuple = (32, 64, 128, 256, 256, 256)
+    g_blocks: tuple = ((64, "id"), (128, "down"), (256, "down"), (256, "id"), (128, "up"), (128, "up"),
+                       (128, "id"), (3, "id"))
+    depth_features: tuple = (32, 64, 128, 256, 256, 256, 256, 256)
     f_unet_features: tuple = (32, 64, 128, 256)
     g_unet_features: tuple = (32, 64, 128, 256)
     depth_source: str = "predicted"
@@ -87,14 +143,16 @@ class SynSinConfig:
     min_depth: float = 0.1
     max_depth: float = 10.0
     radius_256: float = 4.0
+    radius_px: float = 0.0
     points_per_pixel: int = 128
     gamma: float = 1.0
     compositor: str = "alpha"
+    synsin_clamp: bool = False
     voxel_resolution: int = 32
     voxel_side: float = 8.0
     voxel_center_z: float = 4.1
     voxel_planes: int = 32
-    voxel_scale: int = 2
+    voxel_scale: int = 4
     occlusion_features: tuple = (16, 32)
     l1_weight: float = 1.0
     content_weight: float = 10.0
@@ -130,6 +188,8 @@ class SynSinConfig:
                      "voxel_planes", "voxel_side", "voxel_scale"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not (self.radius_px >= 0 and np.isfinite(self.radius_px)):
+            raise ValueError(f"radius_px must be finite and >= 0 (0: radius_256 scaled), got {self.radius_px}")
         if self.compositor not in ("alpha", "wsum", "norm_wsum"):
             raise ValueError(f"compositor must be 'alpha', 'wsum' or 'norm_wsum', got {self.compositor!r}")
         if not (self.gamma >= 0 and np.isfinite(self.gamma)):
@@ -137,16 +197,30 @@ class SynSinConfig:
         if self.voxel_scale & (self.voxel_scale - 1):
             raise ValueError(f"voxel_scale must be a power of 2, got {self.voxel_scale}")
         for name in ("f_blocks", "g_blocks"):
-            for block in getattr(self, name):
+            blocks = getattr(self, name)
+            if not blocks:
+                raise ValueError(f"{name} must hold at least one block")
+            for block in blocks:
                 if (len(block) != 2 or not isinstance(block[0], int) or block[0] <= 0
                         or block[1] not in ("id", "down", "up")):
                     raise ValueError(f"{name} entries must be (width > 0, 'id' | 'down' | 'up'), got {block!r}")
+        if self.nets == "resnet":
+            if self.use_features and self.f_blocks[-1][0] != self.feature_dim:
+                raise ValueError(f"f's last block is its output: f_blocks[-1] must be feature_dim = "
+                                 f"{self.feature_dim} wide, got {self.f_blocks[-1]!r}")
+            if self.g_blocks[-1][0] != 3:
+                raise ValueError(f"g's last block is its RGB output: g_blocks[-1] must be 3 wide, got "
+                                 f"{self.g_blocks[-1]!r}")
         for name in ("depth_features", "f_unet_features", "g_unet_features", "occlusion_features"):
             widths = getattr(self, name)
             if not widths or not all(isinstance(w, int) and w > 0 for w in widths):
                 raise ValueError(f"{name} must be positive widths, got {widths!r}")
         if self.content_weights and not os.path.isfile(self.content_weights):
             raise ValueError(f"content_weights: no such file {self.content_weights!r}")
+
+    def splat_radius(self, image_height: int) -> float:
+        """The splat radius in pixels for images ``image_height`` high."""
+        return float(self.radius_px) if self.radius_px > 0 else self.radius_256 * image_height / 256.0
 
     @property
     def uses_content_loss(self) -> bool:
@@ -169,13 +243,13 @@ class SynSinGenerator(nn.Module):
         c = self.cfg
         n = self._scale_levels()
         if c.nets == "unet":
-            f = UNet(c.f_unet_features, c.feature_dim, name="f")(x, train=train)
+            f = UNet(c.f_unet_features, c.feature_dim, spectral=True, name="f")(x, train=train)
             for _ in range(n):  # down to the voxel features' resolution
                 f = nn.avg_pool(f, (2, 2), strides=(2, 2))
             return f
         # Vox w/ ours: f's blocks downsample to the voxel features' resolution (appendix, Fig. 21)
         blocks = tuple(c.f_blocks) + ((c.f_blocks[-1][0], "down"),) * n
-        return ResNetStack(blocks, c.feature_dim, name="f")(x, train=train)
+        return ResNetStack(blocks, noise=True, name="f")(x, train=train)
 
     def _g(self, x, train):
         c = self.cfg
@@ -183,19 +257,18 @@ class SynSinGenerator(nn.Module):
         if c.nets == "unet":
             for _ in range(n):
                 x = resample(x, "up")
-            return UNet(c.g_unet_features, 3, name="g")(x, train=train)
+            return UNet(c.g_unet_features, 3, spectral=True, name="g")(x, train=train)
         blocks = ((c.g_blocks[0][0], "up"),) * n + tuple(c.g_blocks)
-        return ResNetStack(blocks, 3, noise=True, name="g")(x, train=train)
+        return ResNetStack(blocks, noise=True, name="g")(x, train=train)
 
     @nn.compact
     def __call__(self, image, tgt_from_src, intrinsics, src_depth=None, *, train: bool):
         c = self.cfg
-        b, h, w, _ = image.shape
         x = image * 2.0 - 1.0
         # f: spatial features F (Sec. 3.1); the rgb ablation splats the colours instead
         feats = self._f(x, train) if c.use_features else x
         # d: depth D, sigmoid scaled to the dataset's range (Sec. 3.1)
-        depth_logit = UNet(c.depth_features, 1, name="d")(x, train=train)[..., 0]
+        depth_logit = UNet(c.depth_features, 1, spectral=True, name="d")(x, train=train)[..., 0]
         depth_pred = c.min_depth + (c.max_depth - c.min_depth) * nn.sigmoid(depth_logit)
         depth = depth_pred if c.depth_source == "predicted" else src_depth
         if c.renderer == "points":
@@ -209,21 +282,23 @@ class SynSinGenerator(nn.Module):
                 "src_depth": depth_pred}
 
 
-
 def render_points(c: SynSinConfig, feats, depth, tgt_from_src, intrinsics):
     """P = unproject(D) moved by T, rendered with the soft z-buffer (Sec. 3.2, Eq. 1-2).
 
-    feats [B, H, W, C], depth [B, H, W] (source view), tgt_from_src [B, 4, 4], intrinsics [B, 3, 3]
-    -> (features [B, H, W, C] for g, expected target depth [B, H, W], coverage alpha [B, H, W]).
+    feats [B, H, W, C], depth [B, H, W] (source view; 0 = no surface, no point), tgt_from_src [B, 4, 4],
+    intrinsics [B, 3, 3] -> (features [B, H, W, C] for g, expected target depth [B, H, W], coverage
+    alpha [B, H, W]).
     """
     b, h, w, ch = feats.shape
     pts = camera.unproject_depth(depth, intrinsics)  # [B, H, W, 3] source camera frame
     pts = camera.transform_points(tgt_from_src[:, None, None], pts)
-    radius = c.radius_256 * h / 256.0
+    pts = jnp.where((depth > 0)[..., None], pts, jnp.nan)  # the splatter drops non-finite points
+    radius = c.splat_radius(h)
 
     def one(p, f, k):
         return splat_points(p.reshape(-1, 3), f.reshape(-1, ch), k, image_size=(h, w), radius=radius,
-                            points_per_pixel=c.points_per_pixel, gamma=c.gamma, compositor=c.compositor)
+                            points_per_pixel=c.points_per_pixel, gamma=c.gamma, compositor=c.compositor,
+                            synsin_clamp=c.synsin_clamp)
 
     res = jax.vmap(one)(pts, feats, intrinsics)
     # the composite depth is Σ w_i T_i z_i (weights sum to the coverage alpha); divided by alpha it
@@ -263,8 +338,14 @@ def render_voxels(c: SynSinConfig, feats, tgt_from_src, intrinsics, occlusion):
 
 
 # --------------------------------------------------------------------------------------------------
-# Losses (Sec. 3.4): hinge GAN over the two discriminator scales and feature matching, from
-# `nvs_jax.losses`.
+# Losses (Sec. 3.4): hinge GAN over the two discriminator scales (`nvs_jax.losses`) and feature matching
+
+
+def feature_matching(real_out, fake_out):
+    """Discriminator feature matching as the released code weights it: per scale, the sum over D's
+    intermediate layers of the mean L1 between real and generated activations, averaged over the
+    scales (the loss multiplies it by λ_feat: Σ_D Σ_layers λ_feat / num_D · L1)."""
+    return losses.feature_matching(real_out, fake_out, reduction="sum_layers")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -311,10 +392,17 @@ def init(cfg: SynSinConfig, batch, *, key):
             {"g": {"batch_stats": vg.get("batch_stats", {})}, "d": {"batch_stats": vd.get("batch_stats", {})}})
 
 
+# The batch norm noise of f and g is drawn at test time too (as the released code does), from this seed,
+# so that evaluation is repeatable.
+EVAL_NOISE_SEED = 0
+
+
 def predict(cfg: SynSinConfig, state: train.TrainState, inputs) -> dict:
-    """``{"image": [B, H, W, 3], "depth": [B, H, W]}``: I_G and the rendered depth in the target view."""
+    """``{"image": [B, H, W, 3], "depth": [B, H, W]}``: I_G and the rendered depth in the target view
+    (batch norm with running statistics, noise from the fixed key ``EVAL_NOISE_SEED``)."""
     gen, _ = _nets(cfg)
-    out = gen.apply({"params": state.params["g"], **state.collections["g"]}, *_gen_inputs(inputs), train=False)
+    out = gen.apply({"params": state.params["g"], **state.collections["g"]}, *_gen_inputs(inputs), train=False,
+                    rngs={"noise": jax.random.key(EVAL_NOISE_SEED, impl=train.KEY_IMPL)})
     return {"image": out["image"], "depth": out["depth"]}
 
 
@@ -356,7 +444,7 @@ def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key, fracti
         real_out, fake_out = _split_halves(both, b)
         l1 = jnp.mean(jnp.abs(out["image"] - batch["tgt_image"]))
         gan = losses.hinge_g(fake_out)
-        fm = losses.feature_matching(real_out, fake_out)
+        fm = feature_matching(real_out, fake_out)
         loss = cfg.l1_weight * l1 + cfg.gan_weight * (gan + cfg.fm_weight * fm)
         terms = {"loss/l1": l1, "loss/gan_g": gan, "loss/feature_matching": fm}
         if cfg.uses_content_loss:  # weights loaded once per process; constants of the compiled step
@@ -400,41 +488,58 @@ VARIANTS = {
     "vox_unet": {"renderer": "voxels", "nets": "unet"},
 }
 
-# CPU sizes: the paper's structure (8 ResNet blocks in f and in g, two down / two up in g, a U-Net d,
-# two discriminator scales) with narrower layers. K = 16: `splat.choose_points_per_pixel` on 8 room pairs
-# at 64² (r = 1 px) finds it equal to the exhaustive K (max error 0; K = 8 is off by 0.056).
+# The small footprint's radius at the small presets: 0.51 px at any size covers the share of the
+# target's Vis pixels that 0.5 px covers at 256² (see the module docstring), where 0.5 px scaled with
+# the image would leave nearly every pixel empty.
+SMALL_FOOTPRINT_RADIUS_PX = 0.51
+_VARIANT_PRESETS = {
+    ("small_footprint", "smoke"): {"radius_px": SMALL_FOOTPRINT_RADIUS_PX},
+    ("small_footprint", "cpu"): {"radius_px": SMALL_FOOTPRINT_RADIUS_PX},
+}
+
+# CPU sizes: the released structure (8 ResNet blocks in f and in g, two down / two up in g, a U-Net d
+# down to 1 x 1, two discriminator scales) with narrower layers: f and d at half the released widths, g
+# at 3/8 (24, 48, 96). The released block order convolves before it pools, so at half width g would
+# make a step 1.2x slower than the time the cpu schedule is sized for; at 3/8 it keeps that time.
+# K = 16: `splat.choose_points_per_pixel` on 8 room pairs at 64² (r = 1 px) finds it equal to the
+# exhaustive K (max error 0; K = 8 is off by 0.056).
 _CPU = dict(feature_dim=32,
-            f_blocks=((16, "id"), (16, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id")),
-            g_blocks=((32, "id"), (32, "id"), (64, "down"), (64, "down"), (64, "up"), (64, "up"), (32, "id"), (32, "id")),
-            depth_features=(16, 32, 64, 64), f_unet_features=(16, 32, 64, 64), g_unet_features=(16, 32, 64, 64),
-            points_per_pixel=16, disc_features=16, disc_layers=3,
-            voxel_resolution=16, voxel_planes=16, occlusion_features=(8, 16), lr_g=2e-4, lr_d=2e-4)
+            f_blocks=((16, "id"), (16, "id"), (16, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id"), (32, "id")),
+            g_blocks=((24, "id"), (48, "down"), (96, "down"), (96, "id"), (48, "up"), (48, "up"), (48, "id"), (3, "id")),
+            depth_features=(16, 32, 64, 128, 128, 128), f_unet_features=(16, 32, 64, 64),
+            g_unet_features=(16, 32, 64, 64), points_per_pixel=16, disc_features=16, disc_layers=3,
+            voxel_resolution=16, voxel_planes=16, voxel_scale=2, occlusion_features=(8, 16), lr_g=2e-4, lr_d=2e-4)
 # Smoke: the smallest network of each kind, for tests that compile every variant in seconds.
-_SMOKE = dict(feature_dim=8, f_blocks=((8, "id"),), g_blocks=((8, "down"), (8, "up")), depth_features=(8, 8),
+_SMOKE = dict(feature_dim=8, f_blocks=((8, "id"),), g_blocks=((8, "down"), (3, "up")), depth_features=(8, 8),
               f_unet_features=(8, 8), g_unet_features=(8, 8),
-              points_per_pixel=4, disc_features=8, disc_layers=1, voxel_resolution=8, voxel_planes=8,
+              points_per_pixel=4, disc_features=8, disc_layers=1, voxel_resolution=8, voxel_planes=8, voxel_scale=2,
               occlusion_features=(4,), lr_g=1e-3, lr_d=1e-3)
+# The released code's optimisers: ``lr_g`` / ``lr_d`` default to 5e-4 / 2e-3, and its train scripts'
+# ``--lr 0.0001`` sets only a value the optimisers never read.
+_RELEASED = dict(lr_g=5e-4, lr_d=2e-3)
+
+# preset -> (model sizes, shared schedule preset): "released" trains on the paper's schedule
+PRESETS = {"smoke": (_SMOKE, "smoke"), "cpu": (_CPU, "cpu"), "paper": ({}, "paper"), "released": (_RELEASED, "paper")}
 
 
 def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinConfig:
-    """The `SynSinConfig` of ``variant`` at ``preset`` size ("smoke", "cpu" or "paper")."""
+    """The `SynSinConfig` of ``variant`` at ``preset`` ("smoke", "cpu", "paper" or "released")."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown SynSin variant {variant!r}; choose from {sorted(VARIANTS)}")
-    sizes = {"smoke": _SMOKE, "cpu": _CPU, "paper": {}}
-    if preset not in sizes:
-        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(sizes)}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
     v = dict(VARIANTS[variant])
-    size = dict(sizes[preset])
+    size = dict(PRESETS[preset][0])
     if variant == "small_footprint" or variant == "hard_z":
         size.pop("points_per_pixel", None)  # these ablations fix K themselves
-    return SynSinConfig(**{**size, **v, **overrides})
+    return SynSinConfig(**{**size, **v, **_VARIANT_PRESETS.get((variant, preset), {}), **overrides})
 
 
 for _variant in VARIANTS:
     _name = "synsin" if _variant == "synsin" else f"synsin_{_variant}"
     models.register(models.ModelSpec(
         name=_name, family="room", config=SynSinConfig,
-        presets={p: (train.schedule("room", p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
+        presets={p: (train.schedule("room", sched), variant_config(_variant, p)) for p, (_, sched) in PRESETS.items()},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS,
         evaluator=evaluator, needs_pairs=True,
         description=f"SynSin ({_variant.replace('_', ' ')}): single-image view synthesis on room pairs"), replace=True)
