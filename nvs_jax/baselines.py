@@ -270,8 +270,7 @@ def im2im_train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key, f
         outside = jnp.mean(outside.astype(jnp.float32))
         return image, {"batch_stats": g_upd["batch_stats"]}, 0.0, {"flow/outside": outside}
 
-    state, metrics, _ = synsin.synthesis_step(cfg, state, batch, generate, disc, optimizers,
-                                              fm_reduction="sum_layers")
+    state, metrics, _ = synsin.synthesis_step(cfg, state, batch, generate, disc, optimizers)
     return state, metrics
 
 

@@ -133,7 +133,7 @@ def renderer_case(cfg, batch):
         def loss(f, d):
             return jnp.vdot(synsin.render_points(cfg, f, d, pose, kmat)[0], cot)
 
-        desc = dict(kind="points", n=h * w, c=c, image=[h, w], radius=cfg.radius_256 * h / 256.0,
+        desc = dict(kind="points", n=h * w, c=c, image=[h, w], radius=cfg.splat_radius(h),
                     k=cfg.points_per_pixel, gamma=cfg.gamma, compositor=cfg.compositor,
                     grad_wrt=[["features", "depth"][i] for i in wrt])
         return jax.value_and_grad(loss, argnums=wrt), (feats, depth), desc
