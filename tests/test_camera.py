@@ -259,26 +259,29 @@ def test_jax_pose_gradients_finite_at_and_near_the_poles():
         c2w = camera.spherical_pose_jax(angles[..., 0], angles[..., 1], 2.0)
         return jnp.sum(jnp.sin(3.0 * c2w))  # every entry of the pose matters
 
-    els = jnp.array([np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-4, -np.pi / 2 + 1e-4, 0.0], jnp.float32)
-    angles = jnp.stack([jnp.full_like(els, 0.4), els], axis=-1)
-    g = jax.grad(loss)(angles)
-    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
-    # the closed form is smooth across the pole: central differences match the gradient there
+    els = np.array([np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-4, -np.pi / 2 + 1e-4, 0.0])
+    angles = np.stack([np.full_like(els, 0.4), els], axis=-1).astype(np.float32)
+    g = np.asarray(jax.jit(jax.grad(loss))(angles))  # [5, 2]: the poses are independent, so row b is the
+    assert np.all(np.isfinite(g)) and np.any(g != 0)  # gradient at angles[b]
+    # the closed form is smooth across the pole: central differences match the gradient there (row 0)
     x = np.array([0.4, np.pi / 2], np.float64)
-    f = lambda a: float(loss(jnp.asarray(a, jnp.float32)))  # noqa: E731
     h = 1e-3
-    fd = [(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(2)]
-    np.testing.assert_allclose(np.asarray(jax.grad(loss)(jnp.asarray(x, jnp.float32))), fd, rtol=2e-2, atol=2e-3)
+    steps = np.stack([x + h * e for e in np.eye(2)] + [x - h * e for e in np.eye(2)]).astype(np.float32)
+    values = np.asarray(jax.jit(jax.vmap(loss))(steps), np.float64)  # the four losses in one call
+    fd = (values[:2] - values[2:]) / (2 * h)
+    np.testing.assert_array_equal(angles[0], np.float32(x))
+    np.testing.assert_allclose(g[0], fd, rtol=2e-2, atol=2e-3)
 
     # look_at_jax: eye straight above the target with up = +z is parallel; traced, it falls back to a
     # rotation with finite gradients, and near parallel the gradients are large but finite
     def look(eye):
         return jnp.sum(jnp.sin(3.0 * camera.look_at_jax(eye, jnp.zeros(3))))
 
+    look_grad, look_at = jax.jit(jax.grad(look)), jax.jit(camera.look_at_jax)  # one compilation each
     for eye in ([0.0, 0.0, 2.0], [1e-6, 0.0, 2.0], [0.0, 0.0, -2.0]):
         eye = jnp.asarray(eye, jnp.float32)
-        assert np.all(np.isfinite(np.asarray(jax.grad(look)(eye))))
-        pose = np.asarray(jax.jit(camera.look_at_jax)(eye, jnp.zeros(3)))
+        assert np.all(np.isfinite(np.asarray(look_grad(eye))))
+        pose = np.asarray(look_at(eye, jnp.zeros(3)))
         camera.check_pose(pose)
         np.testing.assert_allclose(pose[:3, 2], -np.asarray(eye) / np.linalg.norm(eye), atol=1e-6)
 

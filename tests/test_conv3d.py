@@ -110,6 +110,15 @@ def _value_and_grads(f, x, k, cot):
     return y, gx, gk
 
 
+def _ours_and_ref(ours_fn, ref_fn, x, k, seed):
+    """`_value_and_grads` of both functions for one random cotangent, in one jitted call (one
+    compilation instead of one per operation)."""
+    shape = jax.eval_shape(ref_fn, x, k)
+    cot = np.random.default_rng(seed).normal(size=shape.shape).astype(shape.dtype)
+    both = jax.jit(lambda x, k, cot: (_value_and_grads(ours_fn, x, k, cot), _value_and_grads(ref_fn, x, k, cot)))
+    return both(x, k, cot)
+
+
 # --------------------------------------------------------------------------------------------------
 # Against the naive loops
 
@@ -122,7 +131,7 @@ def test_matches_naive_loops_in_float64(name, impl):
     for shape in [(1, 3, 4, 5, 2, 3), (2, 4, 3, 2, 1, 1)]:
         x, k = _data(shape, ksize, np.float64)
         with jax.enable_x64(True):
-            y = f(jnp.asarray(x), jnp.asarray(k), stride=stride, impl=impl)
+            y = jax.jit(lambda x, k: f(x, k, stride=stride, impl=impl))(x, k)  # noqa: B023
             assert y.dtype == jnp.float64
         np.testing.assert_allclose(np.asarray(y), naive(x, k, stride), rtol=1e-12, atol=1e-12)
 
@@ -150,12 +159,8 @@ def test_naive_transpose_is_the_adjoint_of_naive_conv_with_a_flipped_kernel():
 def test_values_and_grads_match_lax_float32(name, shape):
     f, ksize, stride = CONFIGS[name]
     x, k = _data(shape, ksize)
-    ref_fn = jax.jit(lambda x, k: lax_ref(name, x, k, stride))
-    ours_fn = jax.jit(lambda x, k: f(x, k, stride=stride, impl="sliced"))
-    y_ref = ref_fn(x, k)
-    cot = np.random.default_rng(1).normal(size=y_ref.shape).astype(np.float32)
-    ref = _value_and_grads(ref_fn, x, k, cot)
-    ours = _value_and_grads(ours_fn, x, k, cot)
+    ours, ref = _ours_and_ref(lambda x, k: f(x, k, stride=stride, impl="sliced"),
+                              lambda x, k: lax_ref(name, x, k, stride), x, k, seed=1)
     assert [a.shape for a in ours] == [a.shape for a in ref]
     for a, r in zip(ours, ref):
         _close(a, r, 1e-5)
@@ -166,11 +171,8 @@ def test_values_and_grads_match_lax_float64(name):
     f, ksize, stride = CONFIGS[name]
     x, k = _data((2, 5, 6, 3, 3, 2), ksize, np.float64)
     with jax.enable_x64(True):
-        x, k = jnp.asarray(x), jnp.asarray(k)
-        y = lax_ref(name, x, k, stride)
-        cot = jnp.asarray(np.random.default_rng(1).normal(size=y.shape))
-        ref = _value_and_grads(lambda x, k: lax_ref(name, x, k, stride), x, k, cot)
-        ours = _value_and_grads(lambda x, k: f(x, k, stride=stride, impl="sliced"), x, k, cot)
+        ours, ref = _ours_and_ref(lambda x, k: f(x, k, stride=stride, impl="sliced"),
+                                  lambda x, k: lax_ref(name, x, k, stride), x, k, seed=1)
         assert all(a.dtype == jnp.float64 for a in ours)
     for a, r in zip(ours, ref):
         _close(a, r, 1e-12)
@@ -181,7 +183,8 @@ def test_grads_match_finite_differences_float64(name):
     f, ksize, stride = CONFIGS[name]
     x, k = _data((1, 3, 4, 2, 2, 2), ksize, np.float64)
     with jax.enable_x64(True):
-        check_grads(lambda x, k: f(x, k, stride=stride, impl="sliced"), (jnp.asarray(x), jnp.asarray(k)),
+        # jitted: check_grads calls it and its VJP many times; each then runs one compiled program
+        check_grads(jax.jit(lambda x, k: f(x, k, stride=stride, impl="sliced")), (jnp.asarray(x), jnp.asarray(k)),
                     order=1, modes=("rev",), eps=1e-4)
 
 
@@ -206,10 +209,8 @@ def test_other_kernels_strides_and_paddings_match_lax(fn, ksize, stride, padding
         ref_fn = lambda x, k: lax.conv_transpose(x, k, strides, padding, dimension_numbers=DN3)  # noqa: E731
     else:
         ref_fn = lambda x, k: lax.conv_general_dilated(x, k, strides, padding, dimension_numbers=DN3)  # noqa: E731
-    y_ref = ref_fn(x, k)
-    cot = np.random.default_rng(2).normal(size=y_ref.shape).astype(np.float32)
-    ref = _value_and_grads(ref_fn, x, k, cot)
-    ours = _value_and_grads(lambda x, k: fn(x, k, stride=stride, padding=padding, impl="sliced"), x, k, cot)
+    ours, ref = _ours_and_ref(lambda x, k: fn(x, k, stride=stride, padding=padding, impl="sliced"), ref_fn, x, k,
+                              seed=2)
     for a, r in zip(ours, ref):
         assert a.shape == r.shape
         _close(a, r, 1e-5)
@@ -253,17 +254,20 @@ def test_jit_and_vmap(name):
     ks = (rng.normal(size=(3, ksize, ksize, ksize, 2, 3)) * 0.2).astype(np.float32)
     g = lambda x, k: f(x, k, stride=stride, impl="sliced")  # noqa: E731
     _close(jax.jit(g)(xs[0], ks[0]), g(xs[0], ks[0]), 1e-6)
-    # over x only, and over x and the kernel
-    loop = np.stack([lax_ref(name, xs[i], ks[0], stride) for i in range(3)])
+    # over x only, and over x and the kernel, against a loop over lax (jitted: one compilation serves
+    # every example)
+    ref = jax.jit(lambda x, k: lax_ref(name, x, k, stride))
+    loop = np.stack([ref(xs[i], ks[0]) for i in range(3)])
     _close(jax.jit(jax.vmap(g, in_axes=(0, None)))(xs, ks[0]), loop, 1e-5)
-    loop = np.stack([lax_ref(name, xs[i], ks[i], stride) for i in range(3)])
+    loop = np.stack([ref(xs[i], ks[i]) for i in range(3)])
     _close(jax.jit(jax.vmap(g))(xs, ks), loop, 1e-5)
     # per-example gradients under vmap
     loss = lambda x, k: jnp.sum(jnp.sin(g(x, k)))  # noqa: E731
     ref_loss = lambda x, k: jnp.sum(jnp.sin(lax_ref(name, x, k, stride)))  # noqa: E731
     gx, gk = jax.jit(jax.vmap(jax.grad(loss, argnums=(0, 1))))(xs, ks)
+    ref_grad = jax.jit(jax.grad(ref_loss, argnums=(0, 1)))
     for i in range(3):
-        rx, rk = jax.grad(ref_loss, argnums=(0, 1))(xs[i], ks[i])
+        rx, rk = ref_grad(xs[i], ks[i])
         _close(gx[i], rx, 1e-5)
         _close(gk[i], rk, 1e-5)
 

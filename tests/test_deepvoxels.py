@@ -2,6 +2,8 @@
 persistent grid through checkpoints and resumption, each variant's wiring, and a smoke run that beats a
 constant image."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -30,12 +32,22 @@ def _poses(n, seed=0):
 
 
 def _gru_setup(r=4, c=3):
+    """The GRU, random parameters of its shapes and random grids. NumPy draws: the module's own init
+    and jax.random draws would compile their random-number kernels (seconds each), and no test here
+    depends on the initial values."""
     gru = dv.IntegrationGRU(c, dropout=0.2, impl="xla")
-    k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
-    obs = jax.random.normal(k1, (1, r, r, r, c))
-    old = jax.random.normal(k2, (1, r, r, r, c))
-    params = gru.init(k3, obs, old, train=False)["params"]
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.normal(size=(1, r, r, r, c)), jnp.float32)
+    old = jnp.asarray(rng.normal(size=(1, r, r, r, c)), jnp.float32)
+    shapes = jax.eval_shape(lambda: gru.init(jax.random.key(0), obs, old, train=False))["params"]
+    params = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape) * 0.3, a.dtype), shapes)
     return gru, params, obs, old
+
+
+@functools.lru_cache(maxsize=None)
+def _gru_apply(gru, train):
+    """``(params, obs, old, dropout key) -> (new grid, update gate)``, jitted once per module and mode."""
+    return jax.jit(lambda p, obs, old, key: gru.apply({"params": p}, obs, old, train=train, rngs={"dropout": key}))
 
 
 def test_gru_update_gate_zero_keeps_the_grid():
@@ -43,12 +55,13 @@ def test_gru_update_gate_zero_keeps_the_grid():
     params = jax.tree.map(lambda x: x, params)
     params["update"]["Conv3D_0"]["kernel"] = jnp.zeros_like(params["update"]["Conv3D_0"]["kernel"])
     params["update"]["Conv3D_0"]["bias"] = jnp.full_like(params["update"]["Conv3D_0"]["bias"], -1e4)  # u = 0
-    new, update = gru.apply({"params": params}, obs, old, train=False)
+    apply = _gru_apply(gru, False)
+    new, update = apply(params, obs, old, jax.random.key(0))
     assert float(jnp.max(update)) == 0.0
     np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
     # with a fully open gate the grid is the candidate h̃ = relu(...) >= 0
     params["update"]["Conv3D_0"]["bias"] = jnp.full_like(params["update"]["Conv3D_0"]["bias"], 1e4)
-    new, _ = gru.apply({"params": params}, obs, old, train=False)
+    new, _ = apply(params, obs, old, jax.random.key(0))
     assert float(jnp.min(new)) >= 0.0 and not np.allclose(np.asarray(new), np.asarray(old))
 
 
@@ -58,7 +71,7 @@ def test_gru_takes_no_gradient_into_the_old_grid():
     def f(o, x):
         return jnp.sum(jnp.square(gru.apply({"params": params}, x, o, train=False)[0]))
 
-    g_old, g_obs = jax.grad(f, argnums=(0, 1))(old, obs)
+    g_old, g_obs = jax.jit(jax.grad(f, argnums=(0, 1)))(old, obs)
     assert float(jnp.max(jnp.abs(g_old))) == 0.0
     assert float(jnp.max(jnp.abs(g_obs))) > 0.0
 
@@ -71,7 +84,7 @@ def test_gru_dropout_drops_whole_channels():
     params["update"]["bias"] = jnp.full((1,), 1e4)  # u = 1: the grid becomes h̃
     params["new"]["bias"] = jnp.ones((16,))  # h̃ = relu(dropout(1)): 1 / 0.8 where kept, 0 where dropped
     params = {k: ({"Conv3D_0": v} if "kernel" in v else v) for k, v in params.items()}
-    new, _ = gru.apply({"params": params}, obs, old, train=True, rngs={"dropout": jax.random.key(3)})
+    new, _ = _gru_apply(gru, True)(params, obs, old, jax.random.key(3))
     v = np.asarray(new)[0].reshape(-1, 16)
     np.testing.assert_allclose(v, np.broadcast_to(v[:1], v.shape))  # one value per channel over the volume
     assert set(np.round(v[0], 5)) == {0.0, 1.25}  # kept and dropped channels both occur at p = 0.2
@@ -147,7 +160,7 @@ def test_one_hot_occlusion_logits_give_the_planes_depth():
     d, s, c = 8, 3, 2
     cfg = dv.variant_config("deepvoxels", "smoke", grid_resolution=4)
     depths = dv.plane_depths(cfg, jnp.asarray(camera.look_at((0.0, -3.0, 0.0)), jnp.float32))
-    frustum = jax.random.normal(jax.random.key(0), (d, s, s, c))
+    frustum = jnp.asarray(np.random.default_rng(0).normal(size=(d, s, s, c)), jnp.float32)
     plane = np.array([[0, 3, 7], [1, 1, 2], [5, 6, 4]])
     logits = 1e4 * jax.nn.one_hot(jnp.asarray(plane), d, axis=0)  # [D, s, s]
     feats, depth = dv.collapse(frustum, logits, depths)
@@ -218,21 +231,29 @@ def test_grid_resumes_bit_identically_and_the_model_beats_a_constant(obj, tmp_pa
     spec = models.get("deepvoxels")
     ds = load_dataset(obj, "train", image_size=16)
     quiet = {"progress": "false", "tensorboard": "false", "num_devices": "1", "eval_every": "0", "image_every": "0",
-             "log_every": "20", "ckpt_every": "40"}
-    steps = 160
-    tc, mc = train.resolve_config(spec, "smoke", {**quiet, "steps": str(steps)})
+             "log_every": "20"}
+
+    def config(steps, ckpt_every):
+        return train.resolve_config(spec, "smoke", {**quiet, "steps": str(steps), "ckpt_every": str(ckpt_every)})
+
+    # Resumption on a short schedule (one compiled step serves every fit): 8 steps in one go equal
+    # 4 steps, a checkpoint, and 4 more, bit for bit -- the persistent grid included.
+    tc, mc = config(8, 4)
     full = train.fit(spec, ds, tmp_path / "full", tc, mc, preset="smoke")
-    tc_half, _ = train.resolve_config(spec, "smoke", {**quiet, "steps": str(steps // 2)})
-    train.fit(spec, ds, tmp_path / "resumed", tc_half, mc, preset="smoke")
+    train.fit(spec, ds, tmp_path / "resumed", config(4, 4)[0], mc, preset="smoke")
     resumed = train.fit(spec, ds, tmp_path / "resumed", tc, mc, preset="smoke")
-    assert resumed.start_step == steps // 2
+    assert resumed.start_step == 4
     grid = np.asarray(full.state.collections["grid"]["volume"])
     assert np.abs(grid).max() > 0  # the grid was integrated into
     same = jax.tree.map(lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b))), full.state, resumed.state)
     assert all(jax.tree.leaves(same)), same
 
-    # the checkpoint holds the grid: a scored run renders from it
-    scored = train.score_run(tmp_path / "full", obj, "test", checkpoint="latest")
+    # A run long enough to learn (checkpoints at the start and the end only); the checkpoint holds the
+    # grid: a scored run renders from it
+    learned = train.fit(spec, ds, tmp_path / "learned", *config(160, 0), preset="smoke")
+    grid = np.asarray(learned.state.collections["grid"]["volume"])
+    scored = train.score_run(tmp_path / "learned", obj, "test", checkpoint="latest")
+    assert scored.step == 160
     ckpt_grid = np.asarray(scored.state.collections["grid"]["volume"])
     np.testing.assert_array_equal(ckpt_grid, grid)
     test = load_dataset(obj, "test", image_size=16)

@@ -3,6 +3,7 @@
 Tiny sizes (16², widths 8): the smoke preset. Each test names what would break it.
 """
 
+import functools
 import math
 
 import jax
@@ -20,10 +21,17 @@ def _cfg(variant="pggan_no3d", **kw):
     return rgbdgan.variant_config(variant, "smoke", **kw)
 
 
+@functools.lru_cache(maxsize=None)
 def _params(cfg, key=0):
-    with train.dtype_policy():
-        batch = {"image": np.zeros((2, S, S, 3), np.float32)}
-        return rgbdgan.init(cfg, batch, key=jax.random.key(key))[0]
+    """The model's initial parameters, by one jitted init with the trainer's PRNG (`train.KEY_IMPL`:
+    an init with it compiles several times faster than with the default one); shared by the tests."""
+    batch = {"image": np.zeros((2, S, S, 3), np.float32)}
+
+    def init(k):
+        with train.dtype_policy():
+            return rgbdgan.init(cfg, batch, key=k)[0]
+
+    return jax.jit(init)(jax.random.key(key, impl=train.KEY_IMPL))
 
 
 def _g(params):
@@ -52,15 +60,16 @@ def test_discriminator_sees_rgb_only_and_the_3d_loss_reaches_depth():
     """The GAN loss of G has exactly zero gradient into the depth head (D sees RGB only); the 3D loss
     and the depth floor give it a non-zero one (breaks if D is fed the depth channel)."""
     cfg = _cfg("pggan")
-    with train.dtype_policy():
-        p = _params(cfg)
-        g = _g(p)
-        half = 2
-        cams = rgbdgan.sample_cameras(cfg, jax.random.key(1), half)
+    p = _params(cfg)
+    half = 2
+    k = jnp.asarray(camera.intrinsics_from_fov(40.0, (S, S)), jnp.float32)
+
+    @jax.jit
+    def head_grads(g, key):  # the cameras and both gradients in one compilation
+        cams = rgbdgan.sample_cameras(cfg, key, half)
         az = jnp.concatenate([cams.azimuth1, cams.azimuth2])
         el = jnp.concatenate([cams.elevation1, cams.elevation2])
         c1, c2 = cams.poses()
-        k = jnp.asarray(camera.intrinsics_from_fov(40.0, (S, S)), jnp.float32)
 
         def gan(gp):
             rgb, _ = _gen(cfg, gp, [0, 1, 0, 1], az, el)
@@ -72,8 +81,10 @@ def test_discriminator_sees_rgb_only_and_the_3d_loss_reaches_depth():
                                              occlusion_aware=True, depth_weight=cfg.geo_weight)
                     + rgbdgan.depth_floor(depth + 0.5, 1.6))
 
-        head_gan = jax.jit(jax.grad(gan))(g)["gen"]["head"]
-        head_geo = jax.jit(jax.grad(geo))(g)["gen"]["head"]
+        return jax.grad(gan)(g)["gen"]["head"], jax.grad(geo)(g)["gen"]["head"]
+
+    with train.dtype_policy():
+        head_gan, head_geo = head_grads(_g(p), jax.random.key(1))
     assert float(jnp.abs(head_gan["to_rgb"]["kernel"]).max()) > 0
     for name in ("depth_kernel", "depth_bias"):
         assert np.all(np.asarray(head_gan[name]) == 0.0), name
@@ -122,6 +133,12 @@ def _np_official_3d_loss(rgb1, d1, rgb2, d2, k, c1, c2, occlusion, lam_geo, near
     return total / b
 
 
+@jax.jit
+def _consistency_losses(*args):
+    """`consistency_loss` without and with occlusion masking (λ_geo = 2), one compilation for both."""
+    return tuple(rgbdgan.consistency_loss(*args, occlusion_aware=occ, depth_weight=2.0) for occ in (False, True))
+
+
 @pytest.mark.parametrize("occlusion", [False, True])
 def test_3d_loss_matches_the_official_formula(occlusion):
     """`consistency_loss` equals a pixel-loop NumPy version of the official L_3D (breaks if the mean runs
@@ -134,8 +151,7 @@ def test_3d_loss_matches_the_official_formula(occlusion):
     c1 = np.stack([camera.spherical_pose(a, e, 1.0) for a, e in ((0.3, 0.1), (-2.0, -0.2))]).astype(np.float32)
     c2 = np.stack([camera.spherical_pose(a, e, 1.0) for a, e in ((0.55, 0.0), (-1.7, -0.1))]).astype(np.float32)
     with train.dtype_policy():
-        got = float(rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, k, c1, c2, occlusion_aware=occlusion,
-                                             depth_weight=2.0))
+        got = float(_consistency_losses(rgb1, d1, rgb2, d2, k, c1, c2)[occlusion])
     want = _np_official_3d_loss(rgb1.astype(np.float64), d1.astype(np.float64), rgb2.astype(np.float64),
                                 d2.astype(np.float64), k.astype(np.float64), c1.astype(np.float64),
                                 c2.astype(np.float64), occlusion, 2.0)
@@ -154,13 +170,14 @@ def test_r1_penalty_closed_form():
     rng = np.random.default_rng(0)
     w = jnp.asarray(rng.normal(size=(1, 4, 4, 3)), jnp.float32)
     x = jnp.asarray(rng.normal(size=(5, 4, 4, 3)), jnp.float32)
-    w2 = float(jnp.sum(w * w))
-    lin = losses.r1_penalty(lambda v: jnp.sum(v * w, axis=(1, 2, 3)), x)
+    w2 = float(np.sum(np.asarray(w, np.float64) ** 2))
+    linear = lambda v: jnp.sum(v * w, axis=(1, 2, 3))  # noqa: E731
+    square = lambda v: jnp.square(jnp.sum(v * w, axis=(1, 2, 3)))  # noqa: E731
+    lin, lin3, quad = jax.jit(lambda x: (losses.r1_penalty(linear, x), losses.r1_penalty(linear, x, weight=3.0),
+                                         losses.r1_penalty(square, x)))(x)  # one compilation
     np.testing.assert_allclose(float(lin), w2, rtol=1e-5)
-    np.testing.assert_allclose(float(losses.r1_penalty(lambda v: jnp.sum(v * w, axis=(1, 2, 3)), x, weight=3.0)),
-                               3.0 * w2, rtol=1e-5)
-    dots = np.asarray(jnp.sum(x * w, axis=(1, 2, 3)))
-    quad = losses.r1_penalty(lambda v: jnp.square(jnp.sum(v * w, axis=(1, 2, 3))), x)
+    np.testing.assert_allclose(float(lin3), 3.0 * w2, rtol=1e-5)
+    dots = np.sum(np.asarray(x, np.float64) * np.asarray(w, np.float64), axis=(1, 2, 3))
     np.testing.assert_allclose(float(quad), np.mean(4 * dots ** 2 * w2), rtol=1e-4)
 
 
@@ -169,7 +186,13 @@ def test_camera_sampler_as_the_model_uses_it():
     and 0.153 rad elevation, at distance 1 looking at the origin; predict reads the same angles back from
     c2w (breaks if the ranges or the angle convention change)."""
     cfg = _cfg("pggan")
-    cams = rgbdgan.sample_cameras(cfg, jax.random.key(0), 4096)
+
+    def sample(key):  # the sampler, the poses and the angles read back, in one compilation
+        cams = rgbdgan.sample_cameras(cfg, key, 4096)
+        c1, _ = cams.poses()
+        return cams, c1, rgbdgan.angles_from_c2w(c1)
+
+    cams, c1, (az, el) = jax.jit(sample)(jax.random.key(0))
     az1, el1, az2, el2 = (np.asarray(a, np.float64) for a in cams)
     lim = np.deg2rad(17.5) + 1e-6
     assert np.abs(el1).max() <= lim and np.abs(el2).max() <= lim and np.abs(el1).max() > 0.98 * lim
@@ -177,11 +200,9 @@ def test_camera_sampler_as_the_model_uses_it():
     daz = np.abs(np.angle(np.exp(1j * (az2 - az1))))
     assert daz.max() <= 0.5 + 1e-5 and daz.max() > 0.49
     assert np.abs(el2 - el1).max() <= 0.5 * np.deg2rad(17.5) + 1e-5
-    c1, _ = cams.poses()
     c1 = np.asarray(c1, np.float64)
     np.testing.assert_allclose(np.linalg.norm(c1[:, :3, 3], axis=-1), 1.0, atol=1e-5)
     np.testing.assert_allclose(np.einsum("bi,bi->b", c1[:, :3, 2], c1[:, :3, 3]), -1.0, atol=1e-5)
-    az, el = rgbdgan.angles_from_c2w(jnp.asarray(c1, jnp.float32))
     np.testing.assert_allclose(np.angle(np.exp(1j * (np.asarray(az) - az1))), 0.0, atol=1e-5)
     np.testing.assert_allclose(np.asarray(el), el1, atol=1e-5)
 
@@ -245,7 +266,10 @@ def test_smoke_fit_predict_and_evaluate(tmp_path):
     predict = train.make_predict(spec, mc, train.make_mesh(1))
     c2w = np.stack([camera.spherical_pose(a, 0.0, 1.0) for a in (0.0, 1.0, 0.0, 2.0)]).astype(np.float32)
     p1 = predict(scored.state, {"tgt_c2w": c2w, "seed": np.array([3, 3, 5, 7], np.int32)})
-    p2 = predict(scored.state, {"tgt_c2w": c2w[[2, 0]], "seed": np.array([5, 3], np.int32)})
+    # rows 2 and 0 again, in other places and among other rows (the same shape: no new compilation)
+    c2w_other = np.stack([camera.spherical_pose(a, 0.3, 1.0) for a in (2.5, -1.0)]).astype(np.float32)
+    p2 = predict(scored.state, {"tgt_c2w": np.concatenate([c2w[[2, 0]], c2w_other]),
+                                "seed": np.array([5, 3, 11, 13], np.int32)})
     img1, img2 = np.asarray(p1["image"]), np.asarray(p2["image"])
     np.testing.assert_allclose(img1[2], img2[0], atol=1e-6)
     np.testing.assert_allclose(img1[0], img2[1], atol=1e-6)

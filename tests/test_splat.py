@@ -1,6 +1,7 @@
 """Tests of `nvs_jax.render.splat` against a naive float64 NumPy reference (loops over points and
 pixels, no code shared with the implementation)."""
 
+import functools
 import math
 
 import jax
@@ -90,6 +91,42 @@ def assert_matches(res, ref, atol=1e-5, rtol=1e-5):
     np.testing.assert_allclose(np.asarray(res.alpha, np.float64), ref[2], atol=atol, rtol=rtol)
 
 
+@functools.lru_cache(maxsize=None)
+def _value_and_grads_fn(kmat, kw):
+    kmat = np.array(kmat, np.float32)
+
+    def loss(p, f, cot_f, cot_d, cot_a):
+        o = splat_points(p, f, kmat, **dict(kw))
+        value = (jnp.sum(o.features.astype(jnp.float32) * cot_f) + jnp.sum(o.depth * cot_d)
+                 + jnp.sum(o.alpha * cot_a))
+        return value, o
+
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))
+
+
+def splat_and_grads(pts, feat, cots, kmat=K_OFF, image_size=(H, W), **kw):
+    """splat_points and the gradients of the linear loss <features, cot_f> + <depth, cot_d> + <alpha,
+    cot_a> (``cots``; a one-hot cotangent gives one pixel's gradient) with respect to the points and
+    the features -> (SplatResult, d points, d features). Jitted once per set of options and shapes:
+    the output and the gradients come from one compilation, shared by every test that asks for it."""
+    key = (tuple(map(tuple, np.asarray(kmat, np.float32).tolist())),
+           tuple(sorted(dict(image_size=tuple(image_size), **kw).items())))
+    (_, out), (gp, gf) = _value_and_grads_fn(*key)(pts, feat, *(np.asarray(c, np.float32) for c in cots))
+    return out, gp, gf
+
+
+def ones_cot(c):
+    """Cotangents of the plain sum of every output: sum(features) + sum(depth) + sum(alpha)."""
+    return np.ones((H, W, c)), np.ones((H, W)), np.ones((H, W))
+
+
+def pixel_cot(c, i, j):
+    """Cotangents of one pixel's sum(features[i, j]) + depth[i, j] + alpha[i, j]."""
+    one = np.zeros((H, W))
+    one[i, j] = 1.0
+    return np.broadcast_to(one[..., None], (H, W, c)), one, one
+
+
 # --------------------------------------------------------------------------------------------------
 # Forward equivalence
 
@@ -99,8 +136,10 @@ def test_forward_compositors_gammas_ks():
     # that every value of each occurs; one compilation per case keeps the file fast.
     pts, feat = scene(24, 3, seed=1)
     n = pts.shape[0]
+    # gamma = 0 composites the nearest covering point alone with weight 1, the same for every
+    # compositor: one case of it.
     cases = [("alpha", 1.0, 16), ("alpha", 0.5, 4), ("alpha", 2.0, n), ("alpha", 0.0, 4), ("wsum", 2.0, 4),
-             ("wsum", 0.0, 16), ("norm_wsum", 0.5, n), ("norm_wsum", 1.0, 1)]
+             ("norm_wsum", 0.5, n), ("norm_wsum", 1.0, 1)]
     for compositor, gamma, k in cases:
         res = splat_points(pts, feat, K_OFF, image_size=(H, W), radius=2.5, points_per_pixel=k, gamma=gamma,
                            compositor=compositor)
@@ -138,88 +177,89 @@ def test_selection_methods_and_key_pair_path_agree(monkeypatch):
     monkeypatch.setattr(splat_mod, "_PACKED_KEY_LIMIT", 10)  # force the (pixel, rank) key-pair sort
     monkeypatch.setattr(splat_mod, "_GATHER_SCAN_MIN", 0)  # and the column-by-column composite
     pts2, feat2 = scene(33, 2, seed=3)  # a new shape, so the function is traced again
-    res = splat_points(pts2, feat2, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=7, selection="sort")
+    rng = np.random.default_rng(3)
+    cots = rng.normal(size=(H, W, 2)), rng.normal(size=(H, W)), rng.normal(size=(H, W))
+    kw = dict(radius=3.0, points_per_pixel=7, selection="sort")
+    res, *g_pairs = splat_and_grads(pts2, feat2, cots, **kw)  # traced (and compiled) while patched
     assert_matches(res, reference_splat(pts2, feat2, K_OFF, (H, W), radius=3.0, k=7))
-
-    def loss(p, f):
-        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=7, selection="sort")
-        return jnp.sum(o.features ** 2) + jnp.sum(o.depth) + jnp.sum(o.alpha)
-
-    g_scan = jax.grad(loss, argnums=(0, 1))(pts2, feat2)
     monkeypatch.undo()
     # The same scene plus one culled point (a new shape, so traced again with the default paths).
     pts3 = np.concatenate([pts2, np.array([[0.0, 0.0, -1.0]], np.float32)])
     feat3 = np.concatenate([feat2, np.zeros((1, 2), np.float32)])
-    g_default = jax.grad(loss, argnums=(0, 1))(pts3, feat3)
-    for a, b in zip(g_scan, g_default):
+    _, *g_default = splat_and_grads(pts3, feat3, cots, **kw)
+    assert np.abs(np.asarray(g_default[0])).max() > 0.1
+    for a, b in zip(g_pairs, g_default):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b)[:-1], atol=1e-5)
 
 
 def test_tiles_selection_matches_reference_and_sort():
     # Small tiles and capacities force tiles whose candidate lists span several work items (the exact
     # combination of items), every compositor, gamma = 0, K = 1 and exhaustive, falloff != radius.
+    # A dropped (NaN) point throughout: it must contribute nothing and get exactly zero gradient.
     pts, feat = scene(40, 3, seed=11)
+    pts[3, 1] = np.nan
     n = pts.shape[0]
-    # Blocks of 1-3 items split a tile's items between blocks (the per-tile carries).
-    cases = [  # compositor, gamma, K, radius, falloff, tile, capacity, items per block
-        ("alpha", 1.0, 16, 2.5, None, 4, 3, 2), ("alpha", 0.0, 4, 2.0, None, 4, 2, 1024),
-        ("wsum", 2.0, 4, 1.3, 2.0, 3, 5, 3), ("norm_wsum", 0.5, n, 4.0, None, 8, 64, 1),
-        ("alpha", 0.5, 1, 0.5, None, 2, 1, 3), ("alpha", 2.0, n, 6.0, 7.0, 5, 4, 1),
+    cot = np.random.default_rng(12).standard_normal((H, W, 3)).astype(np.float32)
+    cots = cot, cot[..., 0], cot[..., 1]
+    # Blocks of 1-3 items split a tile's items between blocks (the per-tile carries); a block of 1024
+    # holds every item, several to a tile (the segmented products inside a block). The cases marked
+    # with gradients check the hand-written tiled backward against the slot-table ("sort") path's
+    # autodiff, with a compositor each: alpha across blocks and inside one block, wsum, norm_wsum.
+    cases = [  # compositor, gamma, K, radius, falloff, tile, capacity, items per block, gradients
+        ("alpha", 1.0, 16, 2.5, None, 4, 3, 2, True), ("alpha", 0.0, 4, 2.0, None, 4, 2, 1024, False),
+        ("wsum", 2.0, 4, 1.3, 2.0, 3, 5, 3, True), ("norm_wsum", 0.5, n, 4.0, None, 8, 64, 1, True),
+        ("alpha", 0.5, 1, 0.5, None, 2, 1, 3, False), ("alpha", 2.0, n, 6.0, 7.0, 5, 4, 1024, True),
     ]
-    for compositor, gamma, k, r, m, t, cap, blk in cases:
+    for compositor, gamma, k, r, m, t, cap, blk, grads in cases:
         kw = dict(image_size=(H, W), radius=r, falloff=m, points_per_pixel=k, gamma=gamma, compositor=compositor)
-        res = splat_points(pts, feat, K_OFF, selection="tiles", tile_size=t, tile_capacity=cap, tile_block=blk,
-                           **kw)
+        tiled = dict(selection="tiles", tile_size=t, tile_capacity=cap, tile_block=blk)
+        if grads:
+            res, *g_tiles = splat_and_grads(pts, feat, cots, **kw, **tiled)
+            _, *g_sort = splat_and_grads(pts, feat, cots, **kw, selection="sort")
+            for a, b in zip(g_tiles, g_sort):
+                a = np.asarray(a)
+                assert np.all(np.isfinite(a)) and np.all(a[3] == 0.0)
+                np.testing.assert_allclose(a, np.asarray(b), atol=2e-5, rtol=1e-4)
+        else:
+            res = splat_points(pts, feat, K_OFF, **kw, **tiled)
         ref = reference_splat(pts, feat, K_OFF, (H, W), radius=r, falloff=m, k=k, gamma=gamma,
                               compositor=compositor)
         assert np.any(ref[2] > 0)
         assert_matches(res, ref)
 
-    # Gradients equal those of the slot-table path (the tiled backward is written by hand), with a
-    # dropped (NaN) point, multi-item tiles and tiles split between blocks, for every compositor.
-    bad = pts.copy()
-    bad[3, 1] = np.nan
-    cot = np.random.default_rng(12).standard_normal((H, W, 3)).astype(np.float32)
+    # vmap equals a loop, and so do its gradients (under vmap the block loops run one image after
+    # another); the loop reuses the first case's compilation.
+    tiles = dict(image_size=(H, W), radius=2.5, falloff=None, points_per_pixel=16, gamma=1.0, compositor="alpha",
+                 selection="tiles", tile_size=4, tile_capacity=3, tile_block=2)
+    other = scene(40, 3, seed=13)
+    batch = np.stack([pts, other[0]]), np.stack([feat, other[1]])
 
-    def loss(p, f, selection, compositor, gamma, **extra):
-        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=6, compositor=compositor,
-                         gamma=gamma, selection=selection, **extra)
-        return jnp.sum(o.features * cot) + jnp.sum(o.depth * cot[..., 0]) + jnp.sum(o.alpha * cot[..., 1])
+    def batch_loss(p, f):
+        o = jax.vmap(lambda a, b: splat_points(a, b, K_OFF, **tiles))(p, f)
+        return (jnp.sum(o.features * cot[None]) + jnp.sum(o.depth * cot[None, ..., 0])
+                + jnp.sum(o.alpha * cot[None, ..., 1])), o
 
-    for compositor, gamma, blk in (("alpha", 1.0, 2), ("alpha", 1.0, 1024), ("wsum", 2.0, 3), ("norm_wsum", 0.5, 1)):
-        g_tiles = jax.grad(loss, argnums=(0, 1))(bad, feat, "tiles", compositor, gamma, tile_size=4, tile_capacity=3,
-                                                 tile_block=blk)
-        g_sort = jax.grad(loss, argnums=(0, 1))(bad, feat, "sort", compositor, gamma)
-        for a, b in zip(g_tiles, g_sort):
-            a = np.asarray(a)
-            assert np.all(np.isfinite(a)) and np.all(a[3] == 0.0)
-            np.testing.assert_allclose(a, np.asarray(b), atol=2e-5, rtol=1e-4)
-    # vmap equals a loop; one point, all points outside, bfloat16 features.
-    tiles = dict(image_size=(H, W), radius=2.0, points_per_pixel=4, selection="tiles", tile_size=4, tile_capacity=3,
-                 tile_block=2)
-    batch = np.stack([pts[:20], pts[20:]]), np.stack([feat[:20], feat[20:]])
-    got = jax.vmap(lambda p, f: splat_points(p, f, K_OFF, **tiles))(*batch)
+    (_, got), g_batch = jax.jit(jax.value_and_grad(batch_loss, argnums=(0, 1), has_aux=True))(*batch)
     for b in range(2):
-        for x, y in zip(got, splat_points(batch[0][b], batch[1][b], K_OFF, **tiles)):
-            np.testing.assert_allclose(np.asarray(x[b]), np.asarray(y), atol=1e-6)
-    # ... and so do its gradients (under vmap the block loops run one image after another).
-
-    def one(p, f):
-        o = splat_points(p, f, K_OFF, **tiles)
-        return jnp.sum(o.features * cot) + jnp.sum(o.depth * cot[..., 0]) + jnp.sum(o.alpha * cot[..., 1])
-
-    g_batch = jax.grad(lambda p, f: jnp.sum(jax.vmap(one)(p, f)), argnums=(0, 1))(*batch)
-    for b in range(2):
-        for x, y in zip(g_batch, jax.grad(one, argnums=(0, 1))(batch[0][b], batch[1][b])):
-            np.testing.assert_allclose(np.asarray(x[b]), np.asarray(y), atol=1e-6)
+        res, *g_one = splat_and_grads(batch[0][b], batch[1][b], cots, **tiles)
+        for x, y in zip(got, res):
+            np.testing.assert_allclose(np.asarray(x)[b], np.asarray(y), atol=1e-6)
+        for x, y in zip(g_batch, g_one):
+            np.testing.assert_allclose(np.asarray(x)[b], np.asarray(y), atol=1e-6)
+    # All points outside (the same compilation again): nothing covered, no gradient.
     outside = pts.copy()
     outside[:, 0] = outside[:, 2] * 5.0
-    for p, f in ((pts[:1], feat[:1]), (outside, feat), (pts, jnp.asarray(feat, jnp.bfloat16))):
-        res = splat_points(p, f, K_OFF, **tiles)
-        ref = reference_splat(p, np.asarray(f, np.float64), K_OFF, (H, W), radius=2.0, k=4)
-        atol = 1e-5 if f.dtype == np.float32 else 2e-2  # bfloat16 features: their own rounding
-        np.testing.assert_allclose(np.asarray(res.features, np.float64), ref[0], atol=atol)
-        np.testing.assert_allclose(np.asarray(res.alpha, np.float64), ref[2], atol=1e-5)
+    res, *g = splat_and_grads(outside, feat, cots, **tiles)
+    assert_matches(res, reference_splat(outside, feat, K_OFF, (H, W), radius=2.5, k=16))
+    assert all(np.all(np.asarray(x) == 0.0) for x in (*res, *g))
+    # One point, with bfloat16 features (one compilation for both edge cases).
+    f = jnp.asarray(feat[:1], jnp.bfloat16)
+    res = splat_points(pts[:1], f, K_OFF, **tiles)
+    assert res.features.dtype == jnp.bfloat16 and np.asarray(res.alpha).max() > 0
+    ref = reference_splat(pts[:1], np.asarray(f, np.float64), K_OFF, (H, W), radius=2.5, k=16)
+    np.testing.assert_allclose(np.asarray(res.features, np.float64), ref[0], atol=2e-2)  # bfloat16 rounding
+    np.testing.assert_allclose(np.asarray(res.depth, np.float64), ref[1], atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(res.alpha, np.float64), ref[2], atol=1e-5)
     with pytest.raises(ValueError, match="transmittance_tol"):
         splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", transmittance_tol=0.1)
     for name in ("tile_capacity", "tile_block"):
@@ -259,13 +299,8 @@ def test_gradients_match_finite_differences_of_reference(compositor, gamma):
         o = reference_splat(p, f, K_OFF, (H, W), **opts)
         return float(np.sum(o[0] * a) + np.sum(o[1] * b) + np.sum(o[2] * cw))
 
-    def jax_loss(p, f):
-        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=4, gamma=gamma,
-                         compositor=compositor)
-        return (jnp.sum(o.features * jnp.asarray(a, jnp.float32)) + jnp.sum(o.depth * jnp.asarray(b, jnp.float32))
-                + jnp.sum(o.alpha * jnp.asarray(cw, jnp.float32)))
-
-    gp, gf = jax.grad(jax_loss, argnums=(0, 1))(pts, feat)
+    _, gp, gf = splat_and_grads(pts, feat, (a, b, cw), radius=3.0, points_per_pixel=4, gamma=gamma,
+                                compositor=compositor)
     p64, f64 = pts.astype(np.float64), feat.astype(np.float64)
     eps = 1e-6
     fd_p = np.zeros_like(p64)
@@ -290,21 +325,16 @@ def test_exact_zero_gradients_outside_footprint_and_behind_k():
     pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0], [0.0, 0.0, 4.0], [0.9, 0.3, 3.0]], np.float32)
     feat = np.arange(8, dtype=np.float32).reshape(4, 2) / 8.0
 
-    def loss(p, f):
-        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=2.0, points_per_pixel=2)
-        return jnp.sum(o.features ** 2) + jnp.sum(o.depth) + jnp.sum(o.alpha)
-
-    gp, gf = jax.grad(loss, argnums=(0, 1))(pts, feat)
+    # Features enter with random weights (so no two points' feature gradients coincide by accident).
+    rng = np.random.default_rng(3)
+    cots = rng.normal(size=(H, W, 2)), np.ones((H, W)), np.ones((H, W))
+    _, gp, gf = splat_and_grads(pts, feat, cots, radius=2.0, points_per_pixel=2)
     assert np.all(np.asarray(gp[2]) == 0.0) and np.all(np.asarray(gf[2]) == 0.0)
     assert np.any(np.asarray(gp[0]) != 0.0) and np.any(np.asarray(gf[1]) != 0.0)
 
-    # One pixel far from point 3's footprint: exactly zero gradient to point 3.
-    def pixel_loss(p, f):
-        o = splat_points(p, f, K_OFF, image_size=(H, W), radius=2.0, points_per_pixel=2)
-        return jnp.sum(o.features[4, 4]) + o.depth[4, 4] + o.alpha[4, 4]
-
+    # One pixel far from point 3's footprint: exactly zero gradient to point 3 (the same compilation).
     # point 0 lands at (u, v) = (5.3, 3.6), 1.4 px from pixel (4, 4); point 3 at (8.0, 4.4), 4 px away
-    gp, gf = jax.grad(pixel_loss, argnums=(0, 1))(pts, feat)
+    _, gp, gf = splat_and_grads(pts, feat, pixel_cot(2, 4, 4), radius=2.0, points_per_pixel=2)
     assert np.all(np.asarray(gp[3]) == 0.0) and np.all(np.asarray(gf[3]) == 0.0)
     assert np.any(np.asarray(gp[0]) != 0.0)
 
@@ -325,15 +355,14 @@ def test_vmap_equals_loop():
     scenes = [scene(24, 3, seed=s) for s in (20, 21, 22)]
     pts = np.stack([p for p, _ in scenes])
     feat = np.stack([f for _, f in scenes])
-    fn = lambda p, f: splat_points(p, f, K_OFF, image_size=(H, W), radius=2.0)
-    batched = jax.vmap(fn)(pts, feat)
+    fn = lambda p, f: splat_points(p, f, K_OFF, image_size=(H, W), radius=2.0)  # noqa: E731
+    grad_fn = jax.grad(lambda p, f: jnp.sum(fn(p, f).features))
+    batched, gb = jax.jit(jax.vmap(lambda p, f: (fn(p, f), grad_fn(p, f))))(pts, feat)  # one compilation
     assert batched.features.shape == (3, H, W, 3)
     for b in range(3):
         single = fn(pts[b], feat[b])
         for x, y in zip(batched, single):
             np.testing.assert_allclose(np.asarray(x[b]), np.asarray(y), atol=1e-6)
-    grad_fn = jax.grad(lambda p, f: jnp.sum(fn(p, f).features))
-    gb = jax.jit(jax.vmap(grad_fn))(pts, feat)
     np.testing.assert_allclose(np.asarray(gb[1]), np.asarray(jax.jit(grad_fn)(pts[1], feat[1])), atol=1e-5)
 
 
@@ -341,14 +370,12 @@ def test_vmap_equals_loop():
 # Stress
 
 
-def _finite_grads(pts, feat, kmat=K_OFF, **kw):
-    def loss(p, f):
-        o = splat_points(p, f, kmat, image_size=(H, W), **kw)
-        return jnp.sum(o.features.astype(jnp.float32)) + jnp.sum(o.depth) + jnp.sum(o.alpha)
-
-    gp, gf = jax.jit(jax.grad(loss, argnums=(0, 1)))(pts, feat)
+def _finite_grads(pts, feat, kmat=K_OFF, cots=None, **kw):
+    """Output and gradients of sum(features) + sum(depth) + sum(alpha) (or of ``cots``), checked finite."""
+    cots = ones_cot(np.shape(feat)[1]) if cots is None else cots
+    res, gp, gf = splat_and_grads(pts, feat, cots, kmat=kmat, **kw)
     assert np.all(np.isfinite(np.asarray(gp, np.float64))) and np.all(np.isfinite(np.asarray(gf, np.float64)))
-    return np.asarray(gp), np.asarray(gf)
+    return res, np.asarray(gp), np.asarray(gf)
 
 
 def _on_pixel(j, i, z, kmat=K_OFF):
@@ -367,19 +394,19 @@ def test_stress_pixel_centres_boundary_coincident_equal_depth():
     ], np.float32)
     feat = np.random.default_rng(0).uniform(size=(5, 3)).astype(np.float32)
     for gamma, falloff in ((0.0, None), (0.5, 3.0), (1.0, None)):
-        res = splat_points(pts, feat, kmat, image_size=(H, W), radius=2.0, gamma=gamma, falloff=falloff,
-                           points_per_pixel=3)
+        kw = dict(radius=2.0, gamma=gamma, falloff=falloff, points_per_pixel=3)
+        if gamma != 1.0:  # the output from the same compilation as the (finite) gradients
+            res, gp, _ = _finite_grads(pts, feat, kmat=kmat, **kw)
+            if gamma == 0.0:
+                assert np.all(gp[:, :2] == 0.0)  # hard z: no gradient through the footprint
+        else:
+            res = splat_points(pts, feat, kmat, image_size=(H, W), **kw)
         ref = reference_splat(pts, feat, kmat, (H, W), radius=2.0, gamma=gamma, falloff=falloff, k=3)
         assert_matches(res, ref)
         if gamma == 0.0:
             # gamma = 0 with rho = 0: the boundary point alone at pixel (10, 4) counts with weight 1.
             assert float(res.alpha[4, 10]) == 1.0
             np.testing.assert_allclose(np.asarray(res.features[4, 10]), feat[1], rtol=1e-6)
-        if gamma != 1.0:
-            gp, _ = _finite_grads(pts, feat, radius=2.0, gamma=gamma, falloff=falloff, points_per_pixel=3,
-                                  kmat=kmat)
-            if gamma == 0.0:
-                assert np.all(gp[:, :2] == 0.0)  # hard z: no gradient through the footprint
 
 
 def test_stress_rho_one_in_the_middle_of_the_order():
@@ -387,22 +414,16 @@ def test_stress_rho_one_in_the_middle_of_the_order():
     pts = np.array([[0.3, 0.2, 1.0], [0.0, 0.0, 2.0], [0.1, 0.1, 3.0], [-0.2, 0.1, 4.0]], np.float32)
     feat = np.random.default_rng(1).uniform(size=(4, 3)).astype(np.float32)
     kw = dict(radius=3.0, points_per_pixel=4)
-    res = splat_points(pts, feat, kmat, image_size=(H, W), **kw)
+    res, _, _ = _finite_grads(pts, feat, kmat=kmat, **kw)
     assert_matches(res, reference_splat(pts, feat, kmat, (H, W), radius=3.0, k=4))
 
     # Pixel (6, 4) has rho = 1 from point 1: the points behind it get exactly zero gradient there,
     # the point in front gets the gradient of the reference (features enter linearly).
-    def pix(p, f):
-        o = splat_points(p, f, kmat, image_size=(H, W), **kw)
-        return jnp.sum(o.features[4, 6]) + o.depth[4, 6] + o.alpha[4, 6]
-
-    gp, gf = jax.grad(pix, argnums=(0, 1))(pts, feat)
-    assert np.all(np.isfinite(np.asarray(gp)))
+    _, gp, gf = _finite_grads(pts, feat, kmat=kmat, cots=pixel_cot(3, 4, 6), **kw)
     assert np.all(np.asarray(gf[2:]) == 0.0) and np.all(np.asarray(gp[2:]) == 0.0)
     rho0 = 1.0 - math.hypot(0.3 * 4, 0.2 * 4) / 3.0
     np.testing.assert_allclose(np.asarray(gf[0]), rho0, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(gf[1]), 1.0 - rho0, rtol=1e-5)
-    _finite_grads(pts, feat, kmat=kmat, **kw)
 
 
 def test_stress_near_plane_behind_camera_extreme_depths():
@@ -416,11 +437,12 @@ def test_stress_near_plane_behind_camera_extreme_depths():
         _on_pixel(6.1, 6.2, 2.0 + 1e-6),
     ], np.float32)
     feat = np.random.default_rng(2).uniform(size=(6, 3)).astype(np.float32)
+    res, gp, _ = _finite_grads(pts, feat, radius=2.0, near=near, compositor="alpha")
     for compositor in ("alpha", "norm_wsum"):
-        res = splat_points(pts, feat, K_OFF, image_size=(H, W), radius=2.0, near=near, compositor=compositor)
+        if compositor != "alpha":
+            res = splat_points(pts, feat, K_OFF, image_size=(H, W), radius=2.0, near=near, compositor=compositor)
         ref = reference_splat(pts, feat, K_OFF, (H, W), radius=2.0, near=near, compositor=compositor)
         assert_matches(res, ref, atol=1e-5, rtol=1e-5)
-    gp, _ = _finite_grads(pts, feat, radius=2.0, near=near)
     assert np.all(gp[0] == 0.0) and np.all(gp[3] == 0.0) and np.any(gp[1] != 0.0) and np.any(gp[2] != 0.0)
 
 
@@ -436,7 +458,7 @@ def test_stress_non_finite_points_are_dropped():
     for x, y in zip(res, clean):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
     assert_matches(res, reference_splat(bad, feat, K_OFF, (H, W), radius=2.0))
-    gp, gf = _finite_grads(bad, feat, radius=2.0)
+    _, gp, gf = _finite_grads(bad, feat, radius=2.0)
     assert np.all(gp[~keep] == 0.0) and np.all(gf[~keep] == 0.0)
 
 
@@ -453,18 +475,17 @@ def test_stress_empty_single_and_all_outside():
     pts[:, 0] = pts[:, 2] * 5.0  # u = 9 * 5 + cx, far right of the image
     res = splat_points(pts, feat, K_OFF, image_size=(H, W), radius=2.0)
     assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in res)
-    gp, gf = _finite_grads(pts, feat, radius=2.0)
+    _, gp, gf = _finite_grads(pts, feat, radius=2.0)
     assert np.all(gp == 0.0) and np.all(gf == 0.0)
 
 
 def test_stress_bfloat16_features():
     pts, feat = scene(24, 3, seed=8)
-    res = splat_points(pts, jnp.asarray(feat, jnp.bfloat16), K_OFF, image_size=(H, W), radius=2.0)
+    res, gp, gf = _finite_grads(pts, jnp.asarray(feat, jnp.bfloat16), radius=2.0)
     assert res.features.dtype == jnp.bfloat16 and res.depth.dtype == jnp.float32
     ref = reference_splat(pts, np.asarray(jnp.asarray(feat, jnp.bfloat16), np.float64), K_OFF, (H, W), radius=2.0)
     np.testing.assert_allclose(np.asarray(res.features, np.float64), ref[0], atol=2e-2)
     np.testing.assert_allclose(np.asarray(res.depth, np.float64), ref[1], atol=1e-5, rtol=1e-5)
-    gp, gf = _finite_grads(pts, jnp.asarray(feat, jnp.bfloat16), radius=2.0)
     assert gf.dtype == jnp.bfloat16 and np.any(gp != 0)
 
 
@@ -514,7 +535,10 @@ def test_bad_inputs_raise(kwargs, match):
 
 
 def test_choose_points_per_pixel():
-    scenes = [scene(40, 3, seed=s) for s in (30, 31)]
+    # 24 points: the exhaustive reference (K = N by default) stays on the slot-table path, which
+    # compiles faster than the tiled one (K > 32; the result does not depend on the path), and K = 16
+    # reuses the compilation of test_forward_compositors_gammas_ks.
+    scenes = [scene(24, 3, seed=s) for s in (30, 31)]
     tol = 0.05
     k, errors = choose_points_per_pixel(scenes, K_OFF, image_size=(H, W), candidates=(1, 4, 16), tol=tol,
                                         radius=2.5)
@@ -523,7 +547,7 @@ def test_choose_points_per_pixel():
     worst = 0.0
     for p, f in scenes:
         a = reference_splat(p, f, K_OFF, (H, W), radius=2.5, k=k)
-        b = reference_splat(p, f, K_OFF, (H, W), radius=2.5, k=40)
+        b = reference_splat(p, f, K_OFF, (H, W), radius=2.5, k=24)
         worst = max(worst, np.abs(a[0] - b[0]).max(), np.abs(a[2] - b[2]).max())
     np.testing.assert_allclose(errors[k], worst, atol=1e-5)
     assert errors[1] > errors[16]

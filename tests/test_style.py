@@ -13,7 +13,9 @@ from nvs_jax.nets import style
 
 
 def _key(i):
-    return jax.random.PRNGKey(i)
+    # The trainer's PRNG (train.KEY_IMPL): initialisers drawn with it compile several times faster than
+    # with the default one, and no test here depends on the particular draws.
+    return jax.random.key(i, impl="rbg")
 
 
 def _normal(i, shape):
@@ -199,7 +201,7 @@ def test_noise_injection_shares_one_map_across_channels_and_uses_the_noise_strea
 def test_discriminator_shapes_and_no_cross_batch_normalisation(head, size, widths, activation):
     x = jnp.asarray(np.random.default_rng(0).uniform(-1.0, 1.0, (5, size, size, 3)), jnp.float32)
     d = style.ResNetDiscriminator(widths=widths, head=head, activation=activation)
-    v = d.init(_key(1), x)
+    v = jax.jit(d.init)(_key(1), x)
     assert set(v) == {"params"}  # no batch statistics, no spectral-norm state
     apply = jax.jit(d.apply)
     logits = apply(v, x)
@@ -209,7 +211,7 @@ def test_discriminator_shapes_and_no_cross_batch_normalisation(head, size, width
     one_by_one = np.concatenate([np.asarray(apply(v, x[i:i + 1])) for i in range(5)])
     np.testing.assert_allclose(np.asarray(logits), one_by_one, rtol=1e-5, atol=1e-5)
     # and the gradient of one example's logit is zero on every other image
-    g = np.asarray(jax.grad(lambda a: d.apply(v, a)[2, 0])(x))
+    g = np.asarray(jax.jit(jax.grad(lambda a: d.apply(v, a)[2, 0]))(x))
     assert np.all(g[[0, 1, 3, 4]] == 0) and np.any(g[2] != 0)
 
 

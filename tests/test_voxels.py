@@ -521,7 +521,7 @@ def test_gradients_finite_and_zero_for_rays_missing_the_grid():
 
 def test_finite_differences():
     """Central differences along random directions against the VJP, in float64, for every op at once
-    (one forward and one backward compilation): <ct, (f(x + εt) - f(x - εt)) / 2ε> = <vjp(ct), t>,
+    (one compilation for the outputs and their VJP): <ct, (f(x + εt) - f(x - εt)) / 2ε> = <vjp(ct), t>,
     checked for each output separately by zeroing the cotangent of the others."""
     rng = np.random.default_rng(8)
     with jax.enable_x64(True):
@@ -546,19 +546,27 @@ def test_finite_differences():
         params = (jnp.asarray(rng.uniform(-0.9, 4.9, (6, 3))), jnp.asarray(rng.uniform(-1, 1, (H, W, 2))),
                   jnp.asarray([0.01, -0.02, 0.03]), jnp.asarray(8.0), vol, jnp.asarray(2.5), jnp.asarray(0.3),
                   jnp.asarray([0.05, -0.1, 0.02]))
-        f = jax.jit(outputs)
-        vjp = jax.jit(lambda p, ct: jax.vjp(outputs, p)[1](ct)[0])
+        @jax.jit
+        def value_and_vjp(p, ct):  # outputs and VJP from one compilation
+            out, pull = jax.vjp(outputs, p)
+            return out, pull(ct)[0]
+
+        # NumPy float64 throughout (no weak types), so that every call hits the one compilation
+        params = tuple(np.asarray(a, np.float64) for a in params)
+        zero_ct = jax.tree_util.tree_map(lambda o: np.zeros(o.shape), jax.eval_shape(outputs, params))
+        f = lambda p: value_and_vjp(p, zero_ct)[0]  # noqa: E731
+        vjp = lambda p, ct: value_and_vjp(p, ct)[1]  # noqa: E731
         out = f(params)
         eps = 1e-6
         for _ in range(2):
-            tangent = tuple(jnp.asarray(rng.normal(size=np.shape(a))) for a in params)
-            plus = f(tuple(a + eps * t for a, t in zip(params, tangent)))
-            minus = f(tuple(a - eps * t for a, t in zip(params, tangent)))
-            for name in out:
-                ct = jax.tree_util.tree_map(lambda o: jnp.zeros_like(o), out)
-                ct[name] = jax.tree_util.tree_map(lambda o: jnp.asarray(rng.normal(size=o.shape)), out[name])
-                analytic = sum(float(jnp.vdot(g, t)) for g, t in zip(vjp(params, ct), tangent))
-                numeric = sum(float(jnp.vdot(c, (p - m) / (2 * eps))) for c, p, m in zip(
+            tangent = tuple(rng.normal(size=np.shape(a)) for a in params)
+            plus = f(tuple(np.asarray(a) + eps * t for a, t in zip(params, tangent)))
+            minus = f(tuple(np.asarray(a) - eps * t for a, t in zip(params, tangent)))
+            for name in out:  # (host-side sums: no compilation per dot product)
+                ct = jax.tree_util.tree_map(lambda o: np.zeros(o.shape), out)
+                ct[name] = jax.tree_util.tree_map(lambda o: rng.normal(size=o.shape), out[name])
+                analytic = sum(float(np.vdot(np.asarray(g), np.asarray(t))) for g, t in zip(vjp(params, ct), tangent))
+                numeric = sum(float(np.vdot(c, (np.asarray(p) - np.asarray(m)) / (2 * eps))) for c, p, m in zip(
                     *(jax.tree_util.tree_leaves(x[name]) for x in (ct, plus, minus))))
                 assert abs(numeric) > 1e-3, name
                 np.testing.assert_allclose(analytic, numeric, rtol=1e-6, err_msg=name)

@@ -8,6 +8,7 @@ texture amplifies) does not hide real differences; float32 runs are checked sepa
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -462,10 +463,17 @@ def test_zbuffer_keeps_the_nearest_of_colliding_points():
 # Gradients
 
 
+@functools.lru_cache(maxsize=None)
+def _value_and_grad(f, n_args):
+    """jit(value_and_grad(f)) in the first ``n_args`` arguments, once per function: one compilation
+    for both, shared by calls that differ only in their traced ``extra`` arguments."""
+    return jax.jit(jax.value_and_grad(f, argnums=tuple(range(n_args))))
+
+
 def _fd_check(f, args, rng, extra=(), n_dirs=3, eps=1e-6, rtol=1e-5):
     """Directional finite differences of a scalar f(*args, *extra) (float64) against jax.grad in every
     argument of ``args``."""
-    vg = jax.jit(jax.value_and_grad(f, argnums=tuple(range(len(args)))))  # one compilation for both
+    vg = _value_and_grad(f, len(args))
     _, grads = vg(*args, *extra)
     for _ in range(n_dirs):
         dirs = [rng.normal(size=np.shape(a)) for a in args]
