@@ -52,6 +52,13 @@ Departures, each for a stated reason:
   passes ``content_weights=/path/vgg19.npz`` (see `nvs_jax.nets.vgg`).
 * The splat radius is given at 256² (the paper's 4 px) and scaled with the image, so a 64² model uses
   1 px: the same footprint relative to the image.
+* The cpu and smoke presets start the noise projections W_g, W_b at zero (``noise_init="zero"``: the
+  layers start as plain batch norm and learn how much noise to let in); the paper and released presets
+  keep the released order-1 initialisation. At these short schedules and narrow widths the released
+  noise swamps what the networks learn: on the smoke preset's tiny room set, 300 steps give 15.90 dB
+  PSNR with it and 22.87 dB without it (copying the input: 18.10), and one cpu-preset run of 1,000
+  steps (seed 0) scored 15.69 dB on the held-out pairs, below copying the input (15.89).
+  ``synsin_released_noise`` is the cpu preset with the released initialisation.
 * Except the small footprint's: what that ablation tests is a footprint that leaves holes, and the
   holes depend on the radius in pixels, not relative to the image. Splatting the ground-truth depth of
   30 room pairs rendered at 256² and at 64² (the same scenes and poses; K = 128; coverage: alpha >
@@ -119,6 +126,8 @@ class SynSinConfig:
     radius_px: when > 0, the splat radius in pixels at every image size, in place of ``radius_256``.
     points_per_pixel, gamma, compositor: `splat_points`' K, γ and compositor.
     synsin_clamp: the released splatter's d²/r² ≥ 1e-3 clamp (off: the paper's ρ).
+    noise_init: ``"released"`` (the noise projections of f's and g's batch norm start at order 1) or
+      ``"zero"`` (they start at zero and are learned; the cpu and smoke presets, see the module docstring).
     voxel_*: the Vox baselines' grid (in the source camera frame), its frustum and occlusion net;
       voxel_scale: the image is voxel_scale times the lifted feature maps' size.
     l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, λ_feat).
@@ -148,6 +157,7 @@ class SynSinConfig:
     gamma: float = 1.0
     compositor: str = "alpha"
     synsin_clamp: bool = False
+    noise_init: str = "released"
     voxel_resolution: int = 32
     voxel_side: float = 8.0
     voxel_center_z: float = 4.1
@@ -190,6 +200,8 @@ class SynSinConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not (self.radius_px >= 0 and np.isfinite(self.radius_px)):
             raise ValueError(f"radius_px must be finite and >= 0 (0: radius_256 scaled), got {self.radius_px}")
+        if self.noise_init not in ("released", "zero"):
+            raise ValueError(f"noise_init must be 'released' or 'zero', got {self.noise_init!r}")
         if self.compositor not in ("alpha", "wsum", "norm_wsum"):
             raise ValueError(f"compositor must be 'alpha', 'wsum' or 'norm_wsum', got {self.compositor!r}")
         if not (self.gamma >= 0 and np.isfinite(self.gamma)):
@@ -249,7 +261,7 @@ class SynSinGenerator(nn.Module):
             return f
         # Vox w/ ours: f's blocks downsample to the voxel features' resolution (appendix, Fig. 21)
         blocks = tuple(c.f_blocks) + ((c.f_blocks[-1][0], "down"),) * n
-        return ResNetStack(blocks, noise=True, name="f")(x, train=train)
+        return ResNetStack(blocks, noise=True, noise_init=self._noise_init(), name="f")(x, train=train)
 
     def _g(self, x, train):
         c = self.cfg
@@ -259,7 +271,10 @@ class SynSinGenerator(nn.Module):
                 x = resample(x, "up")
             return UNet(c.g_unet_features, 3, spectral=True, name="g")(x, train=train)
         blocks = ((c.g_blocks[0][0], "up"),) * n + tuple(c.g_blocks)
-        return ResNetStack(blocks, noise=True, name="g")(x, train=train)
+        return ResNetStack(blocks, noise=True, noise_init=self._noise_init(), name="g")(x, train=train)
+
+    def _noise_init(self):
+        return "dense" if self.cfg.noise_init == "released" else "zeros"
 
     @nn.compact
     def __call__(self, image, tgt_from_src, intrinsics, src_depth=None, *, train: bool):
@@ -509,6 +524,8 @@ VARIANTS = {
     "depth_supervised": {"depth_supervision": 1.0},
     "vox_ours": {"renderer": "voxels", "nets": "resnet"},
     "vox_unet": {"renderer": "voxels", "nets": "unet"},
+    # the cpu preset's SynSin with the released noise initialisation (the same model at the paper preset)
+    "released_noise": {"noise_init": "released"},
 }
 
 # The small footprint's radius at the small presets: 0.51 px at any size covers the share of the
@@ -531,12 +548,13 @@ _CPU = dict(feature_dim=32,
             g_blocks=((24, "id"), (48, "down"), (96, "down"), (96, "id"), (48, "up"), (48, "up"), (48, "id"), (3, "id")),
             depth_features=(16, 32, 64, 128, 128, 128), f_unet_features=(16, 32, 64, 64),
             g_unet_features=(16, 32, 64, 64), points_per_pixel=16, disc_features=16, disc_layers=3,
-            voxel_resolution=16, voxel_planes=16, voxel_scale=2, occlusion_features=(8, 16), lr_g=2e-4, lr_d=2e-4)
+            voxel_resolution=16, voxel_planes=16, voxel_scale=2, occlusion_features=(8, 16), lr_g=2e-4, lr_d=2e-4,
+            noise_init="zero")
 # Smoke: the smallest network of each kind, for tests that compile every variant in seconds.
 _SMOKE = dict(feature_dim=8, f_blocks=((8, "id"),), g_blocks=((8, "down"), (3, "up")), depth_features=(8, 8),
               f_unet_features=(8, 8), g_unet_features=(8, 8),
               points_per_pixel=4, disc_features=8, disc_layers=1, voxel_resolution=8, voxel_planes=8, voxel_scale=2,
-              occlusion_features=(4,), lr_g=1e-3, lr_d=1e-3)
+              occlusion_features=(4,), lr_g=1e-3, lr_d=1e-3, noise_init="zero")
 # The released code's optimisers: ``lr_g`` / ``lr_d`` default to 5e-4 / 2e-3, and its train scripts'
 # ``--lr 0.0001`` sets only a value the optimisers never read.
 _RELEASED = dict(lr_g=5e-4, lr_d=2e-3)

@@ -407,3 +407,26 @@ def test_vis_and_invis_masks_on_a_constructed_example():
     assert np.isinf(float(out["psnr_vis"][0]))
     assert np.isfinite(float(out["psnr_invis"][0])) and float(out["psnr_invis"][0]) < 30
     assert float(out["ssim_vis"][0]) > float(out["ssim_invis"][0])
+
+
+def test_a_few_hundred_smoke_steps_beat_copying_the_input(room, tmp_path, runs):
+    """`train.fit` at the smoke preset for 300 steps on the tiny room set, then scored by the shared
+    evaluator on the same pairs: the model must beat the non-learned row "copy the input" (PSNR and
+    SSIM on Both). Breaks with a flipped L1 sign, a zeroed L1, a generator that never reaches its
+    output, an evaluation that scores something other than the prediction, or the released noise
+    initialisation at this preset (15.9 dB against 18.1 for the copy, module docstring of `nvs_jax.synsin`)."""
+    runs("synsin")  # the trainer's compiled init and step for the smoke preset (the fixture compiled them)
+    path, ds = room
+    spec = models.get("synsin")
+    quiet = {"progress": "false", "tensorboard": "false", "eval_every": "0", "image_every": "0", "log_every": "50",
+             "ckpt_every": "0"}
+    train_cfg, model_cfg = train.resolve_config(spec, "smoke", {**quiet, "steps": "300"})
+    result = train.fit(spec, ds, tmp_path / "run", train_cfg, model_cfg, preset="smoke")
+    per = train.evaluate_dataset(spec, model_cfg, result.state, ds, train_cfg.batch_size,
+                                 train.make_mesh(train_cfg.num_devices)).per_example
+    pairs = get_batch(ds, np.arange(len(ds)))
+    copy = evaluation.view_synthesis_evaluator(vis_masks=False).per_batch(
+        {k: jnp.asarray(v) for k, v in pairs.items()}, {"image": jnp.asarray(pairs["src_image"])})
+    for metric in ("psnr", "ssim"):
+        learned, reference = float(np.mean(per[metric])), float(np.mean(np.asarray(copy[metric])))
+        assert learned > reference + (0.5 if metric == "psnr" else 0.02), (metric, learned, reference)

@@ -40,6 +40,7 @@ MODELS = [
     ("im2im_pixels", "pixel regression (L1)", None),
     ("synsin_vox_unet", "Vox w/ UNet", (18.52, 17.85, 19.05, 0.57, 0.57, 0.57)),
     ("synsin_vox_ours", "Vox w/ ours", (20.62, 19.64, 21.22, 0.70, 0.69, 0.68)),
+    ("synsin_released_noise", "SynSin (released noise init)", None),
 ]
 # The non-learned rows (records written by references.py under --out/runs/ref_KIND/seed0).
 REFERENCES = [
@@ -54,7 +55,7 @@ PAPER = {m: p for m, _, p in MODELS}
 # ground-truth-depth upper bound; the rest of the table trains overnight.
 MAIN = ["synsin", "im2im", "synsin_gt_depth"]
 TRAIN_ORDER = MAIN + ["synsin_rgb", "synsin_hard_z", "synsin_small_footprint", "synsin_depth_supervised",
-                      "im2im_pixels", "synsin_vox_unet", "synsin_vox_ours"]
+                      "im2im_pixels", "synsin_vox_unet", "synsin_vox_ours", "synsin_released_noise"]
 
 # The paper's claims: (claim, A, B, metrics) — "A is better than B" on each metric.
 CLAIMS = [
@@ -69,9 +70,13 @@ CLAIMS = [
     ("depth supervision helps", "synsin_depth_supervised", "synsin", ("psnr", "psnr_vis", "ssim")),
     ("SynSin w/ GT beats the GT-depth splat it is given", "synsin_gt_depth", "ref_gt_depth_splat_fill",
      ("psnr", "psnr_vis", "psnr_invis", "ssim")),
+    ("the cpu preset's zero noise init beats the released one", "synsin", "synsin_released_noise",
+     ("psnr", "psnr_vis", "psnr_invis", "ssim")),
     ("SynSin beats copying the input", "synsin", "ref_copy_input", ("psnr", "psnr_vis", "psnr_invis", "ssim")),
     ("SynSin beats the input's mean colour", "synsin", "ref_mean_colour", ("psnr", "psnr_vis", "psnr_invis", "ssim")),
     ("Im2Im beats the input's mean colour", "im2im", "ref_mean_colour", ("psnr", "psnr_vis", "psnr_invis", "ssim")),
+    ("Im2Im beats copying the input (its identity flow)", "im2im", "ref_copy_input",
+     ("psnr", "psnr_vis", "psnr_invis", "ssim")),
 ]
 METRICS = ["psnr", "psnr_invis", "psnr_vis", "ssim", "ssim_invis", "ssim_vis", "abs_rel"]
 

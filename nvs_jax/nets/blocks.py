@@ -73,11 +73,15 @@ class NoiseBatchNorm(nn.Module):
     training *and* in evaluation, as the released code draws it in every forward pass: the caller
     decides whether evaluation is repeatable by the key it passes. With ``noise=False`` the layer is
     plain batch norm with a learned affine.
+
+    ``noise_init``: ``"dense"`` (the released initialisation above) or ``"zeros"``: W_g and W_b start at
+    zero, so the layer starts as plain batch norm and learns how much noise to let in.
     """
 
     noise_size: int = 20
     noise: bool = True
     spectral: bool = True
+    noise_init: str = "dense"
 
     @nn.compact
     def __call__(self, x, *, train: bool):
@@ -85,11 +89,14 @@ class NoiseBatchNorm(nn.Module):
                          use_bias=not self.noise)(x)
         if not self.noise:
             return y
+        if self.noise_init not in ("dense", "zeros"):
+            raise ValueError(f"noise_init must be 'dense' or 'zeros', got {self.noise_init!r}")
         c = x.shape[-1]
         z = jax.random.normal(self.make_rng("noise"), (x.shape[0], self.noise_size), x.dtype)
+        init = nn.initializers.zeros if self.noise_init == "zeros" else nn.linear.default_kernel_init
 
         def project(name):
-            dense = nn.Dense(c, use_bias=False, name=name)
+            dense = nn.Dense(c, use_bias=False, kernel_init=init, name=name)
             if not self.spectral:
                 return dense(z)
             return nn.SpectralNorm(dense, collection_name="batch_stats", name=f"{name}_sn")(z, update_stats=train)
@@ -112,13 +119,14 @@ class ResBlock(nn.Module):
     mode: str = "id"
     noise: bool = False
     spectral: bool = True
+    noise_init: str = "dense"
 
     @nn.compact
     def __call__(self, x, *, train: bool):
-        h = NoiseBatchNorm(noise=self.noise, spectral=self.spectral)(x, train=train)
+        h = NoiseBatchNorm(noise=self.noise, spectral=self.spectral, noise_init=self.noise_init)(x, train=train)
         h = nn.relu(h)
         h = Conv(self.features, spectral=self.spectral)(h, train=train)
-        h = NoiseBatchNorm(noise=self.noise, spectral=self.spectral)(h, train=train)
+        h = NoiseBatchNorm(noise=self.noise, spectral=self.spectral, noise_init=self.noise_init)(h, train=train)
         h = nn.relu(h)
         h = Conv(self.features, spectral=self.spectral)(h, train=train)
         h = resample(h, self.mode)
@@ -137,11 +145,12 @@ class ResNetStack(nn.Module):
     out_features: int | None = None
     noise: bool = False
     spectral: bool = True
+    noise_init: str = "dense"
 
     @nn.compact
     def __call__(self, x, *, train: bool):
         for f, mode in self.blocks:
-            x = ResBlock(f, mode, noise=self.noise, spectral=self.spectral)(x, train=train)
+            x = ResBlock(f, mode, noise=self.noise, spectral=self.spectral, noise_init=self.noise_init)(x, train=train)
         if self.out_features is None:
             return x
         x = nn.relu(nn.BatchNorm(use_running_average=not train, momentum=0.9)(x))
