@@ -412,9 +412,11 @@ def test_vis_and_invis_masks_on_a_constructed_example():
 def test_a_few_hundred_smoke_steps_beat_copying_the_input(room, tmp_path, runs):
     """`train.fit` at the smoke preset for 300 steps on the tiny room set, then scored by the shared
     evaluator on the same pairs: the model must beat the non-learned row "copy the input" (PSNR and
-    SSIM on Both). Breaks with a flipped L1 sign, a zeroed L1, a generator that never reaches its
-    output, an evaluation that scores something other than the prediction, or the released noise
-    initialisation at this preset (15.9 dB against 18.1 for the copy, module docstring of `nvs_jax.synsin`)."""
+    SSIM on Both). Measured breaks: the released noise initialisation at this preset (15.9 dB against
+    18.1 for the copy; module docstring of `nvs_jax.synsin`) and a flipped feature-matching sign (3.7 dB).
+    It is not a test of single loss terms: with L1 zeroed or its sign flipped, feature matching alone
+    still reaches about 23 dB here, and the hinge loss alone 19.6 (the terms are checked one by one
+    above)."""
     runs("synsin")  # the trainer's compiled init and step for the smoke preset (the fixture compiled them)
     path, ds = room
     spec = models.get("synsin")
