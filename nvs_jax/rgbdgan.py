@@ -42,8 +42,10 @@ Where the paper and the official code (nogu-atsu/RGBD-GAN, Chainer) differ, the 
 * The StyleGAN car config sets ``focal_loss_gamma: 1`` (G's loss softplus(-y) σ(-y)); this module
   uses the plain non-saturating loss for both generators.
 
-Official bugs not reproduced: the warp sampler's horizontal bilinear taps both use u0 (so sampling
-truncates columns and passes no horizontal gradient) -- `nvs_jax.render.warp` samples correctly; the
+Official bugs not reproduced: the warp sampler (``common/loss_functions.py``) swaps its coordinates so
+that ``u`` is the row (y / z), then sets ``u1 = u0 * not_getting_out``, so both row taps read row u0:
+sampling truncates rows and passes exactly zero gradient to the vertical coordinate --
+`nvs_jax.render.warp` samples correctly; the
 DeepVoxels generator's frustum row index is a true division (``tmp / W``); the
 ``lambda_loss_rotatec`` typo that fixes λ_3D at 0.3 for the DeepVoxels generator; ``EqualizedConv3d``
 scaling its weights with ksize² Cin (`nvs_jax.nets.style.EqualizedConv` uses the 3D fan-in). (The
