@@ -4,7 +4,11 @@
 * **input mean colour** — a constant image of the source's mean colour;
 * **GT-depth splat + fill** — the source's RGB forward-splatted into the target with its ground-truth
   depth (`splat_points`, the radius SynSin uses at this size, K = 16, γ = 1, alpha compositing), the
-  uncovered rest filled with the source's mean colour.
+  uncovered rest filled with the source's mean colour;
+* **GT-depth splat + fill through a 16² (32²) bottleneck** — the same image area-averaged to a quarter
+  (a half) of its side and bilinearly upsampled back: what SynSin's g loses if nothing finer than its
+  innermost level survives (two stride-2 levels and no skip connection: 16² at 64²; one level: 32²).
+  Diagnostic rows, not baselines.
 
 Scored by the same evaluator as the models (`nvs_jax.evaluation.view_synthesis_evaluator`: PSNR / SSIM on
 Both, Vis and InVis; SSIM as SynSin's evaluation computes it, the zero-padded same-size map averaged over
@@ -52,7 +56,14 @@ def predictions(batch, kind: str, radius: float):
                             gamma=1.0, compositor="alpha")
 
     res = jax.vmap(one)(pts, src, jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["src_depth"]))
-    return res.features + (1.0 - res.alpha[..., None]) * mean
+    image = res.features + (1.0 - res.alpha[..., None]) * mean
+    if kind == "gt_depth_splat_fill":
+        return image
+    if kind.startswith("gt_depth_splat_fill_"):  # through a bottleneck int(suffix) pixels on a side
+        f = h // int(kind.rsplit("_", 1)[1])
+        small = image.reshape(b, h // f, f, w // f, f, 3).mean(axis=(2, 4))  # area average
+        return jax.image.resize(small, image.shape, "bilinear")
+    raise ValueError(f"unknown reference {kind!r}")
 
 
 def main(argv=None) -> int:
@@ -76,10 +87,11 @@ def main(argv=None) -> int:
         generate("room", data, size=64, scenes=args.scenes, views=args.views, seed=args.seed, progress=True)
     ds = load_dataset(data, args.split)
     h = ds.image_size[0]
-    radius = synsin.variant_config("synsin", "cpu").radius_256 * h / 256.0  # SynSin's footprint at this size
+    radius = synsin.variant_config("synsin", "cpu").splat_radius(h)  # SynSin's footprint at this size
     ev = evaluation.view_synthesis_evaluator(vis_masks=True, ssim_padding="zero")
     rows, per_rows = {}, {}
-    for kind in ("copy_input", "mean_colour", "gt_depth_splat_fill"):
+    for kind in ("copy_input", "mean_colour", "gt_depth_splat_fill", "gt_depth_splat_fill_16",
+                 "gt_depth_splat_fill_32"):
         def score(batch, kind=kind):
             with train.dtype_policy():
                 return ev.per_batch(batch, {"image": predictions(batch, kind, radius)})

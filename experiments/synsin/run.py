@@ -47,6 +47,8 @@ REFERENCES = [
     ("ref_copy_input", "copy the input"),
     ("ref_mean_colour", "the input's mean colour"),
     ("ref_gt_depth_splat_fill", "GT-depth splat of the input's RGB + mean-colour fill"),
+    ("ref_gt_depth_splat_fill_16", "the same splat through a 16² bottleneck (diagnostic)"),
+    ("ref_gt_depth_splat_fill_32", "the same splat through a 32² bottleneck (diagnostic)"),
 ]
 LABEL = {m: lab for m, lab, _ in MODELS} | dict(REFERENCES)
 PAPER = {m: p for m, _, p in MODELS}
@@ -71,6 +73,8 @@ CLAIMS = [
     ("SynSin w/ GT beats the GT-depth splat it is given", "synsin_gt_depth", "ref_gt_depth_splat_fill",
      ("psnr", "psnr_vis", "psnr_invis", "ssim")),
     ("the cpu preset's zero noise init beats the released one", "synsin", "synsin_released_noise",
+     ("psnr", "psnr_vis", "psnr_invis", "ssim")),
+    ("SynSin w/ GT beats its splat through g's 16² bottleneck", "synsin_gt_depth", "ref_gt_depth_splat_fill_16",
      ("psnr", "psnr_vis", "psnr_invis", "ssim")),
     ("SynSin beats copying the input", "synsin", "ref_copy_input", ("psnr", "psnr_vis", "psnr_invis", "ssim")),
     ("SynSin beats the input's mean colour", "synsin", "ref_mean_colour", ("psnr", "psnr_vis", "psnr_invis", "ssim")),
