@@ -58,7 +58,8 @@ Departures, each for a stated reason:
   noise swamps what the networks learn: on the smoke preset's tiny room set, 300 steps give 15.90 dB
   PSNR with it and 22.87 dB without it (copying the input: 18.10), and one cpu-preset run of 1,000
   steps (seed 0) scored 15.69 dB on the held-out pairs, below copying the input (15.89).
-  ``synsin_released_noise`` is the cpu preset with the released initialisation.
+  ``synsin_released_noise`` is the cpu preset with the released initialisation. Started at zero, the
+  two projections are also no longer spectrally normalised (`nvs_jax.nets.blocks.NoiseBatchNorm`).
 * Except the small footprint's: what that ablation tests is a footprint that leaves holes, and the
   holes depend on the radius in pixels, not relative to the image. Splatting the ground-truth depth of
   30 room pairs rendered at 256² and at 64² (the same scenes and poses; K = 128; coverage: alpha >

@@ -75,7 +75,10 @@ class NoiseBatchNorm(nn.Module):
     plain batch norm with a learned affine.
 
     ``noise_init``: ``"dense"`` (the released initialisation above) or ``"zeros"``: W_g and W_b start at
-    zero, so the layer starts as plain batch norm and learns how much noise to let in.
+    zero, so the layer starts as plain batch norm and learns how much noise to let in. With ``spectral``,
+    zeros also switch the spectral normalisation of W_g, W_b off for good: the power iteration of a zero
+    matrix stores u = 0 and σ = 0 at the first training step, and from then on flax divides by 1, so the
+    two projections train as plain linear layers.
     """
 
     noise_size: int = 20
