@@ -3,8 +3,8 @@
 Every learned baseline maps a *source* view — a training view near the target — and the target pose
 to the target image. It trains with DeepVoxels' batches (`nvs_jax.deepvoxels.neighbour_batch`: the
 source uniform among the target's 4 nearest training views by view direction), its border crop and
-its evaluator; at test time the source is the nearest training view (``pick="nearest"`` with the
-training split as ``source_ds``; the experiment builds those batches, see experiments/deepvoxels/).
+its evaluator; at validation and test time the source is the target's nearest *training* view (the
+spec sets ``eval_sources``: `nvs_jax.train.score_run` and ``nvs-jax evaluate`` pass the training split).
 
 The released code has none of the baselines, so their conditioning is our choice, written here once:
 
@@ -181,9 +181,14 @@ def optimizers(cfg: BaselineConfig):
     return opt
 
 
-def batch(cfg: BaselineConfig, ds, indices, *, rng):
-    """DeepVoxels' batch (`nvs_jax.deepvoxels.neighbour_batch`)."""
-    return dv.neighbour_batch(cfg, ds, indices, rng=rng)
+def batch(cfg: BaselineConfig, ds, indices, *, rng, source_ds=None):
+    """DeepVoxels' batch (`nvs_jax.deepvoxels.neighbour_batch`). With ``source_ds`` (the training split,
+    at evaluation: the spec sets ``eval_sources``) the source is the target's nearest view of
+    ``source_ds`` — the protocol of every baseline's test row; ``source_ds`` being ``ds`` itself keeps the
+    training sampler (the target excluded)."""
+    if source_ds is None or source_ds is ds:
+        return dv.neighbour_batch(cfg, ds, indices, rng=rng)
+    return dv.neighbour_batch(cfg, ds, indices, rng=rng, source_ds=source_ds, pick="nearest")
 
 
 def init(cfg: BaselineConfig, batch, *, key):
@@ -287,7 +292,7 @@ SPECS = {
         name=f"dv_{kind}", family="object", config=BaselineConfig,
         presets={p: (train.schedule("object", p), variant_config(kind, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,
-        evaluator=evaluator, description=f"DeepVoxels' {kind} baseline (source view + pose -> target view)"),
+        evaluator=evaluator, eval_sources=True, description=f"DeepVoxels' {kind} baseline (source view + pose -> target view)"),
         replace=True)
     for kind in KINDS
 }

@@ -85,6 +85,9 @@ class ModelSpec:
       batch:       the batch function (default `default_batch`).
       evaluator:   ``config -> Evaluator`` (default `default_evaluator`).
       needs_pairs: the model reads pair batches (``src_*``, ``tgt_*``, ``tgt_from_src``).
+      eval_sources: at evaluation the model's source views come from the *training* split (a per-scene
+                   model conditioned on a nearby known view): ``batch`` is then called with
+                   ``source_ds=`` the training split (`nvs_jax.train.eval_batch`).
       description: one line for ``nvs-jax train --help`` and reports.
     """
 
@@ -100,6 +103,7 @@ class ModelSpec:
     batch: Callable = default_batch
     evaluator: Callable = default_evaluator
     needs_pairs: bool = False
+    eval_sources: bool = False
     description: str = ""
 
     def __post_init__(self):

@@ -132,6 +132,26 @@ def test_neighbour_batch_draws_sources_among_the_nearest(obj):
     assert seen == {0, 1, 2, 3}  # uniform over the 4 nearest: every rank drawn
 
 
+def test_baselines_take_the_nearest_training_view_as_their_source_at_evaluation(obj):
+    spec = models.get("dv_tatarchenko")
+    assert spec.eval_sources
+    tc, mc = train.resolve_config(spec, "smoke", {"num_devices": "1"})
+    tr, te = load_dataset(obj, "train", image_size=16), load_dataset(obj, "test", image_size=16)
+    with pytest.raises(train.ConfigError, match="training split"):
+        train.eval_batch(spec, mc, te, np.arange(2))
+    b = train.eval_batch(spec, mc, te, np.arange(len(te.images)), 0, tr)
+    # a loop: the training view whose camera direction has the highest cosine with each target's
+    dirs = lambda c2w: c2w[:, :3, 2] / np.linalg.norm(c2w[:, :3, 2], axis=-1, keepdims=True)  # noqa: E731
+    for i in range(len(te.images)):
+        best = max(range(len(tr.images)), key=lambda j: float(dirs(tr.c2w)[j] @ dirs(te.c2w)[i]))
+        np.testing.assert_array_equal(b["src_c2w"][i], tr.c2w[best])
+        np.testing.assert_array_equal(b["src_image"][i], tr.images[best])
+        np.testing.assert_array_equal(b["tgt_image"][i], te.images[i])
+    # on the training split itself the training sampler is kept (the target is never its own source)
+    b = train.eval_batch(spec, mc, tr, np.arange(len(tr.images)), 0, tr)
+    assert not np.any(np.all(b["src_c2w"] == tr.c2w, axis=(1, 2)))
+
+
 def test_nearest_neighbour_baseline_against_a_loop():
     c2w = _poses(9)
     images = np.random.default_rng(0).uniform(size=(9, 4, 4, 3)).astype(np.float32)

@@ -99,10 +99,20 @@ def train_batch(spec, model_cfg, ds: Dataset, train_cfg: TrainConfig, step: int)
     return spec.batch(model_cfg, ds, idx, rng=np.random.default_rng([train_cfg.seed, 0, step]))
 
 
-def eval_batch(spec, model_cfg, ds: Dataset, indices, seed: int = 0) -> dict[str, np.ndarray]:
-    """The host batch of evaluation items ``indices``: a pure function of (seed, first index)."""
+def eval_batch(spec, model_cfg, ds: Dataset, indices, seed: int = 0, sources: Dataset | None = None
+               ) -> dict[str, np.ndarray]:
+    """The host batch of evaluation items ``indices``: a pure function of (seed, first index).
+
+    ``sources``: the training split, for a model whose spec sets ``eval_sources`` (its source views at
+    evaluation are training views: ``spec.batch(..., source_ds=sources)``); ignored otherwise."""
     indices = np.asarray(indices, np.int64)
-    return spec.batch(model_cfg, ds, indices, rng=np.random.default_rng([seed, 1, int(indices[0])]))
+    rng = np.random.default_rng([seed, 1, int(indices[0])])
+    if getattr(spec, "eval_sources", False):
+        if sources is None:
+            raise ConfigError(f"model {spec.name!r} takes its source views from the training split at evaluation: "
+                              "pass sources= (the training Dataset)")
+        return spec.batch(model_cfg, ds, indices, rng=rng, source_ds=sources)
+    return spec.batch(model_cfg, ds, indices, rng=rng)
 
 
 def strip_inputs(spec: models_lib.ModelSpec, batch: Mapping) -> dict:
@@ -236,8 +246,10 @@ class Evaluation:
 
 
 def evaluate_dataset(spec, model_cfg, state, ds: Dataset, batch_size: int, mesh, *, seed: int = 0,
-                     limit: int | None = None, keep_predictions: int = 0, progress: bool = False) -> Evaluation:
-    """Score ``state`` on ``ds`` in order with the model's evaluator (``limit``: the first items only)."""
+                     limit: int | None = None, keep_predictions: int = 0, progress: bool = False,
+                     sources: Dataset | None = None) -> Evaluation:
+    """Score ``state`` on ``ds`` in order with the model's evaluator (``limit``: the first items only;
+    ``sources``: the training split, see `eval_batch`)."""
     spec = _spec(spec)
     evaluator = spec.evaluator(model_cfg)
     eval_fn = make_eval_step(spec, model_cfg, mesh)
@@ -250,7 +262,7 @@ def evaluate_dataset(spec, model_cfg, state, ds: Dataset, batch_size: int, mesh,
 
         bar = tqdm(total=n, unit="item", desc="evaluate", dynamic_ncols=True)
     for idx, count in padded_batches(len(ds), batch_size, limit):
-        host = eval_batch(spec, model_cfg, ds, idx, seed)
+        host = eval_batch(spec, model_cfg, ds, idx, seed, sources)
         pred, outputs = eval_fn(state, put_batch(host, mesh))
         outputs = {k: np.asarray(jax.device_get(v))[:count] for k, v in outputs.items()}
         acc = evaluator.update(acc, outputs, {k: v[:count] for k, v in host.items()})
@@ -383,7 +395,7 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
                 check()
                 t = time.perf_counter()
                 ev = evaluate_dataset(spec, model_cfg, state, val_ds, cfg.batch_size, mesh, seed=cfg.seed,
-                                      limit=cfg.eval_batches * cfg.batch_size or None)
+                                      limit=cfg.eval_batches * cfg.batch_size or None, sources=train_ds)
                 log.scalars(n, {f"val/{k}": v for k, v in ev.summary.items()})
                 ckpt.save_best(state, ev.summary.get(metric, float("nan")), direction)
                 spent["validation"] += time.perf_counter() - t
@@ -391,7 +403,7 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
                 check()
                 t = time.perf_counter()
                 ev = evaluate_dataset(spec, model_cfg, state, vis_ds, cfg.batch_size, mesh, seed=cfg.seed,
-                                      limit=cfg.batch_size, keep_predictions=min(cfg.batch_size, 4))
+                                      limit=cfg.batch_size, keep_predictions=min(cfg.batch_size, 4), sources=train_ds)
                 log.images(n, image_grid(visual_rows(ev.batch, ev.predictions)))
                 spent["images"] += time.perf_counter() - t
             if due(cfg.ckpt_every) or n == cfg.steps:
@@ -496,9 +508,13 @@ def eval_batch_size(train_cfg: TrainConfig, mesh) -> int:
 
 
 def score_run(workdir, data, split: str = "test", *, model: str | None = None, checkpoint: str | int = "best",
-              limit: int | None = None, keep_predictions: int = 8, progress: bool = False, mesh=None) -> Scored:
+              limit: int | None = None, keep_predictions: int = 8, progress: bool = False, mesh=None,
+              sources: Dataset | None = None) -> Scored:
     """Load the run in ``workdir``, restore a checkpoint (``"best"``, ``"latest"`` or a step) and score it
     on ``split`` of ``data`` (a dataset directory, or a `Dataset`) at the run's image size.
+
+    A model whose spec sets ``eval_sources`` takes its source views from the training split: ``sources``
+    (a `Dataset`), by default the ``train`` split of ``data`` when ``data`` is a directory.
 
     The one path from a work dir to numbers: ``nvs-jax evaluate``, the experiments and the tests use it.
     """
@@ -514,10 +530,18 @@ def score_run(workdir, data, split: str = "test", *, model: str | None = None, c
     check_data(spec, ds, where)
     if limit is not None and limit < 1:
         raise ConfigError(f"limit must be >= 1, got {limit}")
+    if getattr(spec, "eval_sources", False):
+        if sources is None and isinstance(data, Dataset):
+            raise ConfigError(f"model {spec.name!r} takes its source views from the training split: pass sources= "
+                              "with data given as a Dataset")
+        sources = _sized(sources, train_cfg.image_size) if sources is not None else \
+            load_dataset(data, "train", image_size=train_cfg.image_size or None)
+    else:
+        sources = None
     mesh = make_mesh(0) if mesh is None else mesh
     bs = eval_batch_size(train_cfg, mesh)
-    example = eval_batch(spec, model_cfg, ds, np.zeros(bs, np.int64), train_cfg.seed)
+    example = eval_batch(spec, model_cfg, ds, np.zeros(bs, np.int64), train_cfg.seed, sources)
     state = restore_state(spec, train_cfg, model_cfg, workdir, example, mesh, checkpoint)
     ev = evaluate_dataset(spec, model_cfg, state, ds, bs, mesh, seed=train_cfg.seed, limit=limit,
-                          keep_predictions=keep_predictions, progress=progress)
+                          keep_predictions=keep_predictions, progress=progress, sources=sources)
     return Scored(ev, int(jax.device_get(state.step)), str(checkpoint), spec, train_cfg, model_cfg, stored, ds, state)
