@@ -1,175 +1,448 @@
-"""DeepVoxels vs its baselines on one synthetic object (supplement Table 1), at the cpu preset.
+"""DeepVoxels against its baselines and its ablations on synthetic objects (supplement Table 1 and the
+ablation tables), at the cpu preset, one evaluation record per object, row and seed.
 
-    nice -n 10 python experiments/deepvoxels/run.py --data /tmp/dv_object64 [--models deepvoxels nn ...]
-        [--seeds 0] [--steps 2000] [--views 48]
+    PYOPENGL_PLATFORM=egl python experiments/deepvoxels/run.py --main          # DeepVoxels vs baselines
+    PYOPENGL_PLATFORM=egl python experiments/deepvoxels/run.py                 # every row, every object
+        [--objects pedestal,chair,mug] [--seeds 0,1,2] [--rows deepvoxels,dv_pix2pix,...] [--steps 2000]
+    python experiments/deepvoxels/run.py --report-only                         # tables from the records
 
-Generates the ``object`` data (64², ``--views`` training views) if ``--data`` is empty, trains every
-model of ``--models`` per seed with `nvs_jax.train.fit` (each in ``runs/<model>_s<seed>``, resumable)
-and scores it on the held-out test views: PSNR / SSIM on the image with the border cropped, depth
-AbsRel on object pixels (where the model predicts depth). DeepVoxels renders from the test pose and
-its grid alone (`nvs_jax.train.score_run`); the learned baselines get the nearest *training* view as
-their source; nearest neighbour is scored directly. Finished rows of results.json are skipped, so
-re-running after an interruption resumes. Writes results.json (atomically), results.md (the paper's
-numbers beside) and grid.png (ground truth, then one row per model, on the first test views).
+Data: one ``object`` dataset per object (64², ``--views`` training views on the upper hemisphere, held-
+out test views on a spiral, `nvs_jax.data.generate`), generated on first use under ``--data``.
 
-Expected cost on a 2-core CPU: a few minutes per baseline, DeepVoxels ~15 min at 2,000 steps.
+Every learned row trains with `nvs_jax.train.fit` (``--workdirs/OBJECT/ROW/seedS``, resumable) and is
+scored on the test views by `nvs_jax.train.score_run` at its last step: DeepVoxels renders each test
+pose from its persistent grid alone; the learned baselines take the target's nearest *training* view as
+their source. Each (object, row, seed) writes an evaluation record (``--out/runs/OBJECT/ROW/seedS/``:
+``metrics.json`` + ``per_example.csv``, `nvs_jax.results`) as soon as it is scored, and a rerun skips
+what is recorded. The non-learned rows are records too (``ref_*``, seed 0): nearest neighbour (the
+training image whose camera position has the highest cosine with the target's) and the training views'
+mean colour, each also with the reduced view sets of the view ablation.
+
+Metrics: PSNR / SSIM on the image with DeepVoxels' border left out (5 px at 512², 1 px at 64²), depth
+AbsRel on object pixels where the model renders depth (the paper could not measure depth; the data has
+it). From the records: ``results.md`` / ``results.json`` (mean ± standard deviation across seeds of the
+mean over every object's test views, and one table per object, the paper's numbers beside), and
+``findings.md`` / ``.json``: each claim with a two-level paired bootstrap 95 % interval over test views
+(pooled over the objects: the same views for both rows) and seeds (`nvs_jax.results.finding`), "held"
+only when it excludes zero. ``grid.png`` (ground truth, each row's prediction and DeepVoxels' depth on
+the first object's first test views, seed 0) and ``curves.png`` (validation PSNR against wall-clock).
+
+Rows (the ablations follow the paper's, scaled to the cpu preset): ``deepvoxels``; its baselines
+``dv_tatarchenko``, ``dv_worrall``, ``dv_pix2pix``; ``deepvoxels_no_occlusion``; training on ~40 % and
+~20 % of the views (``deepvoxels_views40``, ``deepvoxels_views20``: evenly spaced in view order); coarser grids
+(``deepvoxels_grid8``, ``deepvoxels_grid4``: R = 8, 4 with D = 2R planes, against the cpu preset's 16).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
-from nvs_jax import deepvoxels as dv
-from nvs_jax import deepvoxels_baselines as dvb
-from nvs_jax import evaluation, models, train, visual
-from nvs_jax.data import generate, load_dataset
-
 HERE = Path(__file__).resolve().parent
-# Supplement Table 1 (bus scene, 512², 479 training views): PSNR / SSIM.
-PAPER = {"nn": (17.96, 0.89), "dv_tatarchenko": (22.58, 0.94), "dv_worrall": (19.30, 0.91),
-         "dv_pix2pix": (24.41, 0.95), "deepvoxels": (31.78, 0.98), "deepvoxels_no_occlusion": (None, None)}
-NAMES = {"nn": "Nearest neighbour", "dv_tatarchenko": "Tatarchenko et al.", "dv_worrall": "Worrall et al.",
-         "dv_pix2pix": "Pix2Pix", "deepvoxels": "DeepVoxels", "deepvoxels_no_occlusion": "DeepVoxels, no occlusion net"}
-GRID_VIEWS = 6
+OBJECTS = ("pedestal", "chair", "mug")
+
+# (row, model, model-config overrides, training-view fraction, label, paper: (PSNR, SSIM) or None)
+ROWS = [
+    ("deepvoxels", "deepvoxels", {}, 1.0, "DeepVoxels", (31.78, 0.98)),
+    ("dv_tatarchenko", "dv_tatarchenko", {}, 1.0, "Tatarchenko et al.", (22.58, 0.94)),
+    ("dv_worrall", "dv_worrall", {}, 1.0, "Worrall et al.", (19.30, 0.91)),
+    ("dv_pix2pix", "dv_pix2pix", {}, 1.0, "Pix2Pix", (24.41, 0.95)),
+    ("deepvoxels_no_occlusion", "deepvoxels_no_occlusion", {}, 1.0, "DeepVoxels, no occlusion net", None),
+    ("deepvoxels_views40", "deepvoxels", {}, 0.4, "DeepVoxels, ~40 % of the views", (30.65, None)),
+    ("deepvoxels_views20", "deepvoxels", {}, 0.2, "DeepVoxels, ~20 % of the views", (26.15, None)),
+    ("deepvoxels_grid8", "deepvoxels", {"grid_resolution": "8"}, 1.0, "DeepVoxels, grid 8³ (D 16)", (30.13, None)),
+    ("deepvoxels_grid4", "deepvoxels", {"grid_resolution": "4"}, 1.0, "DeepVoxels, grid 4³ (D 8)", (25.15, None)),
+]
+REFERENCES = [
+    ("ref_nn", 1.0, "nearest neighbour", (17.96, 0.89)),
+    ("ref_mean_colour", 1.0, "the training views' mean colour", None),
+    ("ref_nn_views40", 0.4, "nearest neighbour, ~40 % of the views", None),
+    ("ref_nn_views20", 0.2, "nearest neighbour, ~20 % of the views", None),
+]
+LABEL = {r[0]: r[4] for r in ROWS} | {r[0]: r[2] for r in REFERENCES}
+PAPER = {r[0]: r[5] for r in ROWS} | {r[0]: r[3] for r in REFERENCES}
+FRACTION = {r[0]: r[3] for r in ROWS} | {r[0]: r[1] for r in REFERENCES}
+MAIN = ["deepvoxels", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"]
+# The train order puts cheap rows first so that a stopped run leaves complete seeds of them.
+TRAIN_ORDER = ["dv_tatarchenko", "dv_worrall", "dv_pix2pix", "deepvoxels", "deepvoxels_no_occlusion",
+               "deepvoxels_views40", "deepvoxels_views20", "deepvoxels_grid8", "deepvoxels_grid4"]
+METRICS = ["psnr", "ssim", "abs_rel"]
+IMAGE_METRICS = ("psnr", "ssim")
+CLAIMS = [
+    ("DeepVoxels beats nearest neighbour", "deepvoxels", "ref_nn", IMAGE_METRICS),
+    ("DeepVoxels beats Tatarchenko et al.", "deepvoxels", "dv_tatarchenko", IMAGE_METRICS),
+    ("DeepVoxels beats Worrall et al.", "deepvoxels", "dv_worrall", IMAGE_METRICS),
+    ("DeepVoxels beats Pix2Pix", "deepvoxels", "dv_pix2pix", IMAGE_METRICS),
+    ("the occlusion net helps", "deepvoxels", "deepvoxels_no_occlusion", IMAGE_METRICS + ("abs_rel",)),
+    ("more views help (all vs ~40 %)", "deepvoxels", "deepvoxels_views40", IMAGE_METRICS),
+    ("more views help (~40 % vs ~20 %)", "deepvoxels_views40", "deepvoxels_views20", IMAGE_METRICS),
+    ("a finer grid helps (16 vs 8)", "deepvoxels", "deepvoxels_grid8", IMAGE_METRICS),
+    ("a finer grid helps (8 vs 4)", "deepvoxels_grid8", "deepvoxels_grid4", IMAGE_METRICS),
+    ("DeepVoxels on ~40 % of the views beats nearest neighbour on them", "deepvoxels_views40", "ref_nn_views40",
+     IMAGE_METRICS),
+    ("DeepVoxels on ~20 % of the views beats nearest neighbour on them", "deepvoxels_views20", "ref_nn_views20",
+     IMAGE_METRICS),
+    ("Pix2Pix beats nearest neighbour (its source)", "dv_pix2pix", "ref_nn", IMAGE_METRICS),
+]
 
 
-def atomic_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+def view_subset(ds, fraction: float):
+    """round(fraction · V) of the V training views, evenly spaced in the data's (random) view order."""
+    if fraction >= 1.0:
+        return ds
+    v = len(ds.images)
+    idx = np.unique(np.round(np.linspace(0, v - 1, max(1, int(round(fraction * v))))).astype(np.int64))
+    return dataclasses.replace(ds, images=ds.images[idx], depths=None if ds.depths is None else ds.depths[idx],
+                               intrinsics=ds.intrinsics[idx], c2w=ds.c2w[idx], scene=ds.scene[idx],
+                               meta={**ds.meta, "views_kept": [int(i) for i in idx]})
 
 
-def score_baseline(workdir: Path, train_ds, test_ds):
-    """A learned baseline on the test views, each with its nearest training view as the source."""
-    spec, tc, mc, _ = train.load_run(workdir)
-    mesh = train.make_mesh(1)
-    ev = spec.evaluator(mc)
-    rng = np.random.default_rng(0)
-    first = dv.neighbour_batch(mc, test_ds, [0], rng=rng, source_ds=train_ds, pick="nearest")
-    state = train.restore_state(spec, tc, mc, workdir, first, mesh, "best")
-    step = train.make_eval_step(spec, mc, mesh)
-    acc, preds = ev.init(), []
-    for i in range(len(test_ds)):
-        host = dv.neighbour_batch(mc, test_ds, [i], rng=rng, source_ds=train_ds, pick="nearest")
-        pred, out = step(state, train.put_batch(host, mesh))
-        acc = ev.update(acc, {k: np.asarray(v) for k, v in out.items()}, host)
-        preds.append(np.asarray(pred["image"])[0])
-    summary, _ = ev.result(acc)
-    return summary, np.stack(preds)
+def record_dir(out: Path, obj: str, row: str, seed: int) -> Path:
+    return Path(out) / "runs" / obj / row / f"seed{seed}"
 
 
-def score_nn(train_ds, test_ds, image_size):
-    ev = evaluation.view_synthesis_evaluator(vis_masks=False, border=dv.border_pixels(image_size))
-    pred = dvb.nearest_neighbour(train_ds.c2w, train_ds.images, test_ds.c2w)
-    b = {"tgt_image": test_ds.images, "tgt_depth": test_ds.depths}
-    out = ev.per_batch(b, {"image": pred})
-    acc = ev.update(ev.init(), {k: np.asarray(v) for k, v in out.items()}, b)
-    return ev.result(acc)[0], pred
+def _write(path: Path, text: str) -> None:
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, text.encode())
 
 
-def write_markdown(results: dict, path: Path, meta: dict) -> None:
-    lines = ["# DeepVoxels and baselines on one synthetic object (cpu preset)", "",
-             f"Data: `object` family, {meta['views']} training views at {meta['size']}², {meta['test']} test views, "
-             f"seed {meta['data_seed']}. {meta['steps']} steps per learned model, batch 1 (schedule `object/cpu`). "
-             "PSNR / SSIM on the image with the border cropped; AbsRel of the depth on object pixels. "
-             "The paper's column is supplement Table 1 (bus, 512², 479 views) — a different scene and scale, "
-             "for the ordering only.", "",
-             "| model | seed | PSNR | SSIM | AbsRel | train s | paper PSNR / SSIM |", "| --- | --- | --- | --- | --- | --- | --- |"]
-    for key in sorted(results, key=lambda k: (list(NAMES).index(results[k]["model"]), results[k]["seed"])):
-        r = results[key]
-        p = PAPER.get(r["model"], (None, None))
-        paper = f"{p[0]:.2f} / {p[1]:.2f}" if p[0] is not None else "–"
-        ab = r.get("abs_rel")
-        ab = f"{ab:.3f}" if ab is not None and np.isfinite(ab) else "–"
-        lines.append(f"| {NAMES[r['model']]} | {r['seed']} | {r['psnr']:.2f} | {r['ssim']:.3f} | {ab} | "
-                     f"{r.get('train_seconds', 0):.0f} | {paper} |")
-    path.write_text("\n".join(lines) + "\n")
+def _fmt(x, digits=2):
+    return "—" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--out", type=Path, default=HERE)
-    ap.add_argument("--models", nargs="+", default=["nn", "deepvoxels", "dv_pix2pix", "dv_tatarchenko", "dv_worrall"])
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
-    ap.add_argument("--steps", type=int, default=0, help="override the cpu schedule's steps (0: keep)")
-    ap.add_argument("--views", type=int, default=48)
-    ap.add_argument("--size", type=int, default=64)
-    ap.add_argument("--preset", default="cpu")
-    args = ap.parse_args(argv)
+def object_data(root: Path, obj: str, views: int, progress: bool) -> Path:
+    from nvs_jax.data import generate
 
-    if not (args.data / "meta.json").exists():
-        generate("object", args.data, size=args.size, views=args.views, seed=0, progress=False)
-    train_ds = load_dataset(args.data, "train", image_size=args.size)
-    val_ds = load_dataset(args.data, "val", image_size=args.size)
-    test_ds = load_dataset(args.data, "test", image_size=args.size)
-    out = args.out
-    (out / "runs").mkdir(parents=True, exist_ok=True)
-    res_path = out / "results.json"
-    results = json.loads(res_path.read_text()) if res_path.exists() else {}
-    preds = {}
-    steps = None
-    for model in args.models:
-        for seed in args.seeds:
-            key = f"{model}_s{seed}"
-            workdir = out / "runs" / key
-            if model == "nn":
-                t0 = time.time()
-                summary, preds[model] = score_nn(train_ds, test_ds, args.size)
-                row = {"model": model, "seed": seed, "train_seconds": 0.0, "score_seconds": time.time() - t0}
+    path = Path(root) / obj
+    generate("object", path, size=64, views=views, seed=0, object_name=obj, progress=progress)
+    return path
+
+
+def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed: int, progress: bool) -> dict:
+    """Train (or resume) one row at one seed on one object, score it on the test views, write its record."""
+    from nvs_jax import models, results, train
+    from nvs_jax.data import load_dataset
+
+    _, name, over, fraction, _, _ = next(r for r in ROWS if r[0] == row)
+    spec = models.get(name)
+    overrides = {"steps": str(steps), "seed": str(seed), "progress": str(progress).lower(), "tensorboard": "false",
+                 "num_devices": "1", **over}
+    train_cfg, model_cfg = train.resolve_config(spec, "cpu", overrides)
+    train_ds = view_subset(load_dataset(data, "train", image_size=train_cfg.image_size), fraction)
+    t0 = time.perf_counter()
+    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg,
+                       val_ds=load_dataset(data, "val", image_size=train_cfg.image_size), preset="cpu", data_path=data)
+    train_time = time.perf_counter() - t0
+    scored = train.score_run(workdir, data, "test", model=name, checkpoint="latest", keep_predictions=0,
+                             mesh=train.make_mesh(1), sources=train_ds)
+    ev = scored.evaluation
+    return results.write_record(record, model=row, per_example=ev.per_example, directions=ev.directions,
+                                preset="cpu", step=scored.step, split="test", seed=seed, object=data.name,
+                                data=str(Path(data).absolute()), registry_model=name, overrides=over,
+                                training_views=len(train_ds.images), train_time_s=train_time,
+                                steps_per_second=float(result.steps_per_second), resumed_from=int(result.start_step))
+
+
+def write_references(data: Path, out: Path) -> None:
+    """The non-learned rows of one object (seed 0), scored by DeepVoxels' evaluator."""
+    from nvs_jax import deepvoxels as dv
+    from nvs_jax import deepvoxels_baselines as dvb
+    from nvs_jax import evaluation, results
+    from nvs_jax.data import load_dataset
+
+    train_all = load_dataset(data, "train", image_size=64)
+    test = load_dataset(data, "test", image_size=64)
+    ev = evaluation.view_synthesis_evaluator(vis_masks=False, border=dv.border_pixels(64))
+    for row, fraction, _, _ in REFERENCES:
+        rec = record_dir(out, data.name, row, 0)
+        if (rec / "metrics.json").is_file():
+            continue
+        tr = view_subset(train_all, fraction)
+        if row.startswith("ref_nn"):
+            pred = dvb.nearest_neighbour(tr.c2w, tr.images, test.c2w)
+        else:
+            pred = np.broadcast_to(tr.images.mean(axis=(0, 1, 2)), test.images.shape).astype(np.float32)
+        b = {"tgt_image": test.images, "tgt_depth": test.depths}
+        outputs = {k: np.asarray(v) for k, v in ev.per_batch(b, {"image": pred}).items()}
+        _, per = ev.result(ev.update(ev.init(), outputs, b))
+        per = {"index": np.arange(len(test.images)), **per}
+        results.write_record(rec, model=row, per_example=per, directions={k: ev.directions[k] for k in per
+                                                                             if k in ev.directions},
+                             preset="cpu", step=0, split="test", seed=0, object=data.name,
+                             data=str(Path(data).absolute()), training_views=len(tr.images))
+
+
+def load_records(out: Path, objects, steps: int) -> dict:
+    """``{(object, row): [record of each seed, by seed]}`` (learned rows at ``steps`` only)."""
+    from nvs_jax import results
+
+    found = {}
+    for obj in objects:
+        for row in list(LABEL):
+            folder = Path(out) / "runs" / obj / row
+            recs = []
+            for d in sorted(folder.glob("seed*")) if folder.is_dir() else []:
+                if (d / "metrics.json").is_file():
+                    r = results.read_record(d)
+                    if row.startswith("ref_") or r.get("step") == steps:
+                        recs.append(r)
+            if recs:
+                found[(obj, row)] = sorted(recs, key=lambda r: r.get("seed", 0))
+    return found
+
+
+def pooled(records: dict, objects, row: str) -> list[dict] | None:
+    """Per seed, the row's per-example values over every object (examples renumbered object by object);
+    only seeds recorded for every object. None when some object has none."""
+    per_obj = [records.get((o, row)) for o in objects]
+    if any(p is None for p in per_obj):
+        return None
+    seeds = sorted(set.intersection(*[{r.get("seed") for r in p} for p in per_obj]))
+    out = []
+    for s in seeds:
+        parts = [next(r for r in p if r.get("seed") == s)["per_example_values"] for p in per_obj]
+        cols = set.intersection(*[set(p) for p in parts]) - {"src", "tgt"}
+        merged = {}
+        for k in cols:
+            if k == "index":
+                merged[k] = np.concatenate([np.asarray(p["index"]) + 100000 * j for j, p in enumerate(parts)])
             else:
-                spec = models.get(model)
-                over = {"seed": str(seed), "progress": "false", "tensorboard": "false", "num_devices": "1"}
-                if args.steps:
-                    over["steps"] = str(args.steps)
-                tc, mc = train.resolve_config(spec, args.preset, over)
-                steps = tc.steps
-                if key in results and results[key].get("steps") == tc.steps:
-                    print(f"{key}: done, skipped", flush=True)
+                merged[k] = np.concatenate([np.asarray(p[k], np.float64) for p in parts])
+        out.append(merged)
+    return out or None
+
+
+def summarise(records: dict, objects) -> tuple[list[dict], list[dict], dict]:
+    from nvs_jax import results
+
+    rows, per_object = [], {}
+    pools = {}
+    for row in LABEL:
+        pool = pooled(records, objects, row)
+        if pool is None:
+            continue
+        pools[row] = pool
+        recs = [r for o in objects for r in records[(o, row)]]
+        sps = [r.get("steps_per_second") for r in recs if r.get("steps_per_second")]
+        tts = [r.get("train_time_s") for r in recs if r.get("train_time_s")]
+        rows.append({"row": row, "label": LABEL[row], "seeds": len(pool), "objects": list(objects),
+                     "metrics": results.seed_table(pool, METRICS), "paper": PAPER.get(row),
+                     "step_time_s": float(np.median([1.0 / s for s in sps])) if sps else None,
+                     "train_time_s": float(np.median(tts)) if tts else None,
+                     "training_views": recs[0].get("training_views")})
+    for (obj, row), recs in records.items():
+        per_object.setdefault(obj, []).append(
+            {"row": row, "label": LABEL[row], "seeds": len(recs),
+             "metrics": results.seed_table([r["per_example_values"] for r in recs], METRICS)})
+    found = []
+    for claim, a, b, metrics in CLAIMS:
+        if a not in pools or b not in pools:
+            continue
+        for metric in metrics:
+            try:
+                va = results.stack_seeds(pools[a], metric)
+                vb = results.stack_seeds(pools[b], metric)
+            except (KeyError, ValueError):
+                continue
+            found.append({"a": a, "b": b, "metric": metric,
+                          **results.finding(claim, va, vb, direction="min" if metric == "abs_rel" else "max")})
+    return rows, found, per_object
+
+
+def _cell(t, seeds, digits):
+    if t is None:
+        return "—"
+    return f"{_fmt(t['mean'], digits)} ± {_fmt(t['std_seeds'], digits)}" if seeds > 1 else _fmt(t["mean"], digits)
+
+
+def write_report(out: Path, rows, found, per_object, args) -> None:
+    objects = ", ".join(args.objects)
+    lines = [f"Objects: {objects} (64², {args.views} training views each, test views on a spiral); "
+             f"{args.steps} steps per learned row (cpu preset, batch 1). Mean ± standard deviation across seeds "
+             "of the mean over every object's test views; the paper's column is supplement Table 1 (bus, 512², "
+             "479 views) and its ablations (pedestal) — another scene and scale, for the ordering only.", "",
+             "| row | seeds | training views | PSNR | SSIM | depth AbsRel | step time | train time | paper PSNR / SSIM |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        m, s = r["metrics"], r["seeds"]
+        p = r["paper"]
+        paper = "—" if p is None else f"{_fmt(p[0])} / {_fmt(p[1])}"
+        seeds = "—" if r["row"].startswith("ref_") else str(s)
+        step = "—" if r["step_time_s"] is None else f"{r['step_time_s']:.3f} s"
+        tt = "—" if r["train_time_s"] is None else f"{r['train_time_s'] / 60:.1f} min"
+        lines.append(f"| {r['label']} | {seeds} | {r['training_views']} | {_cell(m.get('psnr'), s, 2)} | "
+                     f"{_cell(m.get('ssim'), s, 3)} | {_cell(m.get('abs_rel'), s, 3)} | {step} | {tt} | {paper} |")
+    for obj in args.objects:
+        if obj not in per_object:
+            continue
+        lines += ["", f"**{obj}**", "", "| row | seeds | PSNR | SSIM | depth AbsRel |", "|---|---|---|---|---|"]
+        order = {k: i for i, k in enumerate(LABEL)}
+        for r in sorted(per_object[obj], key=lambda r: order[r["row"]]):
+            m, s = r["metrics"], r["seeds"]
+            lines.append(f"| {r['label']} | {s} | {_cell(m.get('psnr'), s, 2)} | {_cell(m.get('ssim'), s, 3)} | "
+                         f"{_cell(m.get('abs_rel'), s, 3)} |")
+    _write(out / "results.md", "\n".join(lines) + "\n")
+    flines = ["| claim | metric | A − B | 95 % interval | n views | seeds A / B | verdict |",
+              "|---|---|---|---|---|---|---|"]
+    for f in found:
+        flines.append(f"| {f['claim']} | {f['metric']} | {f['mean']:+.3f} | [{f['lo']:+.3f}, {f['hi']:+.3f}] | "
+                      f"{f['n']} | {f['seeds_a']} / {f['seeds_b']} | **{f['verdict']}** |")
+    _write(out / "findings.md", "\n".join(flines) + "\n")
+    _write(out / "findings.json", json.dumps(found, indent=1))
+    _write(out / "results.json", json.dumps({"args": {k: (list(v) if isinstance(v, tuple) else v)
+                                                      for k, v in vars(args).items()},
+                                             "rows": rows, "per_object": per_object, "findings": found},
+                                            indent=1, default=str))
+    print("\n".join(lines))
+    print("\n".join(flines))
+
+
+def write_grid(out: Path, workdirs: Path, data: Path, rows: list[str], seed: int, n: int = 6) -> None:
+    """``grid.png``: ground truth, nearest neighbour, each learned row's prediction and DeepVoxels' depth."""
+    import jax
+
+    from nvs_jax import deepvoxels_baselines as dvb
+    from nvs_jax import train, visual
+    from nvs_jax.data import load_dataset
+
+    tr, te = load_dataset(data, "train", image_size=64), load_dataset(data, "test", image_size=64)
+    n = min(n, len(te.images))
+    grid = {"ground truth": te.images[:n], "nearest neighbour": dvb.nearest_neighbour(tr.c2w, tr.images, te.c2w[:n])}
+    depth_rows = {}
+    for row in rows:
+        work = Path(workdirs) / data.name / row / f"seed{seed}"
+        if not (work / "config.json").is_file():
+            continue
+        spec, tc, mc, _ = train.load_run(work)
+        mesh = train.make_mesh(1)
+        sources = view_subset(tr, FRACTION[row])
+        first = train.eval_batch(spec, mc, te, np.zeros(1, np.int64), tc.seed, sources)
+        state = train.restore_state(spec, tc, mc, work, first, mesh, "latest")
+        render = train.make_predict(spec, mc, mesh)
+        preds = [jax.device_get(render(state, train.put_batch(
+            train.eval_batch(spec, mc, te, np.array([i]), tc.seed, sources), mesh))) for i in range(n)]
+        grid[LABEL[row]] = np.clip(np.concatenate([np.asarray(p["image"]) for p in preds]), 0, 1)
+        if row == "deepvoxels" and "depth" in preds[0]:
+            depth_rows["DeepVoxels depth"] = np.concatenate([np.asarray(p["depth"]) for p in preds])
+    if depth_rows:
+        d = te.depths[:n]
+        fg = d > 0
+        lo, hi = (np.percentile(d[fg], 1), np.percentile(d[fg], 99)) if fg.any() else (0.0, 1.0)
+        def shade(x):  # noqa: E306 - near bright, far dark, on the ground truth's range
+            return np.repeat(np.clip((hi - x) / max(hi - lo, 1e-6), 0, 1)[..., None], 3, -1).astype(np.float32)
+        grid["ground-truth depth"] = shade(np.where(fg, d, hi))
+        grid.update({k: shade(v) for k, v in depth_rows.items()})
+    img = visual.image_grid(grid)
+    visual.save_png(out / "grid.png", np.repeat(np.repeat(img, 2, 0), 2, 1))
+    _write(out / "grid_rows.txt", ", ".join(grid) + f" (object {data.name}, seed {seed})\n")
+
+
+def plot_curves(workdirs: Path, out: Path, objects, rows, seeds) -> None:
+    """``curves.png``: validation PSNR against wall-clock minutes, one line per object, row and seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colours = {}
+    for row in rows:
+        for obj in objects:
+            for s in seeds:
+                path = Path(workdirs) / obj / row / f"seed{s}" / "metrics.jsonl"
+                if not path.is_file():
                     continue
-                t0 = time.time()
-                ckpt = train.Checkpoints(workdir, tc.keep, read_only=True) if (workdir / "config.json").exists() else None
-                done = ckpt is not None and ckpt.latest_step() == tc.steps
-                if ckpt is not None:
-                    ckpt.close()
-                if not done:  # trained runs are only re-scored
-                    train.fit(spec, train_ds, workdir, tc, mc, val_ds=val_ds, preset=args.preset)
-                t_train = time.time() - t0 if not done else results.get(key, {}).get("train_seconds", float("nan"))
-                t0 = time.time()
-                if model.startswith("deepvoxels"):
-                    sc = train.score_run(workdir, test_ds, "test", mesh=train.make_mesh(1))
-                    summary = sc.evaluation.summary
-                    render = train.make_predict(spec, mc, train.make_mesh(1))
-                    preds[model] = np.concatenate([np.asarray(render(sc.state, train.put_batch(
-                        train.eval_batch(spec, mc, test_ds, [i], seed), train.make_mesh(1)))["image"])
-                        for i in range(min(GRID_VIEWS, len(test_ds)))])
-                else:
-                    summary, preds[model] = score_baseline(workdir, train_ds, test_ds)
-                row = {"model": model, "seed": seed, "steps": tc.steps, "train_seconds": t_train,
-                       "score_seconds": time.time() - t0}
-            row.update({k: float(v) for k, v in summary.items()})
-            results[key] = row
-            atomic_json(res_path, results)
-            print(f"{key}: PSNR {row['psnr']:.2f} SSIM {row['ssim']:.3f} AbsRel {row.get('abs_rel', float('nan')):.3f}",
-                  flush=True)
-            write_markdown(results, out / "results.md", {"views": len(train_ds), "size": args.size,
-                                                         "test": len(test_ds), "data_seed": 0,
-                                                         "steps": steps or "–"})
-    if preds:
-        n = min(GRID_VIEWS, len(test_ds))
-        rows = {"ground truth": test_ds.images[:n], **{m: np.asarray(p)[:n] for m, p in preds.items()}}
-        visual.save_png(out / "grid.png", visual.image_grid(rows))
-        (out / "grid_rows.txt").write_text("\n".join(rows) + "\n")
-    write_markdown(results, out / "results.md", {"views": len(train_ds), "size": args.size, "test": len(test_ds),
-                                                 "data_seed": 0, "steps": steps or "–"})
+                recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+                if not recs:
+                    continue
+                t0 = recs[0]["time"]
+                val = [((r["time"] - t0) / 60, r["val/psnr"]) for r in recs if "val/psnr" in r]
+                if not val:
+                    continue
+                kw = {"color": colours[row]} if row in colours else {"label": LABEL[row]}
+                (line,) = ax.plot(*zip(*val), "o-", lw=1.0, ms=3, alpha=0.8, **kw)
+                colours.setdefault(row, line.get_color())
+    ax.set(xlabel="wall-clock minutes (2 cores)", ylabel="PSNR (dB), validation views",
+           title="validation PSNR while training (one line per object and seed)")
+    ax.grid(True, alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = out / ".curves.tmp.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(out / "curves.png")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default="out/data/deepvoxels", help="one object dataset per object (generated when missing)")
+    p.add_argument("--objects", default=",".join(OBJECTS), help="comma-separated objects (nvs_jax.data.scenes.OBJECTS)")
+    p.add_argument("--views", type=int, default=48, help="training views per object when generating")
+    p.add_argument("--out", default=str(HERE / "results"), help="records, tables, findings and figures")
+    p.add_argument("--workdirs", default="out/deepvoxels_runs", help="one work dir per object, row and seed")
+    p.add_argument("--steps", type=int, default=2000, help="steps per learned row (the cpu preset's 2,000)")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
+    p.add_argument("--rows", default=",".join(TRAIN_ORDER), help="learned rows, trained in this order")
+    p.add_argument("--main", action="store_true", help="only DeepVoxels and its baselines: " + ", ".join(MAIN))
+    p.add_argument("--report-only", action="store_true", help="tables and findings from the records; no training")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+
+    from nvs_jax.data.scenes import OBJECTS as KNOWN
+
+    args.objects = [o for o in args.objects.split(",") if o]
+    for o in args.objects:
+        if o not in KNOWN:
+            raise SystemExit(f"--objects: unknown object {o!r}; choose from {sorted(KNOWN)}")
+    learned = {r[0] for r in ROWS}
+    chosen = [r for r in TRAIN_ORDER if r in MAIN] if args.main else [r for r in args.rows.split(",") if r]
+    for r in chosen:
+        if r not in learned:
+            raise SystemExit(f"--rows: unknown row {r!r}; choose from {sorted(learned)}")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    except ValueError:
+        raise SystemExit(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    if not seeds or args.steps < 1 or not args.objects:
+        raise SystemExit("need at least one object, one seed and --steps >= 1")
+    out = Path(args.out)
+    datas = {}
+    if not args.report_only:
+        for obj in args.objects:
+            datas[obj] = object_data(Path(args.data), obj, args.views, not args.no_progress)
+            write_references(datas[obj], out)
+        for seed in seeds:  # seed-major, then object: a stopped run leaves complete seeds
+            for obj in args.objects:
+                for row in chosen:
+                    rec = record_dir(out, obj, row, seed)
+                    old = json.loads((rec / "metrics.json").read_text()) if (rec / "metrics.json").is_file() else {}
+                    if old.get("step") == args.steps:
+                        print(f"== {obj} {row} seed {seed}: recorded", flush=True)
+                        continue
+                    print(f"== {obj} {row} seed {seed}", flush=True)
+                    r = run_row(row, datas[obj], Path(args.workdirs) / obj / row / f"seed{seed}", rec, args.steps,
+                                seed, not args.no_progress)
+                    print(f"   psnr {r['metrics']['psnr']['mean']:.2f} ssim {r['metrics']['ssim']['mean']:.3f}",
+                          flush=True)
+    records = load_records(out, args.objects, args.steps)
+    rows, found, per_object = summarise(records, args.objects)
+    write_report(out, rows, found, per_object, args)
+    first = Path(args.data) / args.objects[0]
+    if (first / "meta.json").is_file():
+        write_grid(out, Path(args.workdirs), first, [r for r in TRAIN_ORDER if (args.objects[0], r) in records],
+                   seeds[0])
+    plot_curves(Path(args.workdirs), out, args.objects, [r["row"] for r in rows if not r["row"].startswith("ref_")],
+                seeds)
+    return 0
 
 
 if __name__ == "__main__":
