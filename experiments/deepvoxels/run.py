@@ -30,7 +30,10 @@ the first object's first test views, seed 0) and ``curves.png`` (validation PSNR
 Rows (the ablations follow the paper's, scaled to the cpu preset): ``deepvoxels``; its baselines
 ``dv_tatarchenko``, ``dv_worrall``, ``dv_pix2pix``; ``deepvoxels_no_occlusion``; training on ~40 % and
 ~20 % of the views (``deepvoxels_views40``, ``deepvoxels_views20``: evenly spaced in view order); coarser grids
-(``deepvoxels_grid8``, ``deepvoxels_grid4``: R = 8, 4 with D = 2R planes, against the cpu preset's 16).
+(``deepvoxels_grid8``, ``deepvoxels_grid4``: R = 8, 4 with D = 2R planes, against the cpu preset's 16);
+rotational pose noise on the training views (``deepvoxels_noise1``, ``deepvoxels_noise5``: each camera
+turned about its centre by Euler angles uniform in ±1°, ±5°, the same draw for every seed; positions and
+test poses clean). Nearest neighbour picks by camera position, which the noise leaves alone.
 """
 
 from __future__ import annotations
@@ -58,7 +61,12 @@ ROWS = [
     ("deepvoxels_views20", "deepvoxels", {}, 0.2, "DeepVoxels, ~20 % of the views", (26.15, None)),
     ("deepvoxels_grid8", "deepvoxels", {"grid_resolution": "8"}, 1.0, "DeepVoxels, grid 8³ (D 16)", (30.13, None)),
     ("deepvoxels_grid4", "deepvoxels", {"grid_resolution": "4"}, 1.0, "DeepVoxels, grid 4³ (D 8)", (25.15, None)),
+    ("deepvoxels_noise1", "deepvoxels", {}, 1.0, "DeepVoxels, training rotations ±1°", (26.98, None)),
+    ("deepvoxels_noise5", "deepvoxels", {}, 1.0, "DeepVoxels, training rotations ±5°", (23.33, None)),
 ]
+# Rotational pose noise (degrees, uniform per Euler angle) on the training views of a row.
+NOISE = {"deepvoxels_noise1": 1.0, "deepvoxels_noise5": 5.0}
+NOISE_SEED = 0  # the same perturbed poses for every training seed
 REFERENCES = [
     ("ref_nn", 1.0, "nearest neighbour", (17.96, 0.89)),
     ("ref_mean_colour", 1.0, "the training views' mean colour", None),
@@ -71,7 +79,8 @@ FRACTION = {r[0]: r[3] for r in ROWS} | {r[0]: r[1] for r in REFERENCES}
 MAIN = ["deepvoxels", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"]
 # The train order puts cheap rows first so that a stopped run leaves complete seeds of them.
 TRAIN_ORDER = ["dv_tatarchenko", "dv_worrall", "dv_pix2pix", "deepvoxels", "deepvoxels_no_occlusion",
-               "deepvoxels_views40", "deepvoxels_views20", "deepvoxels_grid8", "deepvoxels_grid4"]
+               "deepvoxels_views40", "deepvoxels_views20", "deepvoxels_grid8", "deepvoxels_grid4",
+               "deepvoxels_noise1", "deepvoxels_noise5"]
 METRICS = ["psnr", "ssim", "abs_rel"]
 IMAGE_METRICS = ("psnr", "ssim")
 CLAIMS = [
@@ -89,6 +98,8 @@ CLAIMS = [
     ("DeepVoxels on ~20 % of the views beats nearest neighbour on them", "deepvoxels_views20", "ref_nn_views20",
      IMAGE_METRICS),
     ("Pix2Pix beats nearest neighbour (its source)", "dv_pix2pix", "ref_nn", IMAGE_METRICS),
+    ("pose noise hurts (0 vs ±1°)", "deepvoxels", "deepvoxels_noise1", IMAGE_METRICS),
+    ("pose noise hurts (±1° vs ±5°)", "deepvoxels_noise1", "deepvoxels_noise5", IMAGE_METRICS),
 ]
 
 
@@ -101,6 +112,34 @@ def view_subset(ds, fraction: float):
     return dataclasses.replace(ds, images=ds.images[idx], depths=None if ds.depths is None else ds.depths[idx],
                                intrinsics=ds.intrinsics[idx], c2w=ds.c2w[idx], scene=ds.scene[idx],
                                meta={**ds.meta, "views_kept": [int(i) for i in idx]})
+
+
+def euler_rotation(angles) -> np.ndarray:
+    """[N, 3, 3] rotations R_z(a) R_y(b) R_x(c) of ``angles`` [N, 3] = (a, b, c) in radians."""
+    a, b, c = np.moveaxis(np.asarray(angles, np.float64), -1, 0)
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    one, zero = np.ones_like(a), np.zeros_like(a)
+    rz = np.stack([ca, -sa, zero, sa, ca, zero, zero, zero, one], -1).reshape(-1, 3, 3)
+    ry = np.stack([cb, zero, sb, zero, one, zero, -sb, zero, cb], -1).reshape(-1, 3, 3)
+    rx = np.stack([one, zero, zero, zero, cc, -sc, zero, sc, cc], -1).reshape(-1, 3, 3)
+    return rz @ ry @ rx
+
+
+def rotation_noise(ds, degrees: float, seed: int = NOISE_SEED):
+    """``ds`` with each camera rotated about its own centre by Euler angles uniform in ±``degrees``
+    (c2w[:3, :3] ← c2w[:3, :3] · R_noise; positions unchanged), the paper's pose-noise ablation."""
+    if degrees <= 0:
+        return ds
+    rng = np.random.default_rng([seed, 7])
+    noise = euler_rotation(np.deg2rad(rng.uniform(-degrees, degrees, (len(ds.c2w), 3))))
+    c2w = np.asarray(ds.c2w, np.float64).copy()
+    c2w[:, :3, :3] = c2w[:, :3, :3] @ noise
+    return dataclasses.replace(ds, c2w=c2w.astype(np.float32), meta={**ds.meta, "rotation_noise_deg": degrees})
+
+
+def training_views(ds, row: str):
+    """The training split as row ``row`` sees it: its view subset, then its pose noise."""
+    return rotation_noise(view_subset(ds, FRACTION[row]), NOISE.get(row, 0.0))
 
 
 def record_dir(out: Path, obj: str, row: str, seed: int) -> Path:
@@ -131,12 +170,12 @@ def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed:
     from nvs_jax import models, results, train
     from nvs_jax.data import load_dataset
 
-    _, name, over, fraction, _, _ = next(r for r in ROWS if r[0] == row)
+    _, name, over, _, _, _ = next(r for r in ROWS if r[0] == row)
     spec = models.get(name)
     overrides = {"steps": str(steps), "seed": str(seed), "progress": str(progress).lower(), "tensorboard": "false",
                  "num_devices": "1", **over}
     train_cfg, model_cfg = train.resolve_config(spec, "cpu", overrides)
-    train_ds = view_subset(load_dataset(data, "train", image_size=train_cfg.image_size), fraction)
+    train_ds = training_views(load_dataset(data, "train", image_size=train_cfg.image_size), row)
     t0 = time.perf_counter()
     result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg,
                        val_ds=load_dataset(data, "val", image_size=train_cfg.image_size), preset="cpu", data_path=data)
@@ -323,7 +362,7 @@ def write_grid(out: Path, workdirs: Path, data: Path, rows: list[str], seed: int
             continue
         spec, tc, mc, _ = train.load_run(work)
         mesh = train.make_mesh(1)
-        sources = view_subset(tr, FRACTION[row])
+        sources = training_views(tr, row)
         first = train.eval_batch(spec, mc, te, np.zeros(1, np.int64), tc.seed, sources)
         state = train.restore_state(spec, tc, mc, work, first, mesh, "latest")
         render = train.make_predict(spec, mc, mesh)
