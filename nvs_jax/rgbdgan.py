@@ -91,6 +91,10 @@ class RGBDGANConfig:
     last level is ``image_size``). d_widths: D's from-RGB width then one width per residual block (the
     last block must leave 4² for the conv head). use_3d: train with the 3D loss and the depth floor.
     lambda_geo: weight of the depth term inside L_3D (0 = the generator's default: 1 PGGAN, 2 StyleGAN).
+    conditional: the camera enters G (False: the unconditional RGB GAN of the paper's baseline rows — the
+    camera code is zero for every sample, so G cannot depend on it; needs ``use_3d=False``).
+    occlusion_aware: after the warm-up L_3D masks pixels occluded in the other view (the official
+    switch; False keeps every projected pixel, an ablation). lambda_depth 0 drops the depth floor.
     """
 
     generator: str = "stylegan"
@@ -119,12 +123,17 @@ class RGBDGANConfig:
     camera_radius: float = 1.0
     ema_decay: float = 0.999
     eval_swd_patches: int = 64
+    conditional: bool = True
+    occlusion_aware: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "d_widths", tuple(int(w) for w in self.d_widths))
         object.__setattr__(self, "azimuth_range", tuple(float(a) for a in self.azimuth_range))
         object.__setattr__(self, "elevation_range", tuple(float(a) for a in self.elevation_range))
+        if not self.conditional and self.use_3d:
+            raise ValueError("conditional=False (an unconditional GAN) needs use_3d=False: the 3D loss warps "
+                             "between two commanded cameras")
         if self.generator not in ("pggan", "stylegan"):
             raise ValueError(f"generator must be 'pggan' or 'stylegan', got {self.generator!r}")
         if self.image_size < 4 or self.image_size & (self.image_size - 1):
@@ -299,6 +308,8 @@ def generate(cfg: RGBDGANConfig, g_params, z, azimuth, elevation, noise_keys):
     depth [B, H, W]). ``g_params`` is ``{"gen": ..., "map": ...}`` (no "map" for PGGAN)."""
     nets, _ = _networks(cfg)
     theta = camera_code(azimuth, elevation)
+    if not cfg.conditional:  # the unconditional baseline: the same (zero) code for every camera
+        theta = jnp.zeros_like(theta)
     if cfg.generator == "pggan":
         return nets["gen"].apply({"params": g_params["gen"]}, z, theta)
     w, w_cam = nets["map"].apply({"params": g_params["map"]}, z, theta)
@@ -433,7 +444,7 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
         loss = adv
         if cfg.use_3d:
             l3d = consistency_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2,
-                                   occlusion_aware=on, depth_weight=cfg.geo_weight,
+                                   occlusion_aware=on if cfg.occlusion_aware else False, depth_weight=cfg.geo_weight,
                                    occlusion_tolerance=cfg.occlusion_tolerance)
             floor = depth_floor(depth, cfg.depth_min)
             loss = loss + on.astype(jnp.float32) * cfg.lambda_3d * (l3d + cfg.lambda_depth * floor)
@@ -515,6 +526,12 @@ VARIANTS = {
     "pggan_no3d": dict(generator="pggan", use_3d=False),
     "stylegan": dict(generator="stylegan", use_3d=True),
     "stylegan_no3d": dict(generator="stylegan", use_3d=False),
+    # the paper's baseline rows: unconditional RGB GANs (no camera input, no 3D loss)
+    "pggan_uncond": dict(generator="pggan", use_3d=False, conditional=False),
+    "stylegan_uncond": dict(generator="stylegan", use_3d=False, conditional=False),
+    # ablations of the 3D loss on StyleGAN
+    "stylegan_no_floor": dict(generator="stylegan", use_3d=True, lambda_depth=0.0),
+    "stylegan_no_occlusion": dict(generator="stylegan", use_3d=True, occlusion_aware=False),
 }
 
 # CPU: 32², the paper's structure with narrow layers and a 4-layer mapping network.

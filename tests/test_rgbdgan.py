@@ -3,6 +3,7 @@
 Tiny sizes (16², widths 8): the smoke preset. Each test names what would break it.
 """
 
+import dataclasses
 import functools
 import math
 
@@ -275,3 +276,49 @@ def test_smoke_fit_predict_and_evaluate(tmp_path):
     np.testing.assert_allclose(img1[0], img2[1], atol=1e-6)
     assert not np.allclose(img1[0], img1[2]) and not np.allclose(img1[0], img1[1])
     assert 0.0 <= img1.min() and img1.max() <= 1.0 and p1["depth"].shape == (4, S, S)
+
+
+@pytest.mark.parametrize("variant", ["pggan_uncond", "stylegan_uncond"])
+def test_the_unconditional_baseline_ignores_the_camera(variant):
+    """The paper's baseline rows are unconditional GANs: the same z at two cameras gives the same image,
+    where the conditional generator of the same weights gives two (breaks if the camera code leaks in)."""
+    cfg = _cfg(variant)
+    assert not cfg.conditional and not cfg.use_3d
+    with train.dtype_policy():
+        p = _params(cfg)
+        rgb, _ = jax.jit(lambda g: _gen(cfg, g, [4, 4], [0.0, 2.0], [0.0, 0.3]))(_g(p))
+        cond = dataclasses.replace(cfg, conditional=True)
+        rgb_c, _ = jax.jit(lambda g: _gen(cond, g, [4, 4], [0.0, 2.0], [0.0, 0.3]))(_g(p))
+    np.testing.assert_array_equal(np.asarray(rgb[0]), np.asarray(rgb[1]))
+    assert float(jnp.max(jnp.abs(rgb_c[0] - rgb_c[1]))) > 1e-3
+    with pytest.raises(ValueError, match="use_3d=False"):
+        rgbdgan.variant_config("pggan", "smoke", conditional=False)
+
+
+@pytest.mark.parametrize("variant,occlusion,floor", [("stylegan", True, 10.0), ("stylegan_no_occlusion", False, 10.0),
+                                                     ("stylegan_no_floor", True, 0.0)])
+def test_the_3d_ablations_switch_their_term(monkeypatch, variant, occlusion, floor):
+    """After the warm-up, L_3D masks occlusions except in the no-occlusion ablation, and the depth floor's
+    weight is 10 except in the no-floor ablation (read from the traced step: breaks if a variant's knob
+    does not reach the loss)."""
+    cfg = _cfg(variant)
+    assert cfg.lambda_depth == floor
+    seen = {}
+    real = rgbdgan.consistency_loss
+
+    def spy(*args, **kw):
+        seen["occlusion_aware"] = kw["occlusion_aware"]
+        return real(*args, **kw)
+
+    monkeypatch.setattr(rgbdgan, "consistency_loss", spy)
+    spec = models.get(f"rgbdgan_{variant}")
+    tc, mc = train.resolve_config(spec, "smoke", {})
+    batch = {"image": np.zeros((4, S, S, 3), np.float32), "intrinsics": np.tile(np.eye(3, dtype=np.float32), (4, 1, 1)),
+             "seed": np.arange(4, dtype=np.int32)}
+    state = jax.eval_shape(lambda: train.init_state(spec, mc, batch, jax.random.key(0, impl=train.KEY_IMPL)))
+    step = functools.partial(rgbdgan.train_step, mc, fraction=jnp.float32(1.0), optimizers=train.model_optimizers(spec, mc))
+    jax.eval_shape(lambda s, b: step(s, b, key=jax.random.key(1, impl=train.KEY_IMPL)), state, batch)
+    if occlusion:
+        assert not isinstance(seen["occlusion_aware"], bool)  # the traced warm-up switch
+    else:
+        assert seen["occlusion_aware"] is False

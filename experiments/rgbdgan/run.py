@@ -40,8 +40,9 @@ from nvs_jax.data import generate, load_dataset
 from nvs_jax.render import warp
 
 HERE = Path(__file__).resolve().parent
-PAPER_FID = {  # RGBD-GAN Table 1, ShapeNet car, 128² (FID; not comparable with SWD at 32²)
-    "rgbdgan_pggan_no3d": 16.7, "rgbdgan_pggan": 14.5, "rgbdgan_stylegan_no3d": 15.5, "rgbdgan_stylegan": 13.5}
+PAPER_FID = {  # RGBD-GAN Table 1, ShapeNet car, 128² (FID; not comparable with SWD at 32²). The paper's
+    # "PGGAN" / "StyleGAN" rows are unconditional GANs; the camera-conditioned *_no3d runs have no paper row.
+    "rgbdgan_pggan_uncond": 16.7, "rgbdgan_pggan": 14.5, "rgbdgan_stylegan_uncond": 15.5, "rgbdgan_stylegan": 13.5}
 DELTAS = (0.2, 0.5)
 
 
