@@ -6,11 +6,12 @@ ablation tables), at the cpu preset, one evaluation record per object, row and s
         [--objects pedestal,chair,mug] [--seeds 0,1,2] [--rows deepvoxels,dv_pix2pix,...] [--steps 2000]
     python experiments/deepvoxels/run.py --report-only                         # tables from the records
 
-Data: one ``object`` dataset per object (64², ``--views`` training views on the upper hemisphere, held-
-out test views on a spiral, `nvs_jax.data.generate`), generated on first use under ``--data``.
+Data: one ``object`` dataset per object (64², ``--views`` training views on the upper hemisphere,
+`nvs_jax.data.generate`), generated on first use under ``--data``. The held-out views scored are the
+``spiral`` split (``--split``): 24 views on a spiral over the upper hemisphere, as DeepVoxels' test sets.
 
 Every learned row trains with `nvs_jax.train.fit` (``--workdirs/OBJECT/ROW/seedS``, resumable) and is
-scored on the test views by `nvs_jax.train.score_run` at its last step: DeepVoxels renders each test
+scored on the held-out views by `nvs_jax.train.score_run` at its last step: DeepVoxels renders each test
 pose from its persistent grid alone; the learned baselines take the target's nearest *training* view as
 their source. Each (object, row, seed) writes an evaluation record (``--out/runs/OBJECT/ROW/seedS/``:
 ``metrics.json`` + ``per_example.csv``, `nvs_jax.results`) as soon as it is scored, and a rerun skips
@@ -165,8 +166,10 @@ def object_data(root: Path, obj: str, views: int, progress: bool) -> Path:
     return path
 
 
-def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed: int, progress: bool) -> dict:
-    """Train (or resume) one row at one seed on one object, score it on the test views, write its record."""
+def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed: int, progress: bool,
+            split: str = "spiral", old: dict | None = None) -> dict:
+    """Train (or resume) one row at one seed on one object, score it on ``split``, write its record
+    (``old``: the record of the same run on another split, whose training time is kept)."""
     from nvs_jax import models, results, train
     from nvs_jax.data import load_dataset
 
@@ -179,30 +182,32 @@ def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed:
     t0 = time.perf_counter()
     result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg,
                        val_ds=load_dataset(data, "val", image_size=train_cfg.image_size), preset="cpu", data_path=data)
-    train_time = time.perf_counter() - t0
-    scored = train.score_run(workdir, data, "test", model=name, checkpoint="latest", keep_predictions=0,
+    train_time, sps = time.perf_counter() - t0, float(result.steps_per_second)
+    if old and old.get("step") == steps and result.start_step >= steps:  # only re-scored
+        train_time, sps = old.get("train_time_s", train_time), old.get("steps_per_second", sps)
+    scored = train.score_run(workdir, data, split, model=name, checkpoint="latest", keep_predictions=0,
                              mesh=train.make_mesh(1), sources=train_ds)
     ev = scored.evaluation
     return results.write_record(record, model=row, per_example=ev.per_example, directions=ev.directions,
-                                preset="cpu", step=scored.step, split="test", seed=seed, object=data.name,
+                                preset="cpu", step=scored.step, split=split, seed=seed, object=data.name,
                                 data=str(Path(data).absolute()), registry_model=name, overrides=over,
                                 training_views=len(train_ds.images), train_time_s=train_time,
-                                steps_per_second=float(result.steps_per_second), resumed_from=int(result.start_step))
+                                steps_per_second=sps, resumed_from=int(result.start_step))
 
 
-def write_references(data: Path, out: Path) -> None:
-    """The non-learned rows of one object (seed 0), scored by DeepVoxels' evaluator."""
+def write_references(data: Path, out: Path, split: str = "spiral") -> None:
+    """The non-learned rows of one object (seed 0) on ``split``, scored by DeepVoxels' evaluator."""
     from nvs_jax import deepvoxels as dv
     from nvs_jax import deepvoxels_baselines as dvb
     from nvs_jax import evaluation, results
     from nvs_jax.data import load_dataset
 
     train_all = load_dataset(data, "train", image_size=64)
-    test = load_dataset(data, "test", image_size=64)
+    test = load_dataset(data, split, image_size=64)
     ev = evaluation.view_synthesis_evaluator(vis_masks=False, border=dv.border_pixels(64))
     for row, fraction, _, _ in REFERENCES:
         rec = record_dir(out, data.name, row, 0)
-        if (rec / "metrics.json").is_file():
+        if (rec / "metrics.json").is_file() and json.loads((rec / "metrics.json").read_text()).get("split") == split:
             continue
         tr = view_subset(train_all, fraction)
         if row.startswith("ref_nn"):
@@ -215,12 +220,12 @@ def write_references(data: Path, out: Path) -> None:
         per = {"index": np.arange(len(test.images)), **per}
         results.write_record(rec, model=row, per_example=per, directions={k: ev.directions[k] for k in per
                                                                              if k in ev.directions},
-                             preset="cpu", step=0, split="test", seed=0, object=data.name,
+                             preset="cpu", step=0, split=split, seed=0, object=data.name,
                              data=str(Path(data).absolute()), training_views=len(tr.images))
 
 
-def load_records(out: Path, objects, steps: int) -> dict:
-    """``{(object, row): [record of each seed, by seed]}`` (learned rows at ``steps`` only)."""
+def load_records(out: Path, objects, steps: int, split: str = "spiral") -> dict:
+    """``{(object, row): [record of each seed, by seed]}`` (learned rows at ``steps`` only; ``split`` only)."""
     from nvs_jax import results
 
     found = {}
@@ -231,7 +236,7 @@ def load_records(out: Path, objects, steps: int) -> dict:
             for d in sorted(folder.glob("seed*")) if folder.is_dir() else []:
                 if (d / "metrics.json").is_file():
                     r = results.read_record(d)
-                    if row.startswith("ref_") or r.get("step") == steps:
+                    if r.get("split") == split and (row.startswith("ref_") or r.get("step") == steps):
                         recs.append(r)
             if recs:
                 found[(obj, row)] = sorted(recs, key=lambda r: r.get("seed", 0))
@@ -304,7 +309,7 @@ def _cell(t, seeds, digits):
 
 def write_report(out: Path, rows, found, per_object, args) -> None:
     objects = ", ".join(args.objects)
-    lines = [f"Objects: {objects} (64², {args.views} training views each, test views on a spiral); "
+    lines = [f"Objects: {objects} (64², {args.views} training views each; held-out views: the `{args.split}` split); "
              f"{args.steps} steps per learned row (cpu preset, batch 1). Mean ± standard deviation across seeds "
              "of the mean over every object's test views; the paper's column is supplement Table 1 (bus, 512², "
              "479 views) and its ablations (pedestal) — another scene and scale, for the ordering only.", "",
@@ -344,7 +349,8 @@ def write_report(out: Path, rows, found, per_object, args) -> None:
     print("\n".join(flines))
 
 
-def write_grid(out: Path, workdirs: Path, data: Path, rows: list[str], seed: int, n: int = 6) -> None:
+def write_grid(out: Path, workdirs: Path, data: Path, rows: list[str], seed: int, n: int = 6,
+               split: str = "spiral") -> None:
     """``grid.png``: ground truth, nearest neighbour, each learned row's prediction and DeepVoxels' depth."""
     import jax
 
@@ -352,7 +358,7 @@ def write_grid(out: Path, workdirs: Path, data: Path, rows: list[str], seed: int
     from nvs_jax import train, visual
     from nvs_jax.data import load_dataset
 
-    tr, te = load_dataset(data, "train", image_size=64), load_dataset(data, "test", image_size=64)
+    tr, te = load_dataset(data, "train", image_size=64), load_dataset(data, split, image_size=64)
     n = min(n, len(te.images))
     grid = {"ground truth": te.images[:n], "nearest neighbour": dvb.nearest_neighbour(tr.c2w, tr.images, te.c2w[:n])}
     depth_rows = {}
@@ -430,6 +436,8 @@ def main(argv=None) -> int:
     p.add_argument("--workdirs", default="out/deepvoxels_runs", help="one work dir per object, row and seed")
     p.add_argument("--steps", type=int, default=2000, help="steps per learned row (the cpu preset's 2,000)")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
+    p.add_argument("--split", default="spiral", help="the held-out views scored: spiral (24 views on a spiral of "
+                   "the upper hemisphere, as DeepVoxels' test sets) or test (12 random held-out views)")
     p.add_argument("--rows", default=",".join(TRAIN_ORDER), help="learned rows, trained in this order")
     p.add_argument("--main", action="store_true", help="only DeepVoxels and its baselines: " + ", ".join(MAIN))
     p.add_argument("--report-only", action="store_true", help="tables and findings from the records; no training")
@@ -458,27 +466,27 @@ def main(argv=None) -> int:
     if not args.report_only:
         for obj in args.objects:
             datas[obj] = object_data(Path(args.data), obj, args.views, not args.no_progress)
-            write_references(datas[obj], out)
+            write_references(datas[obj], out, args.split)
         for seed in seeds:  # seed-major, then object: a stopped run leaves complete seeds
             for obj in args.objects:
                 for row in chosen:
                     rec = record_dir(out, obj, row, seed)
                     old = json.loads((rec / "metrics.json").read_text()) if (rec / "metrics.json").is_file() else {}
-                    if old.get("step") == args.steps:
+                    if old.get("step") == args.steps and old.get("split") == args.split:
                         print(f"== {obj} {row} seed {seed}: recorded", flush=True)
                         continue
                     print(f"== {obj} {row} seed {seed}", flush=True)
                     r = run_row(row, datas[obj], Path(args.workdirs) / obj / row / f"seed{seed}", rec, args.steps,
-                                seed, not args.no_progress)
+                                seed, not args.no_progress, args.split, old)
                     print(f"   psnr {r['metrics']['psnr']['mean']:.2f} ssim {r['metrics']['ssim']['mean']:.3f}",
                           flush=True)
-    records = load_records(out, args.objects, args.steps)
+    records = load_records(out, args.objects, args.steps, args.split)
     rows, found, per_object = summarise(records, args.objects)
     write_report(out, rows, found, per_object, args)
     first = Path(args.data) / args.objects[0]
     if (first / "meta.json").is_file():
         write_grid(out, Path(args.workdirs), first, [r for r in TRAIN_ORDER if (args.objects[0], r) in records],
-                   seeds[0])
+                   seeds[0], split=args.split)
     plot_curves(Path(args.workdirs), out, args.objects, [r["row"] for r in rows if not r["row"].startswith("ref_")],
                 seeds)
     return 0
