@@ -9,7 +9,11 @@ warp residual (Gordon et al. 2019's masking, as RGBD-GAN's 3D loss uses it). Com
 Δ with the commanded one measures how well the camera is obeyed, without any pose label. Tested on
 ground-truth renders, where the answer is known.
 
-Unbatched: one pair of views per call (vmap or loop over pairs).
+`refine_rotation` is the per-view counterpart for a model that renders a camera (DeepVoxels from its
+grid): it turns one camera about its centre until the model's render explains the observed image, by
+Levenberg-Marquardt on the photometric residual; `rotation_error_deg` measures what it recovered.
+
+Unbatched: one pair of views (or one view) per call (vmap or loop).
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ import optimistix as optx
 from nvs_jax import camera
 from nvs_jax.render import warp
 
-__all__ = ["rotate_about_z", "warp_residual", "PoseFit", "recover_azimuth"]
+__all__ = ["rotate_about_z", "warp_residual", "PoseFit", "recover_azimuth", "rotation_matrix", "turn_camera",
+           "rotation_error_deg", "RotationFit", "refine_rotation"]
 
 
 def rotate_about_z(c2w, delta):
@@ -116,3 +121,86 @@ def recover_azimuth(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, *, search=(-1.
     if not np.isfinite(cost) or cost > coarse_cost:
         delta, cost = float(start), coarse_cost
     return PoseFit(delta, float(start), cost, int(sol.stats["num_steps"]))
+
+
+# --------------------------------------------------------------------------------------------------
+# One camera's rotation from a model's render
+
+
+def rotation_matrix(v):
+    """[3, 3] rotation of the rotation vector ``v`` [3] (axis · angle, radians; Rodrigues), smooth at 0."""
+    v = jnp.asarray(v)
+    theta2 = jnp.sum(v * v)
+    small = theta2 < 1e-12
+    t2 = jnp.where(small, 1.0, theta2)
+    theta = jnp.sqrt(t2)
+    # sin(θ)/θ and (1 - cos θ)/θ², by their Taylor series near 0 (finite gradients at v = 0)
+    a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
+    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / t2)
+    x, y, z = v[0], v[1], v[2]
+    zero = jnp.zeros_like(x)
+    k = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
+    return jnp.eye(3, dtype=v.dtype) + a * k + b * (k @ k)
+
+
+def turn_camera(c2w, v):
+    """``c2w`` [4, 4] turned about its own centre by the rotation vector ``v`` [3] given in camera axes:
+    c2w[:3, :3] ← c2w[:3, :3] · R(v); the position is unchanged."""
+    r = rotation_matrix(v).astype(c2w.dtype)
+    return c2w.at[:3, :3].set(c2w[:3, :3] @ r)
+
+
+def rotation_error_deg(c2w_a, c2w_b) -> np.ndarray:
+    """Angle in degrees of the relative rotation between the cameras ``c2w_a`` and ``c2w_b`` ([..., 4, 4])."""
+    ra = np.asarray(c2w_a, np.float64)[..., :3, :3]
+    rb = np.asarray(c2w_b, np.float64)[..., :3, :3]
+    rel = np.swapaxes(ra, -1, -2) @ rb
+    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+class RotationFit(NamedTuple):
+    """What `refine_rotation` found: the refined ``c2w`` [4, 4], the rotation vector ``v`` [3] applied,
+    the mean squared residual before and after (``cost_start``, ``cost``), and LM's ``steps``."""
+
+    c2w: np.ndarray
+    v: np.ndarray
+    cost_start: float
+    cost: float
+    steps: int
+
+
+def _render_residual(v, args):
+    render, params, image, c2w, border = args
+    pred = render(params, turn_camera(c2w, v))
+    h, w = image.shape[:2]
+    return (pred - image)[border:h - border, border:w - border].reshape(-1)
+
+
+_LM_ROT = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)
+
+
+def refine_rotation(render, params, image, c2w, *, border: int = 0, max_steps: int = 20) -> RotationFit:
+    """Refine the rotation of camera ``c2w`` [4, 4] so that ``render(params, c2w) -> [H, W, C]`` explains
+    ``image`` [H, W, C]: Levenberg-Marquardt (optimistix) over a rotation vector in camera axes, starting
+    at zero, on the per-pixel residual with ``border`` pixels left out at each edge. The camera's position
+    is not changed (DeepVoxels' pose-noise ablation perturbs rotations only). ``render`` must be a pure
+    jax function, differentiable in the pose; ``params`` any pytree it needs. The better of the start
+    and the end is returned (LM may stop in a worse place when the residual is far from quadratic)."""
+    image = jnp.asarray(image, jnp.float32)
+    c2w = jnp.asarray(c2w, jnp.float32)
+    if image.ndim != 3:
+        raise ValueError(f"image must be [H, W, C], got shape {image.shape}")
+    if c2w.shape != (4, 4):
+        raise ValueError(f"c2w must be [4, 4], got shape {c2w.shape}")
+    if border < 0 or 2 * border >= min(image.shape[:2]):
+        raise ValueError(f"border must be in [0, {min(image.shape[:2]) // 2}), got {border}")
+    args = (render, params, image, c2w, border)
+    y0 = jnp.zeros(3, jnp.float32)
+    start = float(jnp.mean(jnp.square(_render_residual(y0, args))))
+    sol = optx.least_squares(_render_residual, _LM_ROT, y0, args=args, max_steps=max_steps, throw=False)
+    v = sol.value
+    cost = float(jnp.mean(jnp.square(_render_residual(v, args))))
+    if not np.isfinite(cost) or cost > start:
+        v, cost = y0, start
+    return RotationFit(np.asarray(turn_camera(c2w, v)), np.asarray(v), start, cost, int(sol.stats["num_steps"]))

@@ -283,3 +283,55 @@ def test_grid_resumes_bit_identically_and_the_model_beats_a_constant(obj, tmp_pa
     psnr_constant = float(np.mean(np.asarray(metrics.psnr(crop(constant.astype(np.float32)), crop(test.images)))))
     assert scored.evaluation.summary["psnr"] > psnr_constant + 0.2, (scored.evaluation.summary["psnr"], psnr_constant)
     assert np.isfinite(scored.evaluation.summary["abs_rel"])
+
+
+# --------------------------------------------------------------------------------------------------
+# Pose refinement (the pose-noise ablation's recovery)
+
+
+def test_rotation_vector_against_scipy_and_errors():
+    from scipy.spatial.transform import Rotation
+
+    from nvs_jax import pose_tools
+
+    for v in ([0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [1e-7, 0.0, 0.0], [0.0, 2.5, -1.0]):
+        np.testing.assert_allclose(np.asarray(pose_tools.rotation_matrix(jnp.asarray(v, jnp.float32))),
+                                   Rotation.from_rotvec(v).as_matrix(), atol=2e-6)
+    g = jax.grad(lambda v: jnp.sum(pose_tools.rotation_matrix(v)))(jnp.zeros(3, jnp.float32))
+    assert np.all(np.isfinite(np.asarray(g)))
+    c2w = jnp.asarray(_poses(1)[0], jnp.float32)
+    turned = pose_tools.turn_camera(c2w, jnp.asarray([0.0, 0.0, np.deg2rad(4.0)], jnp.float32))
+    np.testing.assert_allclose(pose_tools.rotation_error_deg(turned, c2w), 4.0, atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(turned[:3, 3]), np.asarray(c2w[:3, 3]))  # the centre stays
+
+
+def test_refine_rotation_recovers_a_turned_camera():
+    """Levenberg-Marquardt on the photometric residual of a differentiable renderer (Gaussian blobs of
+    coloured 3D points) brings a camera turned by ~5° back to within 0.2° of the truth."""
+    from nvs_jax import pose_tools
+
+    s = 32
+    rng = np.random.default_rng(0)
+    params = (jnp.asarray(rng.uniform(-0.8, 0.8, (40, 3)), jnp.float32), jnp.asarray(rng.uniform(0, 1, (40, 3)), jnp.float32))
+    k = jnp.asarray([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]], jnp.float32)
+
+    def render(p, c2w):
+        pts, cols = p
+        w2c = jnp.linalg.inv(c2w)
+        pc = pts @ w2c[:3, :3].T + w2c[None, :3, 3]
+        uv = pc @ k.T
+        uv = uv[:, :2] / uv[:, 2:3]
+        yy, xx = jnp.mgrid[0:s, 0:s].astype(jnp.float32)
+        d2 = (xx[..., None] - uv[None, None, :, 0]) ** 2 + (yy[..., None] - uv[None, None, :, 1]) ** 2
+        return jnp.exp(-d2 / 8.0) @ cols
+
+    truth = jnp.asarray(_poses(1)[0], jnp.float32)
+    image = render(params, truth)
+    noisy = pose_tools.turn_camera(truth, jnp.deg2rad(jnp.asarray([3.0, -2.0, 4.0], jnp.float32)))
+    assert pose_tools.rotation_error_deg(noisy, truth) > 5.0
+    fit = pose_tools.refine_rotation(render, params, image, noisy, border=1)
+    assert pose_tools.rotation_error_deg(fit.c2w, truth) < 0.2
+    assert fit.cost < 1e-3 * fit.cost_start
+    np.testing.assert_array_equal(fit.c2w[:3, 3], np.asarray(noisy[:3, 3]))
+    with pytest.raises(ValueError, match="border"):
+        pose_tools.refine_rotation(render, params, image, noisy, border=16)
