@@ -34,7 +34,11 @@ Rows (the ablations follow the paper's, scaled to the cpu preset): ``deepvoxels`
 (``deepvoxels_grid8``, ``deepvoxels_grid4``: R = 8, 4 with D = 2R planes, against the cpu preset's 16);
 rotational pose noise on the training views (``deepvoxels_noise1``, ``deepvoxels_noise5``: each camera
 turned about its centre by Euler angles uniform in ±1°, ±5°, the same draw for every seed; positions and
-test poses clean). Nearest neighbour picks by camera position, which the noise leaves alone.
+test poses clean). Nearest neighbour picks by camera position, which the noise leaves alone. Beyond the
+paper, ``deepvoxels_noise1_refined`` / ``deepvoxels_noise5_refined`` train half the steps on the noisy
+poses, refine every training rotation against the model's own render (`nvs_jax.pose_tools.refine_rotation`,
+Levenberg-Marquardt with optimistix on the photometric residual) and train the other half on the refined
+poses; their records carry the mean rotation error before and after the refinement.
 """
 
 from __future__ import annotations
@@ -64,9 +68,14 @@ ROWS = [
     ("deepvoxels_grid4", "deepvoxels", {"grid_resolution": "4"}, 1.0, "DeepVoxels, grid 4³ (D 8)", (25.15, None)),
     ("deepvoxels_noise1", "deepvoxels", {}, 1.0, "DeepVoxels, training rotations ±1°", (26.98, None)),
     ("deepvoxels_noise5", "deepvoxels", {}, 1.0, "DeepVoxels, training rotations ±5°", (23.33, None)),
+    ("deepvoxels_noise1_refined", "deepvoxels", {}, 1.0, "DeepVoxels, ±1°, poses refined at half time", None),
+    ("deepvoxels_noise5_refined", "deepvoxels", {}, 1.0, "DeepVoxels, ±5°, poses refined at half time", None),
 ]
 # Rotational pose noise (degrees, uniform per Euler angle) on the training views of a row.
-NOISE = {"deepvoxels_noise1": 1.0, "deepvoxels_noise5": 5.0}
+NOISE = {"deepvoxels_noise1": 1.0, "deepvoxels_noise5": 5.0, "deepvoxels_noise1_refined": 1.0,
+         "deepvoxels_noise5_refined": 5.0}
+# Rows whose training rotations are refined by the model itself halfway through (`refine_training_poses`).
+REFINED = ("deepvoxels_noise1_refined", "deepvoxels_noise5_refined")
 NOISE_SEED = 0  # the same perturbed poses for every training seed
 REFERENCES = [
     ("ref_nn", 1.0, "nearest neighbour", (17.96, 0.89)),
@@ -81,7 +90,7 @@ MAIN = ["deepvoxels", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"]
 # The train order puts cheap rows first so that a stopped run leaves complete seeds of them.
 TRAIN_ORDER = ["dv_tatarchenko", "dv_worrall", "dv_pix2pix", "deepvoxels", "deepvoxels_no_occlusion",
                "deepvoxels_views40", "deepvoxels_views20", "deepvoxels_grid8", "deepvoxels_grid4",
-               "deepvoxels_noise1", "deepvoxels_noise5"]
+               "deepvoxels_noise1", "deepvoxels_noise5", "deepvoxels_noise1_refined", "deepvoxels_noise5_refined"]
 METRICS = ["psnr", "ssim", "abs_rel"]
 IMAGE_METRICS = ("psnr", "ssim")
 CLAIMS = [
@@ -101,6 +110,8 @@ CLAIMS = [
     ("Pix2Pix beats nearest neighbour (its source)", "dv_pix2pix", "ref_nn", IMAGE_METRICS),
     ("pose noise hurts (0 vs ±1°)", "deepvoxels", "deepvoxels_noise1", IMAGE_METRICS),
     ("pose noise hurts (±1° vs ±5°)", "deepvoxels_noise1", "deepvoxels_noise5", IMAGE_METRICS),
+    ("pose refinement recovers ±1° noise", "deepvoxels_noise1_refined", "deepvoxels_noise1", IMAGE_METRICS),
+    ("pose refinement recovers ±5° noise", "deepvoxels_noise5_refined", "deepvoxels_noise5", IMAGE_METRICS),
 ]
 
 
@@ -143,6 +154,40 @@ def training_views(ds, row: str):
     return rotation_noise(view_subset(ds, FRACTION[row]), NOISE.get(row, 0.0))
 
 
+def refine_training_poses(spec, model_cfg, state, ds, path: Path, truth_c2w) -> tuple:
+    """Each training view's rotation refined against the model's own render of it
+    (`nvs_jax.pose_tools.refine_rotation`: Levenberg-Marquardt on the photometric residual, DeepVoxels'
+    border left out), from the grid and networks in ``state``. Saved to ``path`` (``.npz``, atomic) and
+    read back on a resumed run. Returns (the dataset with refined poses, rotation errors in degrees
+    against ``truth_c2w`` before and after)."""
+    import io
+
+    import jax
+    import jax.numpy as jnp
+
+    from nvs_jax import deepvoxels as dv
+    from nvs_jax import pose_tools
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    if path.is_file():
+        c2w = np.load(path)["c2w"]
+    else:
+        def render(st, c2w1):
+            inputs = {"tgt_c2w": c2w1[None], "intrinsics": jnp.asarray(ds.intrinsics[:1])}
+            return dv.predict(model_cfg, st, inputs)["image"][0]
+
+        border = dv.border_pixels(model_cfg.image_size)
+        state = jax.device_get(state)
+        c2w = np.stack([pose_tools.refine_rotation(render, state, ds.images[i], ds.c2w[i], border=border).c2w
+                        for i in range(len(ds.images))]).astype(np.float32)
+        buf = io.BytesIO()
+        np.savez(buf, c2w=c2w)
+        atomic_write_bytes(path, buf.getvalue())
+    before = pose_tools.rotation_error_deg(ds.c2w, truth_c2w)
+    after = pose_tools.rotation_error_deg(c2w, truth_c2w)
+    return dataclasses.replace(ds, c2w=c2w, meta={**ds.meta, "poses_refined": True}), before, after
+
+
 def record_dir(out: Path, obj: str, row: str, seed: int) -> Path:
     return Path(out) / "runs" / obj / row / f"seed{seed}"
 
@@ -170,7 +215,7 @@ def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed:
             split: str = "spiral", old: dict | None = None) -> dict:
     """Train (or resume) one row at one seed on one object, score it on ``split``, write its record
     (``old``: the record of the same run on another split, whose training time is kept)."""
-    from nvs_jax import models, results, train
+    from nvs_jax import models, pose_tools, results, train
     from nvs_jax.data import load_dataset
 
     _, name, over, _, _, _ = next(r for r in ROWS if r[0] == row)
@@ -178,10 +223,26 @@ def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed:
     overrides = {"steps": str(steps), "seed": str(seed), "progress": str(progress).lower(), "tensorboard": "false",
                  "num_devices": "1", **over}
     train_cfg, model_cfg = train.resolve_config(spec, "cpu", overrides)
-    train_ds = training_views(load_dataset(data, "train", image_size=train_cfg.image_size), row)
+    clean = load_dataset(data, "train", image_size=train_cfg.image_size)
+    train_ds = training_views(clean, row)
+    val_ds = load_dataset(data, "val", image_size=train_cfg.image_size)
+    extra = {}
     t0 = time.perf_counter()
-    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg,
-                       val_ds=load_dataset(data, "val", image_size=train_cfg.image_size), preset="cpu", data_path=data)
+    if row in REFINED:  # half the steps on the noisy poses, refine them with the model, the rest on the refined
+        half = dataclasses.replace(train_cfg, steps=steps // 2)
+        first = train.fit(spec, train_ds, workdir, half, model_cfg, val_ds=val_ds, preset="cpu", data_path=data)
+        t1 = time.perf_counter()
+        train_ds, before, after = refine_training_poses(spec, model_cfg, first.state, train_ds,
+                                                        workdir / "refined_poses.npz",
+                                                        view_subset(clean, FRACTION[row]).c2w)
+        extra = {"rotation_error_deg_noisy": float(np.mean(before)), "rotation_error_deg_refined": float(np.mean(after)),
+                 "rotation_error_deg_noisy_median": float(np.median(before)),
+                 "rotation_error_deg_refined_median": float(np.median(after)), "refine_time_s": time.perf_counter() - t1}
+        print(f"   rotation error {np.mean(before):.2f}° -> {np.mean(after):.2f}° (mean over views)", flush=True)
+    elif row in NOISE:
+        before = pose_tools.rotation_error_deg(train_ds.c2w, view_subset(clean, FRACTION[row]).c2w)
+        extra = {"rotation_error_deg_noisy": float(np.mean(before))}
+    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset="cpu", data_path=data)
     train_time, sps = time.perf_counter() - t0, float(result.steps_per_second)
     if old and old.get("step") == steps and result.start_step >= steps:  # only re-scored
         train_time, sps = old.get("train_time_s", train_time), old.get("steps_per_second", sps)
@@ -192,7 +253,7 @@ def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed:
                                 preset="cpu", step=scored.step, split=split, seed=seed, object=data.name,
                                 data=str(Path(data).absolute()), registry_model=name, overrides=over,
                                 training_views=len(train_ds.images), train_time_s=train_time,
-                                steps_per_second=sps, resumed_from=int(result.start_step))
+                                steps_per_second=sps, resumed_from=int(result.start_step), **extra)
 
 
 def write_references(data: Path, out: Path, split: str = "spiral") -> None:
