@@ -2,7 +2,8 @@
 
     nice -n 10 python experiments/bench_deepvoxels/bench.py [--preset cpu] [--repeats 10] [--data DIR]
 
-One run, medians over ``--repeats`` steps after a warm-up step. The 3D share is measured by timing,
+One run, medians over ``--repeats`` steps after a warm-up step; the compiled step's memory (XLA's
+``memory_analysis``: arguments, outputs, temporaries) and the load average beside them. The 3D share is measured by timing,
 at the step's own shapes, forward + backward of the three 3D networks alone (integration GRU, inpainting
 U-Net, occlusion net on the two target frusta), all of whose convolutions are `nvs_jax.nets.conv3d`'s,
 and dividing their sum by the step's median. Writes results.json next to this file.
@@ -55,6 +56,10 @@ def main(argv=None):
     t = time.perf_counter()
     compiled = step.lower(state, batch, key).compile()
     compile_s = time.perf_counter() - t
+    mem = compiled.memory_analysis()
+    memory = {k: int(getattr(mem, k)) for k in ("argument_size_in_bytes", "output_size_in_bytes",
+                                                 "temp_size_in_bytes", "generated_code_size_in_bytes")
+              if mem is not None and hasattr(mem, k)}
     ts = []
     for i in range(args.repeats + 1):
         b = train.train_batch(spec, mc, ds, tc, i)
@@ -90,7 +95,8 @@ def main(argv=None):
     res = {"preset": args.preset, "config": {k2: getattr(mc, k2) for k2 in ("image_size", "feature_size",
            "grid_resolution", "grid_features", "depth_planes", "nf0", "conv3d_impl")} | {"depth_planes": d},
            "backend": jax.default_backend(), "compile_s": compile_s, "step_s": step_s, "step_times_s": ts,
-           "parts_fwd_bwd_s": parts, "share_3d": share}
+           "parts_fwd_bwd_s": parts, "share_3d": share, "memory_bytes": memory,
+           "loadavg": list(__import__("os").getloadavg())}
     (HERE / "results.json").write_text(json.dumps(res, indent=2))
     print(json.dumps(res, indent=2))
 
