@@ -48,8 +48,18 @@ sampling truncates rows and passes exactly zero gradient to the vertical coordin
 `nvs_jax.render.warp` samples correctly; the
 DeepVoxels generator's frustum row index is a true division (``tmp / W``); the
 ``lambda_loss_rotatec`` typo that fixes λ_3D at 0.3 for the DeepVoxels generator; ``EqualizedConv3d``
-scaling its weights with ksize² Cin (`nvs_jax.nets.style.EqualizedConv` uses the 3D fan-in). (The
-last two concern the DeepVoxels-based generator, which is not implemented here.)
+scaling its weights with ksize² Cin (`nvs_jax.nets.style.EqualizedConv` uses the 3D fan-in). The
+DeepVoxels updater's typo also means it never switches occlusion-aware masking on; here the DeepVoxels
+generator is masked after the warm-up like the others, with λ_3D = 0.3 (the value the typo fixes, the
+one its config states) and λ_geo = 3.
+
+The DeepVoxels-based generator (Sec. 3.1, App. B; `nvs_jax.rgbdgan_voxel.VoxelSynthesis`): a style-
+modulated 3D generator of a feature volume, sampled in the camera's frustum, an occlusion step
+(``occlusion``: ``"opacity"``, the official car setting; ``"softmax"``; ``"hologan"``, the HoloGAN-like
+learned projection of the frustum channels with a constant depth) and a 2D AdaIN renderer. The camera
+enters only through the frustum. Its z is read as two halves: the volume's style from the first, the
+renderer's from the second (the official code draws a second z for the renderer); both views of a pair
+share both. Its intrinsics are static (``fov_deg``, checked against the data at init).
 
 Other choices: the StyleGAN-like generator's per-pixel noise is drawn per example from a key that
 both views of a pair share (the official code draws it independently), so the 3D loss compares the
@@ -125,21 +135,37 @@ class RGBDGANConfig:
     eval_swd_patches: int = 64
     conditional: bool = True
     occlusion_aware: bool = True
+    # the DeepVoxels-based generator (generator="deepvoxels"; `nvs_jax.rgbdgan_voxel`)
+    occlusion: str = "opacity"
+    voxel_widths: Sequence[int] = (64, 64, 32, 32)
+    voxel_features: int = 32
+    voxel_planes: int = 56
+    render_widths: Sequence[int] = (512, 1024, 1024, 512, 256)
+    fov_deg: float = 40.0
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "d_widths", tuple(int(w) for w in self.d_widths))
+        object.__setattr__(self, "voxel_widths", tuple(int(w) for w in self.voxel_widths))
+        object.__setattr__(self, "render_widths", tuple(int(w) for w in self.render_widths))
         object.__setattr__(self, "azimuth_range", tuple(float(a) for a in self.azimuth_range))
         object.__setattr__(self, "elevation_range", tuple(float(a) for a in self.elevation_range))
         if not self.conditional and self.use_3d:
             raise ValueError("conditional=False (an unconditional GAN) needs use_3d=False: the 3D loss warps "
                              "between two commanded cameras")
-        if self.generator not in ("pggan", "stylegan"):
-            raise ValueError(f"generator must be 'pggan' or 'stylegan', got {self.generator!r}")
+        if self.generator not in ("pggan", "stylegan", "deepvoxels"):
+            raise ValueError(f"generator must be 'pggan', 'stylegan' or 'deepvoxels', got {self.generator!r}")
+        if self.generator == "deepvoxels":
+            if self.z_dim % 2:
+                raise ValueError(f"the deepvoxels generator reads z as two halves: z_dim must be even, got {self.z_dim}")
+            if self.occlusion not in ("opacity", "softmax", "hologan"):
+                raise ValueError(f"occlusion must be 'opacity', 'softmax' or 'hologan', got {self.occlusion!r}")
+            if not 0 < self.fov_deg < 180:
+                raise ValueError(f"fov_deg must be in (0, 180), got {self.fov_deg}")
         if self.image_size < 4 or self.image_size & (self.image_size - 1):
             raise ValueError(f"image_size must be a power of two >= 4, got {self.image_size}")
         levels = int(round(math.log2(self.image_size))) - 1
-        if len(self.widths) != levels or min(self.widths) < 1:
+        if self.generator != "deepvoxels" and (len(self.widths) != levels or min(self.widths) < 1):
             raise ValueError(f"widths must give {levels} positive channel counts for 4² .. {self.image_size}², "
                              f"got {self.widths}")
         if len(self.d_widths) < 1 or 4 * 2 ** (len(self.d_widths) - 1) != self.image_size:
@@ -164,7 +190,24 @@ class RGBDGANConfig:
     @property
     def geo_weight(self) -> float:
         """λ_geo of L_3D: the configured value, or the official default of the generator."""
-        return self.lambda_geo or (1.0 if self.generator == "pggan" else 2.0)
+        return self.lambda_geo or {"pggan": 1.0, "stylegan": 2.0, "deepvoxels": 3.0}[self.generator]
+
+    def voxel_synthesis(self):
+        """The `nvs_jax.rgbdgan_voxel.VoxelSynthesis` of this config (generator="deepvoxels")."""
+        from nvs_jax import rgbdgan_voxel as rv
+
+        side = rv.grid_side_for_intrinsics(self.intrinsics(), (self.image_size, self.image_size))
+        near, far = rv.bounding_range(side)
+        return rv.VoxelSynthesis(volume_widths=self.voxel_widths, feature_channels=self.voxel_features,
+                                 num_depth=self.voxel_planes, render_widths=self.render_widths,
+                                 occlusion=self.occlusion, image_size=self.image_size, grid_side=side, near=near,
+                                 far=far, hologan_width=min(32, self.voxel_features * 2))
+
+    def intrinsics(self) -> np.ndarray:
+        """[3, 3] pinhole intrinsics of ``fov_deg`` at ``image_size`` (integer pixel centres)."""
+        s = self.image_size
+        f = 0.5 * s / math.tan(math.radians(self.fov_deg) / 2.0)
+        return np.array([[f, 0.0, (s - 1) / 2.0], [0.0, f, (s - 1) / 2.0], [0.0, 0.0, 1.0]], np.float32)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -300,6 +343,8 @@ def _networks(cfg: RGBDGANConfig):
     d = style.ResNetDiscriminator(widths=cfg.d_widths, head="conv")
     if cfg.generator == "pggan":
         return {"gen": PGGANGenerator(cfg.widths)}, d
+    if cfg.generator == "deepvoxels":
+        return {"gen": cfg.voxel_synthesis(), "map": style.MappingNetwork(cfg.mapping_width, cfg.mapping_layers)}, d
     return {"gen": StyleSynthesis(cfg.widths), "map": StyleMapping(cfg.mapping_width, cfg.mapping_layers)}, d
 
 
@@ -307,6 +352,13 @@ def generate(cfg: RGBDGANConfig, g_params, z, azimuth, elevation, noise_keys):
     """G(z, c): z [B, Z], angles [B] radians, noise_keys [B] typed keys -> (rgb [B, H, W, 3] in ~[-1, 1],
     depth [B, H, W]). ``g_params`` is ``{"gen": ..., "map": ...}`` (no "map" for PGGAN)."""
     nets, _ = _networks(cfg)
+    if cfg.generator == "deepvoxels":
+        z1, z2 = jnp.split(z, 2, axis=-1)
+        w, w2 = (nets["map"].apply({"params": g_params["map"]}, zz) for zz in (z1, z2))
+        c2w = camera.spherical_pose_jax(azimuth, elevation, cfg.camera_radius)
+        if not cfg.conditional:
+            c2w = jnp.broadcast_to(camera.spherical_pose_jax(jnp.zeros(()), jnp.zeros(()), cfg.camera_radius), c2w.shape)
+        return nets["gen"].apply({"params": g_params["gen"]}, w, c2w, jnp.asarray(cfg.intrinsics()), w_render=w2)
     theta = camera_code(azimuth, elevation)
     if not cfg.conditional:  # the unconditional baseline: the same (zero) code for every camera
         theta = jnp.zeros_like(theta)
@@ -393,7 +445,17 @@ def init(cfg, batch, *, key):
     z, nk = _latents(cfg, jnp.zeros((1,), jnp.int32))
     theta = jnp.zeros((1, 4), jnp.float32)
     g = {}
-    if cfg.generator == "pggan":
+    if cfg.generator == "deepvoxels":
+        k = np.asarray(batch["intrinsics"][0], np.float64) if "intrinsics" in batch else None
+        if k is not None and not np.allclose(k, cfg.intrinsics(), rtol=1e-3, atol=1e-3):
+            raise ValueError(f"the deepvoxels generator renders with fov_deg={cfg.fov_deg} (intrinsics "
+                             f"{cfg.intrinsics().tolist()}), the data's are {k.tolist()}: set fov_deg to the data's")
+        z1 = z[:, : cfg.z_dim // 2]
+        g["map"] = nets["map"].init(km, z1)["params"]
+        wv = nets["map"].apply({"params": g["map"]}, z1)
+        c2w = camera.spherical_pose_jax(jnp.zeros((1,)), jnp.zeros((1,)), cfg.camera_radius)
+        g["gen"] = nets["gen"].init(kg, wv, c2w, jnp.asarray(cfg.intrinsics()), w_render=wv)["params"]
+    elif cfg.generator == "pggan":
         g["gen"] = nets["gen"].init(kg, z, theta)["params"]
     else:
         g["map"] = nets["map"].init(km, z, theta)["params"]
@@ -409,7 +471,7 @@ def optimizers(cfg):
         return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(lr, b1=cfg.beta1, b2=cfg.beta2))
 
     opts = {"gen": adam(cfg.lr_g), "dis": adam(cfg.lr_d)}
-    if cfg.generator == "stylegan":
+    if cfg.generator in ("stylegan", "deepvoxels"):
         opts["map"] = adam(cfg.lr_mapping)
     return opts
 
@@ -532,6 +594,21 @@ VARIANTS = {
     # ablations of the 3D loss on StyleGAN
     "stylegan_no_floor": dict(generator="stylegan", use_3d=True, lambda_depth=0.0),
     "stylegan_no_occlusion": dict(generator="stylegan", use_3d=True, occlusion_aware=False),
+    # the DeepVoxels-based generator (Table 1's "DeepVoxels" rows, "HoloGAN-like"): λ_3D 0.3, λ_geo 3
+    "deepvoxels": dict(generator="deepvoxels", use_3d=True, occlusion="opacity", lambda_3d=0.3),
+    "deepvoxels_no3d": dict(generator="deepvoxels", use_3d=False, occlusion="opacity"),
+    "deepvoxels_softmax": dict(generator="deepvoxels", use_3d=True, occlusion="softmax", lambda_3d=0.3),
+    "hologan": dict(generator="deepvoxels", use_3d=False, occlusion="hologan"),
+}
+# Sizes of the DeepVoxels-based generator per preset (`nvs_jax.rgbdgan_voxel`: the official widths at
+# paper size; a 16³ × 16 volume, D = 28 at cpu size).
+_VOXEL = {
+    "paper": dict(image_size=64, z_dim=512, mapping_width=256, voxel_widths=(64, 64, 32, 32), voxel_features=32,
+                  voxel_planes=56, render_widths=(512, 1024, 1024, 512, 256), d_widths=(64, 128, 256, 256, 256)),
+    "cpu": dict(z_dim=128, mapping_width=64, voxel_widths=(32, 32, 16), voxel_features=16, voxel_planes=28,
+                render_widths=(64, 128, 128, 64, 32)),
+    "smoke": dict(z_dim=16, mapping_width=8, voxel_widths=(8, 8), voxel_features=8, voxel_planes=14,
+                  render_widths=(8, 8, 8, 8, 8)),
 }
 
 # CPU: 32², the paper's structure with narrow layers and a 4-layer mapping network.
@@ -549,14 +626,24 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> RGBDGANC
     sizes = {"smoke": _SMOKE, "cpu": _CPU, "paper": {}}
     if preset not in sizes:
         raise ValueError(f"unknown preset {preset!r}; choose from {sorted(sizes)}")
-    return RGBDGANConfig(**{**sizes[preset], **VARIANTS[variant], **overrides})
+    voxel = _VOXEL[preset] if VARIANTS[variant]["generator"] == "deepvoxels" else {}
+    return RGBDGANConfig(**{**sizes[preset], **voxel, **VARIANTS[variant], **overrides})
+
+
+def _schedule(variant: str, preset: str) -> dict:
+    """The category schedule; the DeepVoxels-based generator's paper run is 64² at batch 10 (its config)."""
+    sched = dict(train.schedule("category", preset))
+    if preset == "paper" and VARIANTS[variant]["generator"] == "deepvoxels":
+        sched.update(image_size=64, batch_size=10)
+    return sched
 
 
 for _variant in VARIANTS:
+    _kind = "unconditional RGB" if not VARIANTS[_variant].get("conditional", True) else "camera-conditioned RGBD"
     models.register(models.ModelSpec(
         name=f"rgbdgan_{_variant}", family="category", config=RGBDGANConfig,
-        presets={p: (train.schedule("category", p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
+        presets={p: (_schedule(_variant, p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,
         evaluator=evaluator,
-        description=f"RGBD-GAN ({_variant.replace('_', ' ')}): camera-conditioned RGBD generation of one category"),
+        description=f"RGBD-GAN ({_variant.replace('_', ' ')}): {_kind} generation of one category"),
         replace=True)

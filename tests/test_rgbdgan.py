@@ -322,3 +322,35 @@ def test_the_3d_ablations_switch_their_term(monkeypatch, variant, occlusion, flo
         assert not isinstance(seen["occlusion_aware"], bool)  # the traced warm-up switch
     else:
         assert seen["occlusion_aware"] is False
+
+
+@pytest.mark.parametrize("variant", ["deepvoxels", "deepvoxels_no3d", "deepvoxels_softmax", "hologan"])
+def test_the_deepvoxels_generator_variants_are_wired(variant):
+    """The DeepVoxels-based generator through the trainer's interface (traced, not run): the official
+    loss weights (λ_3D 0.3, λ_geo 3), its occlusion setting, the mapping network in its own optimizer
+    group, the 3D loss only where the variant has it, depth and RGB of the image's size; intrinsics other
+    than its static ones are refused at init."""
+    spec = models.get(f"rgbdgan_{variant}")
+    tc, mc = train.resolve_config(spec, "smoke", {})
+    assert mc.generator == "deepvoxels" and mc.geo_weight == 3.0
+    assert mc.occlusion == {"deepvoxels": "opacity", "deepvoxels_no3d": "opacity", "deepvoxels_softmax": "softmax",
+                            "hologan": "hologan"}[variant]
+    assert mc.use_3d == (variant in ("deepvoxels", "deepvoxels_softmax"))
+    if mc.use_3d:
+        assert mc.lambda_3d == 0.3
+    k = mc.intrinsics()
+    batch = {"image": np.zeros((4, S, S, 3), np.float32), "intrinsics": np.tile(k, (4, 1, 1)),
+             "seed": np.arange(4, dtype=np.int32)}
+    state = jax.eval_shape(lambda: train.init_state(spec, mc, batch, jax.random.key(0, impl=train.KEY_IMPL)))
+    assert set(state.params) == {"gen", "map", "dis", "gen_ema"}
+    assert set(train.model_optimizers(spec, mc)) == {"gen", "map", "dis"}
+    new, m = jax.eval_shape(lambda s, b: train.step_function(spec, mc)(s, b, jax.random.key(1, impl=train.KEY_IMPL)),
+                            state, batch)
+    assert ("loss/g_3d" in m) == mc.use_3d
+    with train.dtype_policy():
+        pred = jax.eval_shape(lambda st: spec.predict(mc, st, {"tgt_c2w": jnp.tile(jnp.eye(4), (2, 1, 1)),
+                                                               "seed": jnp.arange(2, dtype=jnp.int32)}), new)
+    assert pred["image"].shape == (2, S, S, 3) and pred["depth"].shape == (2, S, S)
+    bad = {**batch, "intrinsics": np.tile(k * np.array([[2.0, 1, 1], [1, 2.0, 1], [1, 1, 1]], np.float32), (4, 1, 1))}
+    with pytest.raises(ValueError, match="fov_deg"):
+        jax.eval_shape(lambda: train.init_state(spec, mc, bad, jax.random.key(0, impl=train.KEY_IMPL)))
