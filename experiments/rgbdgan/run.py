@@ -1,141 +1,221 @@
-"""RGBD-GAN on the procedural car category at the cpu preset (32², batch 16, 3,000 steps), per variant.
+"""RGBD-GAN on the procedural car category at the cpu preset (32², batch 16), one evaluation record per
+variant and seed, with camera control measured (`nvs_jax.rgbdgan_measures`).
 
-Command (resumable: re-running continues each unfinished run from its latest checkpoint and skips
-finished ones; every output is written atomically):
+    PYOPENGL_PLATFORM=egl python experiments/rgbdgan/run.py --main        # PGGAN / StyleGAN ± the 3D loss
+    PYOPENGL_PLATFORM=egl python experiments/rgbdgan/run.py [--variants rgbdgan_pggan,...] [--seeds 0,1,2]
+        [--steps 3000]
+    python experiments/rgbdgan/run.py --report-only                       # tables from the records
 
-    PYOPENGL_PLATFORM=egl nice -n 10 .venv/bin/python experiments/rgbdgan/run.py \\
-        --variants rgbdgan_pggan rgbdgan_pggan_no3d --seeds 0 [--steps N]
+Data: ``--data`` (generated on first use: `nvs_jax.data.generate("category", ..., size=32)`, 200 train
+cars, one random view each). Every run trains with `nvs_jax.train.fit` (``--workdirs/VARIANT/seedS``,
+resumable) and writes its record (``--out/runs/VARIANT/seedS/``: ``metrics.json`` + ``per_example.csv``,
+`nvs_jax.results`) as soon as it is measured; a rerun skips what is recorded.
 
-Data: ``experiments/rgbdgan/data`` (generated on first use: `nvs_jax.data.generate("category", ...,
-size=32)`, 200 train instances, one random view each). Writes ``results/results.json``,
-``results/results.md`` and ``results/samples_<run>.png`` (4 seeds swept over 8 azimuths at elevation 0,
-RGB and depth rows). Measures per run:
+Measures, on the same N generated objects for every run (object i = latent seed 10,000 + i, at a
+commanded camera drawn once from the data's prior, rng 0) — per example, so that two runs are paired:
 
-* SWD × 10³ (PGGAN's multi-scale sliced Wasserstein distance, `nvs_jax.metrics`) between images
-  generated at the test split's cameras and the test images (the model's evaluator, `train.score_run`);
-* camera obedience on generated pairs (one seed, azimuth a and a + Δ, elevation 0, Δ = 0.2 and 0.5 rad):
-  the azimuth change recovered from the RGBD pair (`nvs_jax.pose_tools.recover_azimuth`), its error
-  in degrees, and the warp consistency (`rgbd_consistency_terms`, mean over valid pixels) at the
-  commanded Δ against the reversed -Δ -- a generator that obeys its camera is more consistent at +Δ;
-* step time (median of the logged intervals) and total train time.
+* ``az_err_mod180`` / ``az_err`` / ``flipped`` / ``el_err``: the pose a regressor reads from the image
+  (`rgbdgan_measures.fit_pose_regressor`, trained once on the *real* train split's ground-truth cameras)
+  against the commanded camera, after the best global sign and offset (`pose_accuracy`);
+  ``az_err_mod180_shuffled``: the same with the commands permuted (8 permutations averaged per object:
+  the chance level of this run);
+* ``cons_rgb_fwd`` / ``cons_rgb_rev`` / ``cons_gap`` / ``valid_fwd``: the warp consistency of view a and
+  view a + Δ (Δ = 0.5 rad) judged at the commanded +Δ and the reversed −Δ (foreground only), their
+  difference (positive: the commanded direction explains the pair better) and the valid share;
+* ``pose_rec_err``: |Δ recovered from the RGBD pair − Δ| in degrees (`pose_tools.recover_azimuth`);
+* ``fg_depth_median``, ``bg_nearer``: the object's median depth and whether the background is nearer;
+* summary only: SWD × 10³ against the test images (the model's evaluator), the fitted sign and offset.
 
-Expected cost on a shared 2-core CPU: about 0.5-1 s per step for the PGGAN-like generator.
+Reference records (non-learned, seed 0): ``ref_real`` — the regressor on the real test images against
+their true cameras (the floor of the pose measures) and their real depth statistics; the SWD of real
+train against real test images is in its summary. Findings (`nvs_jax.results.finding`, two-level paired
+bootstrap over the objects and seeds; "held" only when the interval excludes zero): the 3D loss improves
+camera control for each generator, a conditional generator beats its own chance level, the depth floor
+and the occlusion-aware masking matter. Writes ``results.md`` / ``.json``, ``findings.md`` / ``.json`` and
+``samples_VARIANT.png`` (seed 0: four objects swept over eight azimuths, RGB and depth rows).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from nvs_jax import camera, metrics, models, pose_tools, train, visual
-from nvs_jax.data import generate, load_dataset
-from nvs_jax.render import warp
-
 HERE = Path(__file__).resolve().parent
-PAPER_FID = {  # RGBD-GAN Table 1, ShapeNet car, 128² (FID; not comparable with SWD at 32²). The paper's
-    # "PGGAN" / "StyleGAN" rows are unconditional GANs; the camera-conditioned *_no3d runs have no paper row.
-    "rgbdgan_pggan_uncond": 16.7, "rgbdgan_pggan": 14.5, "rgbdgan_stylegan_uncond": 15.5, "rgbdgan_stylegan": 13.5}
-DELTAS = (0.2, 0.5)
+# (variant, label, the paper's FID on ShapeNet car at 128², Table 1 — another metric, data and scale)
+VARIANTS = [
+    ("rgbdgan_pggan_uncond", "PGGAN, unconditional", 16.7),
+    ("rgbdgan_pggan_no3d", "PGGAN, camera, no 3D loss", None),
+    ("rgbdgan_pggan", "PGGAN + 3D loss", 14.5),
+    ("rgbdgan_stylegan_uncond", "StyleGAN, unconditional", 15.5),
+    ("rgbdgan_stylegan_no3d", "StyleGAN, camera, no 3D loss", None),
+    ("rgbdgan_stylegan", "StyleGAN + 3D loss", 13.5),
+    ("rgbdgan_stylegan_no_floor", "StyleGAN + 3D loss, no depth floor", None),
+    ("rgbdgan_stylegan_no_occlusion", "StyleGAN + 3D loss, no occlusion masking", None),
+    ("rgbdgan_hologan", "HoloGAN-like", 33.5),
+    ("rgbdgan_deepvoxels_no3d", "DeepVoxels (opacity)", 28.6),
+    ("rgbdgan_deepvoxels", "DeepVoxels (opacity) + 3D loss", 31.2),
+    ("rgbdgan_deepvoxels_softmax", "DeepVoxels (softmax) + 3D loss", None),
+]
+LABEL = {v: lab for v, lab, _ in VARIANTS} | {"ref_real": "real images (the regressor's floor)"}
+PAPER_FID = {v: f for v, _, f in VARIANTS}
+MAIN = ["rgbdgan_pggan", "rgbdgan_pggan_no3d", "rgbdgan_stylegan", "rgbdgan_stylegan_no3d"]
+TRAIN_ORDER = MAIN + [v for v, _, _ in VARIANTS if v not in MAIN]
+DELTA = 0.5
+NUM_OBJECTS = 48
+METRICS = {"az_err_mod180": "min", "az_err": "min", "flipped": "min", "el_err": "min", "az_err_mod180_shuffled": "min",
+           "cons_rgb_fwd": "min", "cons_rgb_rev": "min", "cons_gap": "max", "valid_fwd": "max", "pose_rec_err": "min",
+           "fg_depth_median": "min", "bg_nearer": "min"}
+# (claim, A, metric of A, B, metric of B, direction): "A is better than B"
+CLAIMS = []
+for gen in ("pggan", "stylegan", "deepvoxels"):
+    a, b = f"rgbdgan_{gen}", f"rgbdgan_{gen}_no3d"
+    CLAIMS += [(f"the 3D loss improves camera control ({gen})", a, m, b, m, METRICS[m])
+               for m in ("az_err_mod180", "cons_gap", "pose_rec_err")]
+for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d"):
+    CLAIMS.append((f"{v[8:]} obeys its camera (beats its own chance level)", v, "az_err_mod180", v,
+                   "az_err_mod180_shuffled", "min"))
+CLAIMS += [
+    ("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "valid_fwd", "rgbdgan_stylegan_no_floor",
+     "valid_fwd", "max"),
+    ("the depth floor keeps the background behind", "rgbdgan_stylegan", "bg_nearer", "rgbdgan_stylegan_no_floor",
+     "bg_nearer", "min"),
+    ("occlusion-aware masking matters (pose)", "rgbdgan_stylegan", "az_err_mod180", "rgbdgan_stylegan_no_occlusion",
+     "az_err_mod180", "min"),
+    ("occlusion-aware masking matters (consistency)", "rgbdgan_stylegan", "cons_gap", "rgbdgan_stylegan_no_occlusion",
+     "cons_gap", "max"),
+]
 
 
-def atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def _write(path: Path, text: str) -> None:
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, text.encode())
 
 
-def train_run(name, seed, data_dir, out, steps):
-    """Train (or resume) one run; returns its record of time spent (accumulated over resumed segments)."""
-    spec = models.get(name)
-    overrides = {"seed": str(seed), "progress": "false", "tensorboard": "false"}
-    if steps:
-        overrides["steps"] = str(steps)
-    tc, mc = train.resolve_config(spec, "cpu", overrides)
-    workdir = out / "runs" / f"{name}_s{seed}"
-    timing_path = workdir.parent / f"{workdir.name}_timing.json"
-    timing = json.loads(timing_path.read_text()) if timing_path.exists() else {"train_seconds": 0.0, "segments": []}
-    if timing.get("finished_steps") == tc.steps:
-        return workdir, timing
-    train_ds = load_dataset(data_dir, "train")
-    val_ds = load_dataset(data_dir, "val")
-    t = time.perf_counter()
-    res = train.fit(spec, train_ds, workdir, tc, mc, val_ds=val_ds, preset="cpu", data_path=data_dir)
-    wall = time.perf_counter() - t
-    timing["train_seconds"] += wall
-    timing["segments"].append({"start_step": res.start_step, "wall_seconds": wall,
-                               "steps_per_second": res.steps_per_second, "seconds": res.seconds})
-    timing["finished_steps"] = tc.steps
-    timing_path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(timing_path, json.dumps(timing, indent=1))
-    return workdir, timing
+def _fmt(x, digits=2):
+    return "—" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
 
-def median_step_seconds(workdir: Path) -> float | None:
-    """Median seconds per step from the wall-clock stamps of metrics.jsonl (logged every log_every steps)."""
-    path = workdir / "metrics.jsonl"
-    if not path.exists():
-        return None
-    rows = [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
-    stamps = [(r["step"], r["time"]) for r in rows if "time" in r and "step" in r and "loss" in r]
-    dt = [(t2 - t1) / (s2 - s1) for (s1, t1), (s2, t2) in zip(stamps, stamps[1:]) if s2 > s1]
-    return float(np.median(dt)) if dt else None
+def pose_regressor(data: Path, cache: Path):
+    """The pose regressor of the real train split's images and cameras (trained once, cached)."""
+    import jax
+    from flax import serialization
+
+    from nvs_jax import rgbdgan, rgbdgan_measures as rm
+    from nvs_jax.data import load_dataset
+
+    if cache.is_file():
+        return serialization.msgpack_restore(cache.read_bytes())
+    tr = load_dataset(data, "train")
+    az, el = (np.asarray(a) for a in rgbdgan.angles_from_c2w(tr.c2w))
+    params = rm.fit_pose_regressor(tr.images, az, el, key=jax.random.key(0), steps=1500)
+    params = jax.device_get(params)
+    _write_bytes(cache, serialization.msgpack_serialize(params))
+    return params
 
 
-def untrained_swd(spec, cfg, train_cfg, ds) -> float:
-    """The evaluator's SWD of a freshly initialised generator (the run's own init key) on ``ds``."""
-    mesh = train.make_mesh(train_cfg.num_devices)
-    example = train.eval_batch(spec, cfg, ds, np.arange(train_cfg.batch_size) % len(ds))
-    state = train.init_state(spec, cfg, example, train.root_keys(train_cfg.seed)[0])
-    ev = train.evaluate_dataset(spec, cfg, state, ds, train.eval_batch_size(train_cfg, mesh), mesh)
-    return float(ev.summary["swd"])
+def _write_bytes(path: Path, data: bytes) -> None:
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, data)
 
 
-def wall_seconds_from_log(workdir: Path) -> float:
-    """Seconds between the first and the last record of metrics.jsonl (a run still in progress)."""
-    rows = [json.loads(l) for l in (workdir / "metrics.jsonl").read_text().splitlines() if l.strip()]
-    return float(rows[-1]["time"] - rows[0]["time"]) if len(rows) > 1 else 0.0
-
-
-def camera_measures(spec, cfg, state, intrinsics, num_seeds=8):
-    """Pose recovery and forward / reversed consistency on generated pairs (see the module docstring)."""
-    predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
+def commanded_cameras(cfg, n: int):
+    """The N commanded cameras (azimuth, elevation) every run is measured at: uniform over the prior."""
     rng = np.random.default_rng(0)
-    rows = []
-    for seed in range(num_seeds):
-        a = float(rng.uniform(-np.pi, np.pi))
-        az = np.array([a] + [a + d for d in DELTAS], np.float32)
-        c2w = camera.spherical_pose_jax(jnp.asarray(az), jnp.zeros(len(az)), 1.0)
-        pred = predict(state, {"tgt_c2w": c2w, "seed": jnp.full((len(az),), 10_000 + seed, jnp.int32)})
-        rgb, depth = np.asarray(pred["image"]), np.asarray(pred["depth"])
-        for i, d in enumerate(DELTAS, start=1):
-            fit = pose_tools.recover_azimuth(rgb[0], depth[0], rgb[i], depth[i], intrinsics, c2w[0],
-                                             search=(-1.0, 1.0), num=41)
-            fwd = warp.rgbd_consistency_terms(rgb[0], depth[0], rgb[i], depth[i], intrinsics, c2w[0], c2w[i])
-            rev_c2w = pose_tools.rotate_about_z(c2w[0], -d)
-            rev = warp.rgbd_consistency_terms(rgb[0], depth[0], rgb[i], depth[i], intrinsics, c2w[0], rev_c2w)
-            rows.append({"seed": seed, "delta": d, "recovered": fit.delta,
-                         "error_deg": float(np.rad2deg(abs(fit.delta - d))),
-                         "consistency_fwd": float(jnp.sum(fwd.rgb)), "consistency_rev": float(jnp.sum(rev.rgb))})
-    out = {}
-    for d in DELTAS:
-        sel = [r for r in rows if r["delta"] == d]
-        out[f"pose_error_deg@{d}"] = float(np.median([r["error_deg"] for r in sel]))
-        out[f"recovered_median@{d}"] = float(np.median([r["recovered"] for r in sel]))
-        out[f"consistency_fwd@{d}"] = float(np.mean([r["consistency_fwd"] for r in sel]))
-        out[f"consistency_rev@{d}"] = float(np.mean([r["consistency_rev"] for r in sel]))
-        out[f"fwd_better_share@{d}"] = float(np.mean([r["consistency_fwd"] < r["consistency_rev"] for r in sel]))
-    return out, rows
+    az = rng.uniform(cfg.azimuth_range[0], cfg.azimuth_range[1], n)
+    el = rng.uniform(cfg.elevation_range[0], cfg.elevation_range[1], n)
+    return az.astype(np.float32), el.astype(np.float32)
 
 
-def sample_grid(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), num_az=8):
+def measure(spec, cfg, state, regressor, intrinsics, n: int = NUM_OBJECTS) -> tuple[dict, dict]:
+    """Per-object measures of one trained run (see the module docstring) and its summary extras."""
+    import jax
+    import jax.numpy as jnp
+
+    from nvs_jax import camera, pose_tools, rgbdgan_measures as rm
+
+    predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
+    seeds = jnp.arange(10_000, 10_000 + n, dtype=jnp.int32)
+    az, el = commanded_cameras(cfg, n)
+
+    def render(a, e):
+        out = predict(state, {"tgt_c2w": camera.spherical_pose_jax(jnp.asarray(a), jnp.asarray(e), cfg.camera_radius),
+                              "seed": seeds})
+        return np.asarray(out["image"]), np.asarray(out["depth"])
+
+    rgb1, d1 = render(az, el)
+    rgb2, d2 = render(az + DELTA, el)
+    pa, pe = rm.predict_pose(regressor, rgb1)
+    acc = rm.pose_accuracy(pa, pe, az, el)
+    shuf = rm.shuffled_pose_accuracy(pa, pe, az, el, rng=np.random.default_rng(1), permutations=8)
+    c2w1 = np.asarray(camera.spherical_pose_jax(jnp.asarray(az), jnp.asarray(el), cfg.camera_radius))
+    m1, m2 = rm.foreground_mask(rgb1), rm.foreground_mask(rgb2)
+    cons = rm.consistency_forward_reversed(rgb1, d1, rgb2, d2, intrinsics, c2w1, DELTA, mask1=m1, mask2=m2)
+    rec = np.array([abs(pose_tools.recover_azimuth(rgb1[i], d1[i], rgb2[i], d2[i], intrinsics, c2w1[i]).delta - DELTA)
+                    for i in range(n)])
+    bg = rm.background_nearer_rate(d1, m1)
+    fg_med = rm.depth_percentiles(d1, m1, q=(50.0,))[:, 0]
+    per = {"index": np.arange(n), "az_err_mod180": acc["azimuth_error_mod180_deg"], "az_err": acc["azimuth_error_deg"],
+           "flipped": acc["flipped"].astype(np.float64), "el_err": acc["elevation_error_deg"],
+           "az_err_mod180_shuffled": _shuffled_per_example(shuf, n),
+           "cons_rgb_fwd": cons["forward"]["rgb_error"], "cons_rgb_rev": cons["reversed"]["rgb_error"],
+           "cons_gap": cons["rgb_difference"], "valid_fwd": cons["forward"]["valid_fraction"],
+           "pose_rec_err": np.rad2deg(rec), "fg_depth_median": fg_med,
+           "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)}
+    extra = {"pose_sign": int(acc["sign"]), "pose_offset_deg": float(acc["offset_deg"]),
+             "forward_better_rate": float(cons["forward_better_rate"])}
+    return per, extra
+
+
+def _shuffled_per_example(shuf, n):
+    """Each example's error against the permuted commands, averaged over the permutations: [N]."""
+    return np.asarray(shuf["azimuth_error_mod180_deg"], np.float64).reshape(-1, n).mean(0)
+
+
+def write_reference(data: Path, out: Path, regressor) -> None:
+    """``ref_real``: the regressor on the real test images (the floor), real depth statistics, real SWD."""
+    import jax
+
+    from nvs_jax import metrics, rgbdgan, rgbdgan_measures as rm
+    from nvs_jax import results
+    from nvs_jax.data import load_dataset
+
+    rec = out / "runs" / "ref_real" / "seed0"
+    if (rec / "metrics.json").is_file():
+        return
+    te, tr = load_dataset(data, "test"), load_dataset(data, "train")
+    az, el = (np.asarray(a) for a in rgbdgan.angles_from_c2w(te.c2w))
+    pa, pe = rm.predict_pose(regressor, te.images)
+    acc = rm.pose_accuracy(pa, pe, az, el, align=False)
+    shuf = rm.shuffled_pose_accuracy(pa, pe, az, el, rng=np.random.default_rng(1), permutations=8, align=False)
+    fg = te.depths > 0
+    bg = rm.background_nearer_rate(te.depths, fg)
+    n = len(te.images)
+    per = {"index": np.arange(n), "az_err_mod180": acc["azimuth_error_mod180_deg"], "az_err": acc["azimuth_error_deg"],
+           "flipped": acc["flipped"].astype(np.float64), "el_err": acc["elevation_error_deg"],
+           "az_err_mod180_shuffled": _shuffled_per_example(shuf, n),
+           "fg_depth_median": rm.depth_percentiles(te.depths, fg, q=(50.0,))[:, 0],
+           "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)}
+    swd = np.asarray(metrics.sliced_wasserstein_distance(tr.images[:n], te.images, key=jax.random.key(0)))
+    results.write_record(rec, model="ref_real", per_example=per, directions={k: METRICS[k] for k in per if k in METRICS},
+                         summary={"swd": float(np.mean(swd) * 1e3)}, preset="cpu", step=0, split="test", seed=0,
+                         data=str(data.absolute()))
+
+
+def sample_grid(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), num_az=8) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    from nvs_jax import camera, visual
+
     predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
     az = np.linspace(-np.pi, np.pi, num_az, endpoint=False).astype(np.float32)
     rows = {}
@@ -147,77 +227,161 @@ def sample_grid(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), num_az=8):
     visual.save_png(path, visual.image_grid(rows))
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--variants", nargs="+", default=["rgbdgan_pggan", "rgbdgan_pggan_no3d"])
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--steps", type=int, default=0, help="override the cpu schedule's 3,000 steps (0 = keep)")
-    p.add_argument("--data", type=Path, default=HERE / "data")
-    p.add_argument("--out", type=Path, default=HERE / "results")
-    p.add_argument("--score-only", action="store_true",
-                   help="score the latest checkpoint of each run as it stands, without training further")
+def run_variant(name, seed, data, workdir, record, steps, progress, regressor, out) -> dict:
+    from nvs_jax import models, results, train
+    from nvs_jax.data import load_dataset
+
+    spec = models.get(name)
+    tc, mc = train.resolve_config(spec, "cpu", {"seed": str(seed), "progress": str(progress).lower(),
+                                               "tensorboard": "false", "steps": str(steps)})
+    t0 = time.perf_counter()
+    fit = train.fit(spec, load_dataset(data, "train"), workdir, tc, mc, val_ds=load_dataset(data, "val"),
+                    preset="cpu", data_path=data)
+    train_time = time.perf_counter() - t0
+    scored = train.score_run(workdir, data, "test", checkpoint="latest", keep_predictions=0)
+    k = np.asarray(scored.dataset.intrinsics[0])
+    per, extra = measure(spec, mc, scored.state, regressor, k)
+    if seed == 0:
+        sample_grid(spec, mc, scored.state, out / f"samples_{name}.png")
+    summary = {k2: v for k2, v in scored.evaluation.summary.items()}
+    return results.write_record(record, model=name, per_example=per, directions={k2: METRICS[k2] for k2 in per
+                                                                                  if k2 in METRICS},
+                                summary=summary, preset="cpu", step=scored.step, split="test", seed=seed,
+                                data=str(Path(data).absolute()), train_time_s=train_time,
+                                steps_per_second=float(fit.steps_per_second), resumed_from=int(fit.start_step),
+                                delta=DELTA, **extra)
+
+
+def load_records(out: Path, steps: int) -> dict:
+    from nvs_jax import results
+
+    found = {}
+    for m in list(LABEL):
+        folder = out / "runs" / m
+        recs = [results.read_record(d) for d in sorted(folder.glob("seed*")) if (d / "metrics.json").is_file()] \
+            if folder.is_dir() else []
+        recs = [r for r in recs if m.startswith("ref_") or r.get("step") == steps]
+        if recs:
+            found[m] = recs
+    return found
+
+
+def summarise(records: dict):
+    from nvs_jax import results
+
+    rows = []
+    for m in LABEL:
+        if m not in records:
+            continue
+        recs = records[m]
+        table = results.seed_table([r["per_example_values"] for r in recs], list(METRICS))
+        swd = [r["metrics"].get("swd", {}).get("mean") for r in recs]
+        swd = [x for x in swd if x is not None]
+        sps = [r.get("steps_per_second") for r in recs if r.get("steps_per_second")]
+        rows.append({"model": m, "label": LABEL[m], "seeds": len(recs), "metrics": table,
+                     "swd": (float(np.mean(swd)), float(np.std(swd, ddof=1)) if len(swd) > 1 else 0.0) if swd else None,
+                     "step_time_s": float(np.median([1 / s for s in sps])) if sps else None,
+                     "train_time_s": float(np.median([r["train_time_s"] for r in recs if r.get("train_time_s")]))
+                     if any(r.get("train_time_s") for r in recs) else None,
+                     "paper_fid": PAPER_FID.get(m)})
+    found = []
+    for claim, a, ma, b, mb, direction in CLAIMS:
+        if a not in records or b not in records:
+            continue
+        try:
+            va = results.stack_seeds([r["per_example_values"] for r in records[a]], ma)
+            vb = results.stack_seeds([r["per_example_values"] for r in records[b]], mb)
+        except (KeyError, ValueError):
+            continue
+        found.append({"a": a, "metric_a": ma, "b": b, "metric_b": mb,
+                      **results.finding(claim, va, vb, direction=direction)})
+    return rows, found
+
+
+def write_report(out: Path, rows, found, args) -> None:
+    cols = [("az_err_mod180", 1), ("az_err_mod180_shuffled", 1), ("flipped", 2), ("el_err", 1), ("cons_gap", 4),
+            ("valid_fwd", 2), ("pose_rec_err", 1), ("fg_depth_median", 2), ("bg_nearer", 2)]
+    lines = [f"Category cars, 32², {args.steps} steps per run (cpu preset, batch 16). Measures on {NUM_OBJECTS} "
+             f"generated objects at commanded cameras (Δ = {DELTA} rad for the pairs); mean ± standard deviation "
+             "across seeds. The paper's FID (ShapeNet car, 128², Table 1) is another metric, data and scale.", "",
+             "| run | seeds | SWD×10³ | azimuth err mod 180° | chance | flip rate | elevation err | consistency gap "
+             "(rev − fwd) | valid share | recovered-Δ err ° | fg depth median | bg nearer | step time | paper FID |",
+             "|" + "---|" * 14]
+    for r in rows:
+        s = r["seeds"]
+        cells = []
+        for k, dig in cols:
+            t = r["metrics"].get(k)
+            cells.append("—" if t is None else (f"{_fmt(t['mean'], dig)} ± {_fmt(t['std_seeds'], dig)}" if s > 1
+                                                else _fmt(t["mean"], dig)))
+        swd = "—" if r["swd"] is None else (f"{r['swd'][0]:.1f} ± {r['swd'][1]:.1f}" if s > 1 else f"{r['swd'][0]:.1f}")
+        step = "—" if r["step_time_s"] is None else f"{r['step_time_s']:.2f} s"
+        fid = "—" if r["paper_fid"] is None else f"{r['paper_fid']}"
+        seeds = "—" if r["model"].startswith("ref_") else str(s)
+        lines.append(f"| {r['label']} | {seeds} | {swd} | " + " | ".join(cells) + f" | {step} | {fid} |")
+    _write(out / "results.md", "\n".join(lines) + "\n")
+    fl = ["| claim | A (metric) | B (metric) | A − B | 95 % interval | n | seeds A / B | verdict |", "|---|---|---|---|---|---|---|---|"]
+    for f in found:
+        fl.append(f"| {f['claim']} | {LABEL[f['a']]} ({f['metric_a']}) | {LABEL[f['b']]} ({f['metric_b']}) | "
+                  f"{f['mean']:+.3f} | [{f['lo']:+.3f}, {f['hi']:+.3f}] | {f['n']} | {f['seeds_a']} / {f['seeds_b']} | "
+                  f"**{f['verdict']}** |")
+    _write(out / "findings.md", "\n".join(fl) + "\n")
+    _write(out / "findings.json", json.dumps(found, indent=1))
+    _write(out / "results.json", json.dumps({"args": vars(args), "rows": rows, "findings": found}, indent=1,
+                                            default=str))
+    print("\n".join(lines))
+    print("\n".join(fl))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=str(HERE / "data"), help="category dataset (generated when missing)")
+    p.add_argument("--out", default=str(HERE / "results"), help="records, tables, findings and figures")
+    p.add_argument("--workdirs", default="out/rgbdgan_runs", help="one work dir per variant and seed")
+    p.add_argument("--steps", type=int, default=3000, help="steps per run (the cpu preset's 3,000)")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
+    p.add_argument("--variants", default=",".join(TRAIN_ORDER), help="trained in this order")
+    p.add_argument("--main", action="store_true", help="only " + ", ".join(MAIN))
+    p.add_argument("--report-only", action="store_true", help="tables and findings from the records; no training")
+    p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    if not (args.data / "meta.json").exists():
-        generate("category", args.data, size=32, seed=0, progress=False)
-    args.out.mkdir(parents=True, exist_ok=True)
-    results_path = args.out / "results.json"
-    results = json.loads(results_path.read_text()) if results_path.exists() else {}
-    for name in args.variants:
-        for seed in args.seeds:
-            key = f"{name}_s{seed}"
-            if args.score_only:
-                workdir = args.out / "runs" / key
-                timing_path = workdir.parent / f"{key}_timing.json"
-                timing = (json.loads(timing_path.read_text()) if timing_path.exists() else
-                          {"train_seconds": wall_seconds_from_log(workdir), "unfinished": True})
-                scored = train.score_run(workdir, args.data, "test", checkpoint="latest")
-            else:
-                workdir, timing = train_run(name, seed, args.data, args.out, args.steps)
-                scored = train.score_run(workdir, args.data, "test")
-            spec, cfg, state = scored.spec, scored.model_cfg, scored.state
-            k = np.asarray(scored.dataset.intrinsics[0])
-            # References: the untrained generator (step 0) and real training images against the test images.
-            swd0 = untrained_swd(spec, cfg, scored.train_cfg, scored.dataset)
-            test_real = scored.dataset.images
-            train_real = load_dataset(args.data, "train", image_size=test_real.shape[1]).images[:len(test_real)]
-            swd_real = float(np.mean(np.asarray(metrics.sliced_wasserstein_distance(
-                train_real, test_real, key=jax.random.key(0), patches_per_image=cfg.eval_swd_patches))) * 1e3)
-            cam, _ = camera_measures(spec, cfg, state, k)
-            sample_grid(spec, cfg, state, args.out / f"samples_{key}.png")
-            results[key] = {"model": name, "seed": seed, "step": scored.step, "checkpoint": scored.checkpoint,
-                            **{f"test/{m}": v for m, v in scored.evaluation.summary.items()}, **cam,
-                            "test/swd_step0": swd0, "reference_swd_train_vs_test_real": swd_real,
-                            "num_test_images": int(len(test_real)),
-                            "median_step_seconds": median_step_seconds(workdir),
-                            "train_seconds": timing["train_seconds"], "finished": not timing.get("unfinished", False),
-                            "paper_fid_shapenet_car": PAPER_FID.get(name)}
-            # One file per run, merged into results.json: runs of several processes never overwrite each other.
-            atomic_write(args.out / "runs" / f"{key}_result.json", json.dumps(results[key], indent=1))
-            results = {f.name[:-len("_result.json")]: json.loads(f.read_text())
-                       for f in sorted((args.out / "runs").glob("*_result.json"))}
-            atomic_write(results_path, json.dumps(results, indent=1, sort_keys=True))
-            write_markdown(results, args.out / "results.md")
-            print(key, json.dumps(results[key], indent=1), flush=True)
 
+    known = {v for v, _, _ in VARIANTS}
+    chosen = MAIN if args.main else [v for v in args.variants.split(",") if v]
+    for v in chosen:
+        if v not in known:
+            raise SystemExit(f"--variants: unknown variant {v!r}; choose from {sorted(known)}")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    except ValueError:
+        raise SystemExit(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    if not seeds or args.steps < 1:
+        raise SystemExit("need at least one seed and --steps >= 1")
+    data, out = Path(args.data), Path(args.out)
+    if not args.report_only:
+        from nvs_jax.data import generate
 
-def write_markdown(results, path: Path):
-    cols = ["test/swd", "test/swd_step0", "reference_swd_train_vs_test_real", "test/depth_mean",
-            "test/depth_std_per_image", "pose_error_deg@0.2", "pose_error_deg@0.5",
-            "consistency_fwd@0.2", "consistency_rev@0.2", "consistency_fwd@0.5", "consistency_rev@0.5",
-            "fwd_better_share@0.5", "median_step_seconds", "train_seconds", "step", "paper_fid_shapenet_car"]
-    lines = ["# RGBD-GAN, car category, cpu preset (32², batch 16)", "",
-             "SWD × 10³ on the test split (lower is better); pose error: median |recovered − commanded| azimuth "
-             "change in degrees over 8 generated objects; consistency: mean colour warp error at the commanded "
-             "(fwd) and reversed (rev) azimuth change. The paper's FID (ShapeNet car, 128², Table 1) is shown "
-             "beside for orientation only: a different metric, data and scale.", "",
-             "| run | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
-    for key, r in sorted(results.items()):
-        vals = []
-        for c in cols:
-            v = r.get(c)
-            vals.append("—" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v)))
-        lines.append(f"| {key} | " + " | ".join(vals) + " |")
-    atomic_write(path, "\n".join(lines) + "\n")
+        if not (data / "meta.json").is_file():
+            generate("category", data, size=32, seed=0, progress=not args.no_progress)
+        regressor = pose_regressor(data, Path(args.workdirs) / "pose_regressor.msgpack")
+        write_reference(data, out, regressor)
+        for seed in seeds:  # seed-major: a stopped run leaves complete seeds
+            for v in chosen:
+                rec = out / "runs" / v / f"seed{seed}"
+                old = json.loads((rec / "metrics.json").read_text()) if (rec / "metrics.json").is_file() else {}
+                if old.get("step") == args.steps:
+                    print(f"== {v} seed {seed}: recorded", flush=True)
+                    continue
+                print(f"== {v} seed {seed}", flush=True)
+                r = run_variant(v, seed, data, Path(args.workdirs) / v / f"seed{seed}", rec, args.steps,
+                                not args.no_progress, regressor, out)
+                m = r["metrics"]
+                print(f"   swd {m['swd']['mean']:.1f} az err mod 180 {m['az_err_mod180']['mean']:.1f}° "
+                      f"(chance {m['az_err_mod180_shuffled']['mean']:.1f}°) cons gap {m['cons_gap']['mean']:+.4f}",
+                      flush=True)
+    rows, found = summarise(load_records(out, args.steps))
+    write_report(out, rows, found, args)
+    return 0
 
 
 if __name__ == "__main__":
