@@ -98,6 +98,11 @@ class DeepVoxelsConfig:
       "running" (the running averages).
     conv3d_impl: `nvs_jax.nets.conv3d` implementation ("auto": depth-sliced 2D convs on CPU, XLA's
       3D conv elsewhere; "xla" compiles faster, which the tiny smoke nets prefer).
+    near_plane: depth of the first frustum plane (0: where the grid's circumscribed sphere begins, per
+      camera; the official code reads it from ``intrinsics.txt``).
+    grid_from_data: when the training data is in the official layout (its ``intrinsics.txt`` gives a grid
+      barycenter, a near plane and a scale), `configure` takes grid_center = barycenter, grid_side =
+      scale (the official voxel size is scale / R) and near_plane from it.
     """
 
     image_size: int = 512
@@ -124,6 +129,8 @@ class DeepVoxelsConfig:
     num_neighbours: int = 4
     conv3d_impl: str = "auto"
     test_norm: str = "batch"
+    near_plane: float = 0.0
+    grid_from_data: bool = True
 
     def __post_init__(self):
         for name in ("image_size", "feature_size", "grid_resolution", "grid_features", "nf0", "max_features",
@@ -143,6 +150,8 @@ class DeepVoxelsConfig:
             raise ValueError(f"grid_resolution must be divisible by 4 (two inpainting levels), got {self.grid_resolution}")
         if self.num_depth < 0 or (self.num_depth and self.num_depth % 2):
             raise ValueError(f"num_depth must be 0 (= 2R) or a positive even int, got {self.num_depth}")
+        if not (np.isfinite(self.near_plane) and self.near_plane >= 0):
+            raise ValueError(f"near_plane must be >= 0 (0: per camera), got {self.near_plane}")
         if not (np.isfinite(self.grid_side) and self.grid_side > 0):
             raise ValueError(f"grid_side must be positive, got {self.grid_side}")
         if len(tuple(self.grid_center)) != 3:
@@ -379,6 +388,8 @@ def plane_depths(cfg: DeepVoxelsConfig, c2w):
     grid = cfg.grid
     dist = jnp.linalg.norm(c2w[:3, 3] - jnp.asarray(grid.center, c2w.dtype))
     near = jnp.maximum(dist - 0.5 * math.sqrt(3.0) * grid.side, grid.voxel_size)
+    if cfg.near_plane > 0:
+        near = jnp.asarray(cfg.near_plane, c2w.dtype)
     return near + jnp.arange(cfg.depth_planes, dtype=c2w.dtype) * grid.voxel_size
 
 
@@ -522,6 +533,18 @@ def neighbour_batch(cfg, ds, indices, *, rng, source_ds=None, pick: str = "unifo
     if ds.depths is not None:
         out["tgt_depth"] = ds.depths[idx]
     return out
+
+
+def configure(cfg: DeepVoxelsConfig, ds) -> DeepVoxelsConfig:
+    """``cfg`` with the grid the training data states: an official-layout dataset's ``intrinsics.txt``
+    gives the grid barycenter (its centre), the scale (its side: the official voxel size is scale / R)
+    and the near plane (the first frustum plane); with ``grid_from_data`` False, or other data, ``cfg``
+    unchanged. `nvs_jax.train.fit` applies it before training, so the run's config.json holds the grid."""
+    meta = getattr(ds, "meta", {}) or {}
+    if not cfg.grid_from_data or "grid_barycenter" not in meta:
+        return cfg
+    return dataclasses.replace(cfg, grid_center=tuple(float(x) for x in meta["grid_barycenter"]),
+                               grid_side=float(meta["scale"]), near_plane=float(meta["near_plane"]))
 
 
 def batch(cfg: DeepVoxelsConfig, ds, indices, *, rng):
@@ -684,7 +707,7 @@ def _register(name: str, variant: str, description: str):
         name=name, family="object", config=DeepVoxelsConfig,
         presets={p: (train.schedule("object", p), variant_config(variant, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,
-        evaluator=evaluator, description=description), replace=True)
+        evaluator=evaluator, configure=configure, description=description), replace=True)
 
 
 DEEPVOXELS = _register("deepvoxels", "deepvoxels", "DeepVoxels: persistent 3D feature grid with occlusion net, per scene")

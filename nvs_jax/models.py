@@ -85,6 +85,9 @@ class ModelSpec:
       batch:       the batch function (default `default_batch`).
       evaluator:   ``config -> Evaluator`` (default `default_evaluator`).
       needs_pairs: the model reads pair batches (``src_*``, ``tgt_*``, ``tgt_from_src``).
+      configure:   ``(config, train_ds) -> config``, applied by `nvs_jax.train.fit` before anything else:
+                   what the training data states about the model (DeepVoxels: the grid of an
+                   official-layout dataset); the run's config.json holds the result.
       eval_sources: at evaluation the model's source views come from the *training* split (a per-scene
                    model conditioned on a nearby known view): ``batch`` is then called with
                    ``source_ds=`` the training split (`nvs_jax.train.eval_batch`).
@@ -104,6 +107,7 @@ class ModelSpec:
     evaluator: Callable = default_evaluator
     needs_pairs: bool = False
     eval_sources: bool = False
+    configure: Callable | None = None
     description: str = ""
 
     def __post_init__(self):

@@ -198,3 +198,33 @@ def test_corrupt_deepvoxels_files_raise_naming_the_file(dv_root, tmp_path, damag
     damage(root / "train" / "pedestal")
     with pytest.raises(DatasetError, match=match):
         load_dataset(root, "train")
+
+
+def test_deepvoxels_takes_its_grid_from_the_official_layout(dv_root, tmp_path):
+    """Training on an official-layout scene puts DeepVoxels' grid where its intrinsics.txt says: centre =
+    the barycenter, side = the scale (the official voxel size is scale / R), the first frustum plane at the
+    near plane; the run's config.json holds them, and grid_from_data=false keeps the preset's grid."""
+    import dataclasses
+
+    from nvs_jax import deepvoxels as dv
+    from nvs_jax import models, train
+
+    root = tmp_path / "moved"
+    shutil.copytree(dv_root, root)
+    k = root / "train" / "pedestal" / "intrinsics.txt"
+    lines = k.read_text().splitlines()
+    lines[1], lines[2], lines[3] = "0.1 -0.2 0.3", "1.25", "2.5"
+    k.write_text("\n".join(lines) + "\n")
+    spec = models.get("deepvoxels")
+    ds = load_dataset(root / "train" / "pedestal", image_size=16)
+    tc, mc = train.resolve_config(spec, "smoke", {"steps": "1", "progress": "false", "tensorboard": "false",
+                                                 "num_devices": "1", "eval_every": "0", "image_every": "0"})
+    got = dv.configure(mc, ds)
+    assert got.grid_center == (0.1, -0.2, 0.3) and got.grid_side == 2.5 and got.near_plane == 1.25
+    assert got.grid.voxel_size == 2.5 / mc.grid_resolution
+    depths = np.asarray(dv.plane_depths(got, ds.c2w[0]))
+    np.testing.assert_allclose(depths[:2], [1.25, 1.25 + 2.5 / mc.grid_resolution], rtol=1e-6)
+    assert dv.configure(dataclasses.replace(mc, grid_from_data=False), ds) == dataclasses.replace(mc, grid_from_data=False)
+    train.fit(spec, ds, tmp_path / "run", tc, mc, preset="smoke")
+    stored = json.loads((tmp_path / "run" / "config.json").read_text())["model_config"]
+    assert stored["grid_center"] == [0.1, -0.2, 0.3] and stored["grid_side"] == 2.5 and stored["near_plane"] == 1.25

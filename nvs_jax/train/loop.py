@@ -325,6 +325,8 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
     if val_ds is not None:
         check_data(spec, val_ds, "validation data")
     train_ds, val_ds = _sized(train_ds, cfg.image_size), _sized(val_ds, cfg.image_size)
+    if getattr(spec, "configure", None) is not None:  # what the data states about the model
+        model_cfg = spec.configure(model_cfg, train_ds)
     mesh = make_mesh(cfg.num_devices) if mesh is None else mesh
     check_batch_size(cfg.batch_size, mesh)
     if cfg.batch_size > len(train_ds):
