@@ -203,7 +203,8 @@ def test_corrupt_deepvoxels_files_raise_naming_the_file(dv_root, tmp_path, damag
 def test_deepvoxels_takes_its_grid_from_the_official_layout(dv_root, tmp_path):
     """Training on an official-layout scene puts DeepVoxels' grid where its intrinsics.txt says: centre =
     the barycenter, side = the scale (the official voxel size is scale / R), the first frustum plane at the
-    near plane; the run's config.json holds them, and grid_from_data=false keeps the preset's grid."""
+    near plane; the run's config.json holds them, and grid_from_data=false keeps the preset's grid. The
+    train, evaluate and render commands work on the tree."""
     import dataclasses
 
     from nvs_jax import deepvoxels as dv
@@ -217,14 +218,29 @@ def test_deepvoxels_takes_its_grid_from_the_official_layout(dv_root, tmp_path):
     k.write_text("\n".join(lines) + "\n")
     spec = models.get("deepvoxels")
     ds = load_dataset(root / "train" / "pedestal", image_size=16)
-    tc, mc = train.resolve_config(spec, "smoke", {"steps": "1", "progress": "false", "tensorboard": "false",
-                                                 "num_devices": "1", "eval_every": "0", "image_every": "0"})
+    _, mc = train.resolve_config(spec, "smoke", {})
     got = dv.configure(mc, ds)
     assert got.grid_center == (0.1, -0.2, 0.3) and got.grid_side == 2.5 and got.near_plane == 1.25
     assert got.grid.voxel_size == 2.5 / mc.grid_resolution
     depths = np.asarray(dv.plane_depths(got, ds.c2w[0]))
     np.testing.assert_allclose(depths[:2], [1.25, 1.25 + 2.5 / mc.grid_resolution], rtol=1e-6)
     assert dv.configure(dataclasses.replace(mc, grid_from_data=False), ds) == dataclasses.replace(mc, grid_from_data=False)
-    train.fit(spec, ds, tmp_path / "run", tc, mc, preset="smoke")
-    stored = json.loads((tmp_path / "run" / "config.json").read_text())["model_config"]
+    # the commands a user types, on the tree: train, evaluate the test split (no depth there), a spiral
+    from nvs_jax.cli import main
+
+    work = tmp_path / "run"
+    scene = str(root / "train" / "pedestal")
+    assert main(["train", "deepvoxels", "--data", scene, "--workdir", str(work), "--preset", "smoke", "steps=2",
+                 "progress=false", "tensorboard=false", "num_devices=1"]) == 0
+    stored = json.loads((work / "config.json").read_text())["model_config"]
     assert stored["grid_center"] == [0.1, -0.2, 0.3] and stored["grid_side"] == 2.5 and stored["near_plane"] == 1.25
+    assert main(["evaluate", "deepvoxels", "--workdir", str(work), "--data", scene, "--split", "test",
+                 "--checkpoint", "latest"]) == 0
+    res = json.loads((work / "eval_test" / "metrics.json").read_text())
+    assert res["num_examples"] == len(load_dataset(scene, "test").images) and "psnr" in res["metrics"]
+    gif = tmp_path / "spiral.gif"
+    assert main(["render", "deepvoxels", "--workdir", str(work), "--path", "spiral", "--frames", "3",
+                 "--out", str(gif)]) == 0
+    import imageio.v3 as iio
+
+    assert iio.imread(gif, index=None).shape[:3] == (3, 16, 16)
