@@ -100,6 +100,9 @@ class DeepVoxelsConfig:
       3D conv elsewhere; "xla" compiles faster, which the tiny smoke nets prefer).
     near_plane: depth of the first frustum plane (0: where the grid's circumscribed sphere begins, per
       camera; the official code reads it from ``intrinsics.txt``).
+    gru_candidate: the integration GRU's candidate nonlinearity: "relu" (official; unbounded, so the
+      persistent grid can run away: measured, the no-occlusion variant's grid norm went from 3 to 6e6
+      between steps 250 and 450 on one cpu run) or "tanh" (the textbook ConvGRU's, bounded).
     grid_from_data: when the training data is in the official layout (its ``intrinsics.txt`` gives a grid
       barycenter, a near plane and a scale), `configure` takes grid_center = barycenter, grid_side =
       scale (the official voxel size is scale / R) and near_plane from it.
@@ -131,6 +134,7 @@ class DeepVoxelsConfig:
     test_norm: str = "batch"
     near_plane: float = 0.0
     grid_from_data: bool = True
+    gru_candidate: str = "relu"
 
     def __post_init__(self):
         for name in ("image_size", "feature_size", "grid_resolution", "grid_features", "nf0", "max_features",
@@ -150,6 +154,8 @@ class DeepVoxelsConfig:
             raise ValueError(f"grid_resolution must be divisible by 4 (two inpainting levels), got {self.grid_resolution}")
         if self.num_depth < 0 or (self.num_depth and self.num_depth % 2):
             raise ValueError(f"num_depth must be 0 (= 2R) or a positive even int, got {self.num_depth}")
+        if self.gru_candidate not in ("relu", "tanh"):
+            raise ValueError(f"gru_candidate must be 'relu' or 'tanh', got {self.gru_candidate!r}")
         if not (np.isfinite(self.near_plane) and self.near_plane >= 0):
             raise ValueError(f"near_plane must be >= 0 (0: per camera), got {self.near_plane}")
         if not (np.isfinite(self.grid_side) and self.grid_side > 0):
@@ -330,6 +336,7 @@ class IntegrationGRU(nn.Module):
     features: int
     dropout: float = 0.2
     impl: str = "auto"
+    candidate: str = "relu"
 
     @nn.compact
     def __call__(self, observation, old, *, train):
@@ -344,7 +351,10 @@ class IntegrationGRU(nn.Module):
         new = conv(self.features, "new")(x)
         # Dropout2d of the official code: whole channels of the new observation, shared over the volume.
         new = nn.Dropout(self.dropout, broadcast_dims=(1, 2, 3), deterministic=_deterministic(train))(new)
-        candidate = nn.relu(new + conv(self.features, "old")(reset * h))
+        pre = new + conv(self.features, "old")(reset * h)
+        # The official candidate is a ReLU, unbounded: the grid it writes feeds the next candidate, so a
+        # recurrent weight with gain > 1 grows the persistent grid geometrically ("tanh" bounds it).
+        candidate = nn.relu(pre) if self.candidate == "relu" else jnp.tanh(pre)
         return (1.0 - update) * old + update * candidate, update
 
 
@@ -409,7 +419,7 @@ class DeepVoxelsNet(nn.Module):
     def setup(self):
         c = self.cfg
         self.features = FeatureNet(c)
-        self.gru = IntegrationGRU(c.grid_features, c.gru_dropout, c.conv3d_impl)
+        self.gru = IntegrationGRU(c.grid_features, c.gru_dropout, c.conv3d_impl, c.gru_candidate)
         self.inpaint = UNet((c.grid_features, 2 * c.grid_features), c.grid_features, dim=3, impl=c.conv3d_impl)
         self.occlusion = OcclusionNet(c) if c.use_occlusion else None
         self.collapse_net = None if c.use_occlusion else DepthCollapse(c)

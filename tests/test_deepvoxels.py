@@ -65,6 +65,25 @@ def test_gru_update_gate_zero_keeps_the_grid():
     assert float(jnp.min(new)) >= 0.0 and not np.allclose(np.asarray(new), np.asarray(old))
 
 
+def test_gru_tanh_candidate_bounds_a_runaway_grid():
+    """Integrating the same observation again and again with an open update gate and a recurrent weight of
+    gain > 1: the official ReLU candidate lets the grid grow without bound, the tanh candidate keeps every
+    value in [-1, 1] (breaks if gru_candidate does not reach the cell)."""
+    norms = {}
+    for kind in ("relu", "tanh"):
+        gru, params, obs, old = _gru_setup()
+        gru = dv.IntegrationGRU(gru.features, dropout=0.2, impl="xla", candidate=kind)
+        params["update"]["Conv3D_0"]["bias"] = jnp.full_like(params["update"]["Conv3D_0"]["bias"], 1e4)  # u = 1
+        params["reset"]["Conv3D_0"]["bias"] = jnp.full_like(params["reset"]["Conv3D_0"]["bias"], 1e4)  # r = 1
+        params["old"]["Conv3D_0"]["kernel"] = jnp.abs(params["old"]["Conv3D_0"]["kernel"]) * 3.0
+        apply = _gru_apply(gru, False)
+        grid = jnp.abs(old)
+        for _ in range(6):
+            grid, _ = apply(params, obs, grid, jax.random.key(0))
+        norms[kind] = float(jnp.max(jnp.abs(grid)))
+    assert norms["tanh"] <= 1.0 and norms["relu"] > 1e3, norms
+
+
 def test_gru_takes_no_gradient_into_the_old_grid():
     gru, params, obs, old = _gru_setup()
 

@@ -32,7 +32,9 @@ Rows (the ablations follow the paper's, scaled to the cpu preset): ``deepvoxels`
 ``dv_tatarchenko``, ``dv_worrall``, ``dv_pix2pix``; ``deepvoxels_no_occlusion``; training on ~40 % and
 ~20 % of the views (``deepvoxels_views40``, ``deepvoxels_views20``: evenly spaced in view order); coarser grids
 (``deepvoxels_grid8``, ``deepvoxels_grid4``: R = 8, 4 with D = 2R planes, against the cpu preset's 16);
-rotational pose noise on the training views (``deepvoxels_noise1``, ``deepvoxels_noise5``: each camera
+the integration GRU with a tanh candidate instead of the official ReLU (``deepvoxels_tanh``,
+``deepvoxels_no_occlusion_tanh``: the ReLU lets the persistent grid run away); rotational pose noise on
+the training views (``deepvoxels_noise1``, ``deepvoxels_noise5``: each camera
 turned about its centre by Euler angles uniform in ±1°, ±5°, the same draw for every seed; positions and
 test poses clean). Nearest neighbour picks by camera position, which the noise leaves alone. Beyond the
 paper, ``deepvoxels_noise1_refined`` / ``deepvoxels_noise5_refined`` train half the steps on the noisy
@@ -62,6 +64,9 @@ ROWS = [
     ("dv_worrall", "dv_worrall", {}, 1.0, "Worrall et al.", (19.30, 0.91)),
     ("dv_pix2pix", "dv_pix2pix", {}, 1.0, "Pix2Pix", (24.41, 0.95)),
     ("deepvoxels_no_occlusion", "deepvoxels_no_occlusion", {}, 1.0, "DeepVoxels, no occlusion net", None),
+    ("deepvoxels_tanh", "deepvoxels", {"gru_candidate": "tanh"}, 1.0, "DeepVoxels, tanh GRU candidate", None),
+    ("deepvoxels_no_occlusion_tanh", "deepvoxels_no_occlusion", {"gru_candidate": "tanh"}, 1.0,
+     "DeepVoxels, no occlusion net, tanh GRU candidate", None),
     ("deepvoxels_views40", "deepvoxels", {}, 0.4, "DeepVoxels, ~40 % of the views", (30.65, None)),
     ("deepvoxels_views20", "deepvoxels", {}, 0.2, "DeepVoxels, ~20 % of the views", (26.15, None)),
     ("deepvoxels_grid8", "deepvoxels", {"grid_resolution": "8"}, 1.0, "DeepVoxels, grid 8³ (D 16)", (30.13, None)),
@@ -89,6 +94,7 @@ FRACTION = {r[0]: r[3] for r in ROWS} | {r[0]: r[1] for r in REFERENCES}
 MAIN = ["deepvoxels", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"]
 # The train order puts cheap rows first so that a stopped run leaves complete seeds of them.
 TRAIN_ORDER = ["dv_tatarchenko", "dv_worrall", "dv_pix2pix", "deepvoxels", "deepvoxels_no_occlusion",
+               "deepvoxels_tanh", "deepvoxels_no_occlusion_tanh",
                "deepvoxels_views40", "deepvoxels_views20", "deepvoxels_grid8", "deepvoxels_grid4",
                "deepvoxels_noise1", "deepvoxels_noise5", "deepvoxels_noise1_refined", "deepvoxels_noise5_refined"]
 METRICS = ["psnr", "ssim", "abs_rel"]
@@ -99,6 +105,8 @@ CLAIMS = [
     ("DeepVoxels beats Worrall et al.", "deepvoxels", "dv_worrall", IMAGE_METRICS),
     ("DeepVoxels beats Pix2Pix", "deepvoxels", "dv_pix2pix", IMAGE_METRICS),
     ("the occlusion net helps", "deepvoxels", "deepvoxels_no_occlusion", IMAGE_METRICS + ("abs_rel",)),
+    ("the occlusion net helps (tanh GRU)", "deepvoxels_tanh", "deepvoxels_no_occlusion_tanh", IMAGE_METRICS),
+    ("the tanh GRU candidate vs the official ReLU", "deepvoxels_tanh", "deepvoxels", IMAGE_METRICS),
     ("more views help (all vs ~40 %)", "deepvoxels", "deepvoxels_views40", IMAGE_METRICS),
     ("more views help (~40 % vs ~20 %)", "deepvoxels_views40", "deepvoxels_views20", IMAGE_METRICS),
     ("a finer grid helps (16 vs 8)", "deepvoxels", "deepvoxels_grid8", IMAGE_METRICS),
@@ -394,6 +402,12 @@ def write_report(out: Path, rows, found, per_object, args) -> None:
             m, s = r["metrics"], r["seeds"]
             lines.append(f"| {r['label']} | {s} | {_cell(m.get('psnr'), s, 2)} | {_cell(m.get('ssim'), s, 3)} | "
                          f"{_cell(m.get('abs_rel'), s, 3)} |")
+    diverged = sorted(Path(out).glob("runs/*/*/seed*/diverged.json"))
+    if diverged:
+        lines += ["", "**Runs that diverged** (the trainer stopped at a non-finite loss; no record):", ""]
+        for f in diverged:
+            d = json.loads(f.read_text())
+            lines.append(f"- {d['object']}, {LABEL.get(d['row'], d['row'])}, seed {d['seed']}: {d['error'].split(';')[0]}")
     _write(out / "results.md", "\n".join(lines) + "\n")
     flines = ["| claim | metric | A − B | 95 % interval | n views | seeds A / B | verdict |",
               "|---|---|---|---|---|---|---|"]
@@ -505,6 +519,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
+    from nvs_jax import train
     from nvs_jax.data.scenes import OBJECTS as KNOWN
 
     args.objects = [o for o in args.objects.split(",") if o]
@@ -536,9 +551,18 @@ def main(argv=None) -> int:
                     if old.get("step") == args.steps and old.get("split") == args.split:
                         print(f"== {obj} {row} seed {seed}: recorded", flush=True)
                         continue
+                    if (rec / "diverged.json").is_file():
+                        print(f"== {obj} {row} seed {seed}: diverged before ({rec / 'diverged.json'})", flush=True)
+                        continue
                     print(f"== {obj} {row} seed {seed}", flush=True)
-                    r = run_row(row, datas[obj], Path(args.workdirs) / obj / row / f"seed{seed}", rec, args.steps,
-                                seed, not args.no_progress, args.split, old)
+                    try:
+                        r = run_row(row, datas[obj], Path(args.workdirs) / obj / row / f"seed{seed}", rec, args.steps,
+                                    seed, not args.no_progress, args.split, old)
+                    except train.NonFiniteError as e:  # a result, recorded: the other rows go on
+                        _write(rec / "diverged.json", json.dumps({"row": row, "object": obj, "seed": seed,
+                                                                  "error": str(e)}, indent=1))
+                        print(f"   diverged: {e}", flush=True)
+                        continue
                     print(f"   psnr {r['metrics']['psnr']['mean']:.2f} ssim {r['metrics']['ssim']['mean']:.3f}",
                           flush=True)
     records = load_records(out, args.objects, args.steps, args.split)
