@@ -30,8 +30,29 @@ import numpy as np
 
 from nvs_jax.data.dataset import atomic_write_bytes
 
-__all__ = ["metric_stats", "write_record", "read_record", "read_per_example", "seed_table",
+__all__ = ["parse_names", "parse_seeds", "metric_stats", "write_record", "read_record", "read_per_example", "seed_table",
            "bootstrap_difference", "finding", "stack_seeds"]
+
+
+def parse_names(text: str, known, flag: str) -> list[str]:
+    """The comma-separated names of a command-line ``flag`` (empty entries dropped), each one of
+    ``known``; `SystemExit` naming the flag, the bad name and the choices otherwise."""
+    names = [n for n in str(text).split(",") if n]
+    for n in names:
+        if n not in known:
+            raise SystemExit(f"{flag}: unknown name {n!r}; choose from {sorted(known)}")
+    return names
+
+
+def parse_seeds(text: str, flag: str = "--seeds") -> list[int]:
+    """The comma-separated integer seeds of ``flag``: at least one; `SystemExit` naming the flag otherwise."""
+    try:
+        seeds = [int(s) for s in str(text).split(",") if s != ""]
+    except ValueError:
+        raise SystemExit(f"{flag} must be comma-separated integers, got {text!r}") from None
+    if not seeds:
+        raise SystemExit(f"{flag}: need at least one seed")
+    return seeds
 
 
 def metric_stats(values) -> dict:

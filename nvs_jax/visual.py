@@ -10,7 +10,7 @@ import numpy as np
 
 from nvs_jax.data.dataset import atomic_write_bytes
 
-__all__ = ["to_uint8", "save_png", "image_grid", "depth_to_rgb", "colorize_depth"]
+__all__ = ["to_uint8", "save_png", "save_figure", "image_grid", "depth_to_rgb", "colorize_depth"]
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
@@ -19,6 +19,22 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint8:
         return image
     return np.round(np.clip(image.astype(np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def save_figure(fig, path, *, dpi: int = 100) -> Path:
+    """Lay out and write a matplotlib figure as a PNG, atomically, and close it. Returns the path."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
 
 
 def save_png(path, image: np.ndarray) -> Path:

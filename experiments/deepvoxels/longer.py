@@ -159,11 +159,9 @@ def main(argv=None) -> int:
     stem = f"steps_{args.object}_seed{args.seed}"
     atomic_write_bytes(out / f"{stem}.md", ("\n".join(lines) + "\n").encode())
     atomic_write_bytes(out / f"{stem}.json", json.dumps(report, indent=1).encode())
-    fig.tight_layout()
-    tmp = out / f".{stem}.tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(out / f"{stem}.png")
+    from nvs_jax.visual import save_figure
+
+    save_figure(fig, out / f"{stem}.png")
     print("\n".join(lines))
     return 0
 

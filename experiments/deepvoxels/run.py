@@ -472,6 +472,8 @@ def plot_curves(workdirs: Path, out: Path, objects, rows, seeds) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from nvs_jax.visual import save_figure
+
     fig, ax = plt.subplots(figsize=(8, 4.5))
     colours = {}
     for row in rows:
@@ -495,11 +497,7 @@ def plot_curves(workdirs: Path, out: Path, objects, rows, seeds) -> None:
     ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    tmp = out / ".curves.tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(out / "curves.png")
+    save_figure(fig, out / "curves.png")
 
 
 def main(argv=None) -> int:
@@ -522,21 +520,14 @@ def main(argv=None) -> int:
     from nvs_jax import train
     from nvs_jax.data.scenes import OBJECTS as KNOWN
 
-    args.objects = [o for o in args.objects.split(",") if o]
-    for o in args.objects:
-        if o not in KNOWN:
-            raise SystemExit(f"--objects: unknown object {o!r}; choose from {sorted(KNOWN)}")
-    learned = {r[0] for r in ROWS}
-    chosen = [r for r in TRAIN_ORDER if r in MAIN] if args.main else [r for r in args.rows.split(",") if r]
-    for r in chosen:
-        if r not in learned:
-            raise SystemExit(f"--rows: unknown row {r!r}; choose from {sorted(learned)}")
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s != ""]
-    except ValueError:
-        raise SystemExit(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
-    if not seeds or args.steps < 1 or not args.objects:
-        raise SystemExit("need at least one object, one seed and --steps >= 1")
+    from nvs_jax import results
+
+    args.objects = results.parse_names(args.objects, KNOWN, "--objects")
+    chosen = ([r for r in TRAIN_ORDER if r in MAIN] if args.main else
+              results.parse_names(args.rows, {r[0] for r in ROWS}, "--rows"))
+    seeds = results.parse_seeds(args.seeds)
+    if args.steps < 1 or not args.objects:
+        raise SystemExit("need at least one object and --steps >= 1")
     out = Path(args.out)
     datas = {}
     if not args.report_only:

@@ -346,17 +346,12 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
-    known = {v for v, _, _ in VARIANTS}
-    chosen = MAIN if args.main else [v for v in args.variants.split(",") if v]
-    for v in chosen:
-        if v not in known:
-            raise SystemExit(f"--variants: unknown variant {v!r}; choose from {sorted(known)}")
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s != ""]
-    except ValueError:
-        raise SystemExit(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
-    if not seeds or args.steps < 1:
-        raise SystemExit("need at least one seed and --steps >= 1")
+    from nvs_jax import results
+
+    chosen = MAIN if args.main else results.parse_names(args.variants, {v for v, _, _ in VARIANTS}, "--variants")
+    seeds = results.parse_seeds(args.seeds)
+    if args.steps < 1:
+        raise SystemExit(f"--steps must be >= 1, got {args.steps}")
     data, out = Path(args.data), Path(args.out)
     if not args.report_only:
         from nvs_jax.data import generate

@@ -234,6 +234,8 @@ def plot_curves(workdirs: Path, models: list[str], out: Path, seeds: list[int]) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from nvs_jax.visual import save_figure
+
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     colours = {}
     for m in models:
@@ -263,11 +265,7 @@ def plot_curves(workdirs: Path, models: list[str], out: Path, seeds: list[int]) 
         ax.grid(True, alpha=0.3)
     if axes[0].get_legend_handles_labels()[0]:
         axes[0].legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    tmp = out / ".curves.tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(out / "curves.png")
+    save_figure(fig, out / "curves.png")
 
 
 def main(argv=None) -> int:
@@ -289,17 +287,12 @@ def main(argv=None) -> int:
 
     from nvs_jax.data import generate
 
-    known = {m for m, _, _ in MODELS}
-    chosen = MAIN if args.main else [m for m in args.models.split(",") if m]
-    for m in chosen:
-        if m not in known:
-            raise SystemExit(f"--models: unknown model {m!r}; choose from {sorted(known)}")
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s != ""]
-    except ValueError:
-        raise SystemExit(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
-    if not seeds or args.steps < 1:
-        raise SystemExit("need at least one seed and --steps >= 1")
+    from nvs_jax import results
+
+    chosen = MAIN if args.main else results.parse_names(args.models, {m for m, _, _ in MODELS}, "--models")
+    seeds = results.parse_seeds(args.seeds)
+    if args.steps < 1:
+        raise SystemExit(f"--steps must be >= 1, got {args.steps}")
     data = Path(args.data)
     out_dir = Path(args.out)
     if not args.report_only:
