@@ -109,3 +109,14 @@ def test_finding_verdicts_follow_the_direction():
     assert results.finding("noise", noisy - noisy.mean() + b.mean(), b)["verdict"] == "not separated"
     with pytest.raises(ValueError, match="direction"):
         results.finding("x", b, b, direction="up")
+
+
+def test_command_line_lists_name_the_flag():
+    assert results.parse_names("a,,b", {"a", "b"}, "--rows") == ["a", "b"]
+    with pytest.raises(SystemExit, match="--rows: unknown name 'c'"):
+        results.parse_names("a,c", {"a", "b"}, "--rows")
+    assert results.parse_seeds("0,2,") == [0, 2]
+    with pytest.raises(SystemExit, match="--seeds must be comma-separated integers"):
+        results.parse_seeds("0,x")
+    with pytest.raises(SystemExit, match="at least one seed"):
+        results.parse_seeds(",")
