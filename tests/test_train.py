@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import dataclasses
 import io
 import json
 import os
@@ -506,3 +507,21 @@ def test_nan_guard_names_a_non_finite_gradient_when_the_loss_is_finite(tmp_path)
         train.fit(spec, room_dataset(), tmp_path / "w", tc, ProbeConfig(start=0.0))
     assert err.value.step == 0 and err.value.term == "grad_norm/g"
     assert "non-finite grad_norm/g = inf at step 0" in str(err.value)
+
+
+def test_a_config_field_added_since_a_run_reads_as_its_default(tmp_path):
+    """A work dir written before a config field existed resumes when the field keeps its default, and is
+    refused (naming the field) when it does not."""
+    from nvs_jax.train.checkpoints import check_workdir, prepare_workdir
+
+    spec = models.get("deepvoxels")
+    tc, mc = train.resolve_config(spec, "smoke", {})
+    work = tmp_path / "run"
+    prepare_workdir(work, spec, "smoke", tc, mc)
+    (work / "checkpoints" / "0").mkdir(parents=True)
+    stored = json.loads((work / "config.json").read_text())
+    del stored["model_config"]["gru_candidate"], stored["train"]["nan_guard"]
+    (work / "config.json").write_text(json.dumps(stored))
+    check_workdir(work, spec, "smoke", tc, mc)  # both at their defaults: the same config
+    with pytest.raises(train.WorkdirError, match="model.gru_candidate"):
+        check_workdir(work, spec, "smoke", tc, dataclasses.replace(mc, gru_candidate="tanh"))

@@ -8,6 +8,7 @@ temporary directory and renames it when complete, so a run killed while saving k
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -61,6 +62,17 @@ def read_workdir_config(workdir) -> dict | None:
         raise WorkdirError(f"{path}: not valid JSON ({e})") from None
 
 
+def _field_default(cls, name: str):
+    """The default of dataclass field ``name`` of ``cls`` as config.json stores it (None if it has none)."""
+    for f in dataclasses.fields(cls):
+        if f.name == name:
+            if f.default is not dataclasses.MISSING:
+                return json.loads(json.dumps(f.default))
+            if f.default_factory is not dataclasses.MISSING:
+                return json.loads(json.dumps(f.default_factory()))
+    return None
+
+
 def check_workdir(workdir: Path, spec, preset, train_cfg: TrainConfig, model_cfg) -> dict:
     """Refuse a work dir that is a file, of another model or with a checkpoint of a different config.
 
@@ -75,11 +87,16 @@ def check_workdir(workdir: Path, spec, preset, train_cfg: TrainConfig, model_cfg
             raise WorkdirError(f"{workdir} holds a run of model {old.get('model')!r}, not {spec.name!r}; "
                                "use another --workdir")
         if has_ckpt:
+            # A key the stored config lacks (a field added since) reads as that field's default.
+            def stored(section: str, cls, key: str):
+                values = old.get(section, {})
+                return values[key] if key in values else _field_default(cls, key)
+
             diff = [f"model.{k}" for k in sorted(set(new["model_config"]) | set(old.get("model_config", {})))
-                    if json.dumps(new["model_config"].get(k)) != json.dumps(old.get("model_config", {}).get(k))]
+                    if json.dumps(new["model_config"].get(k)) != json.dumps(stored("model_config", spec.config, k))]
             diff += [f"train.{k}" for k in sorted(set(new["train"]) | set(old.get("train", {})))
                      if k not in RESUMABLE_KEYS
-                     and json.dumps(new["train"].get(k)) != json.dumps(old.get("train", {}).get(k))]
+                     and json.dumps(new["train"].get(k)) != json.dumps(stored("train", TrainConfig, k))]
             if diff:
                 raise WorkdirError(f"{workdir} holds a checkpoint of a different config ({', '.join(diff)} differ); "
                                    "resume with the same config or use another --workdir")
