@@ -32,7 +32,9 @@ Rows (the ablations follow the paper's, scaled to the cpu preset): ``deepvoxels`
 ``dv_tatarchenko``, ``dv_worrall``, ``dv_pix2pix``; ``deepvoxels_no_occlusion``; training on ~40 % and
 ~20 % of the views (``deepvoxels_views40``, ``deepvoxels_views20``: evenly spaced in view order); coarser grids
 (``deepvoxels_grid8``, ``deepvoxels_grid4``: R = 8, 4 with D = 2R planes, against the cpu preset's 16);
-the integration GRU with a tanh candidate instead of the official ReLU (``deepvoxels_tanh``,
+the official code's widths at the cpu configuration (``deepvoxels_wide``: 2D width cap 64, a 4-level
+occlusion U-Net, against the cpu preset's 32 and 2); the integration GRU with a tanh candidate instead
+of the official ReLU (``deepvoxels_tanh``,
 ``deepvoxels_no_occlusion_tanh``: the ReLU lets the persistent grid run away); rotational pose noise on
 the training views (``deepvoxels_noise1``, ``deepvoxels_noise5``: each camera
 turned about its centre by Euler angles uniform in ±1°, ±5°, the same draw for every seed; positions and
@@ -65,6 +67,8 @@ ROWS = [
     ("dv_pix2pix", "dv_pix2pix", {}, 1.0, "Pix2Pix", (24.41, 0.95)),
     ("deepvoxels_no_occlusion", "deepvoxels_no_occlusion", {}, 1.0, "DeepVoxels, no occlusion net", None),
     ("deepvoxels_tanh", "deepvoxels", {"gru_candidate": "tanh"}, 1.0, "DeepVoxels, tanh GRU candidate", None),
+    ("deepvoxels_wide", "deepvoxels", {"max_features": "64", "occlusion_levels": "4"}, 1.0,
+     "DeepVoxels, the official widths (2D cap 64, 4-level occlusion U-Net)", None),
     ("deepvoxels_no_occlusion_tanh", "deepvoxels_no_occlusion", {"gru_candidate": "tanh"}, 1.0,
      "DeepVoxels, no occlusion net, tanh GRU candidate", None),
     ("deepvoxels_views40", "deepvoxels", {}, 0.4, "DeepVoxels, ~40 % of the views", (30.65, None)),
@@ -94,7 +98,7 @@ FRACTION = {r[0]: r[3] for r in ROWS} | {r[0]: r[1] for r in REFERENCES}
 MAIN = ["deepvoxels", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"]
 # The train order puts cheap rows first so that a stopped run leaves complete seeds of them.
 TRAIN_ORDER = ["dv_tatarchenko", "dv_worrall", "dv_pix2pix", "deepvoxels", "deepvoxels_no_occlusion",
-               "deepvoxels_tanh", "deepvoxels_no_occlusion_tanh",
+               "deepvoxels_tanh", "deepvoxels_no_occlusion_tanh", "deepvoxels_wide",
                "deepvoxels_views40", "deepvoxels_views20", "deepvoxels_grid8", "deepvoxels_grid4",
                "deepvoxels_noise1", "deepvoxels_noise5", "deepvoxels_noise1_refined", "deepvoxels_noise5_refined"]
 METRICS = ["psnr", "ssim", "abs_rel"]
@@ -107,6 +111,8 @@ CLAIMS = [
     ("the occlusion net helps", "deepvoxels", "deepvoxels_no_occlusion", IMAGE_METRICS + ("abs_rel",)),
     ("the occlusion net helps (tanh GRU)", "deepvoxels_tanh", "deepvoxels_no_occlusion_tanh", IMAGE_METRICS),
     ("the tanh GRU candidate vs the official ReLU", "deepvoxels_tanh", "deepvoxels", IMAGE_METRICS),
+    ("the official widths beat the cpu preset's", "deepvoxels_wide", "deepvoxels", IMAGE_METRICS),
+    ("DeepVoxels at the official widths beats nearest neighbour", "deepvoxels_wide", "ref_nn", IMAGE_METRICS),
     ("more views help (all vs ~40 %)", "deepvoxels", "deepvoxels_views40", IMAGE_METRICS),
     ("more views help (~40 % vs ~20 %)", "deepvoxels_views40", "deepvoxels_views20", IMAGE_METRICS),
     ("a finer grid helps (16 vs 8)", "deepvoxels", "deepvoxels_grid8", IMAGE_METRICS),
