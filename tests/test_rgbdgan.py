@@ -354,3 +354,27 @@ def test_the_deepvoxels_generator_variants_are_wired(variant):
     bad = {**batch, "intrinsics": np.tile(k * np.array([[2.0, 1, 1], [1, 2.0, 1], [1, 1, 1]], np.float32), (4, 1, 1))}
     with pytest.raises(ValueError, match="fov_deg"):
         jax.eval_shape(lambda: train.init_state(spec, mc, bad, jax.random.key(0, impl=train.KEY_IMPL)))
+
+
+@pytest.mark.parametrize("variant,groups", [("pggan", {"gen": 1e-3, "dis": 3e-3}),
+                                            ("stylegan", {"gen": 1e-3, "dis": 3e-3, "map": 1e-5})])
+def test_optimizer_groups_have_the_official_learning_rates(variant, groups):
+    """G 1e-3, D 3e-3, the mapping network 1e-5 (Adam β1 = 0: the first update of a constant gradient is
+    -lr in every coordinate); every group clips its gradient norm at 5 first, so a huge gradient gives
+    the same first step (breaks if a group gets another group's rate or the clip is dropped: Adam alone
+    is scale-free at step 1, so the clip is checked on the second step of a changed gradient)."""
+    opts = rgbdgan.optimizers(_cfg(variant))
+    assert set(opts) == set(groups)
+    for name, lr in groups.items():
+        p = {"w": jnp.ones(4, jnp.float32)}
+        with train.dtype_policy():  # optax mixes Python scalars and int32 counters, as in the trainer
+            st = opts[name].init(p)
+            upd, st = opts[name].update({"w": jnp.ones(4, jnp.float32)}, st, p)
+            # second step: a gradient 1000x larger; with the clip at 5 its clipped size is what Adam sees
+            big, _ = opts[name].update({"w": jnp.full(4, 1000.0, jnp.float32)}, st, p)
+        np.testing.assert_allclose(np.asarray(upd["w"]), -lr, rtol=1e-3)
+        clipped = 5.0 / 2.0  # 4 coordinates of 1000 -> norm 2000 -> scaled to norm 5 -> 2.5 each
+        m = clipped  # β1 = 0: the first moment is the last gradient
+        v = 0.999 * (0.001 * 1.0) + 0.001 * clipped ** 2  # after the first step's g = 1
+        want = -lr * (m / (1 - 0.0 ** 2)) / (np.sqrt(v / (1 - 0.999 ** 2)) + 1e-8)
+        np.testing.assert_allclose(np.asarray(big["w"]), want, rtol=1e-3)
