@@ -461,11 +461,15 @@ def write_grid(out: Path, workdirs: Path, data: Path, rows: list[str], seed: int
     if depth_rows:
         d = te.depths[:n]
         fg = d > 0
-        lo, hi = (np.percentile(d[fg], 1), np.percentile(d[fg], 99)) if fg.any() else (0.0, 1.0)
-        def shade(x):  # noqa: E306 - near bright, far dark, on the ground truth's range
-            return np.repeat(np.clip((hi - x) / max(hi - lo, 1e-6), 0, 1)[..., None], 3, -1).astype(np.float32)
-        grid["ground-truth depth"] = shade(np.where(fg, d, hi))
-        grid.update({k: shade(v) for k, v in depth_rows.items()})
+
+        def shade(x):  # near bright, far dark, each row on its own 1-99 % range over the object's pixels
+            vals = x[fg] if fg.any() else x.reshape(-1)
+            lo, hi = np.percentile(vals, 1), np.percentile(vals, 99)
+            out = np.clip((hi - x) / max(hi - lo, 1e-6), 0, 1) * fg
+            return np.repeat(out[..., None], 3, -1).astype(np.float32)
+
+        grid["ground-truth depth"] = shade(d)
+        grid.update({f"{k} (object pixels)": shade(v) for k, v in depth_rows.items()})
     img = visual.image_grid(grid)
     visual.save_png(out / "grid.png", np.repeat(np.repeat(img, 2, 0), 2, 1))
     _write(out / "grid_rows.txt", ", ".join(grid) + f" (object {data.name}, seed {seed})\n")
