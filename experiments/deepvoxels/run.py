@@ -168,7 +168,7 @@ def training_views(ds, row: str):
     return rotation_noise(view_subset(ds, FRACTION[row]), NOISE.get(row, 0.0))
 
 
-def refine_training_poses(spec, model_cfg, state, ds, path: Path, truth_c2w) -> tuple:
+def refine_training_poses(model_cfg, state, ds, path: Path, truth_c2w) -> tuple:
     """Each training view's rotation refined against the model's own render of it
     (`nvs_jax.pose_tools.refine_rotation`: Levenberg-Marquardt on the photometric residual, DeepVoxels'
     border left out), from the grid and networks in ``state``. Saved to ``path`` (``.npz``, atomic) and
@@ -246,7 +246,7 @@ def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed:
         half = dataclasses.replace(train_cfg, steps=steps // 2)
         first = train.fit(spec, train_ds, workdir, half, model_cfg, val_ds=val_ds, preset="cpu", data_path=data)
         t1 = time.perf_counter()
-        train_ds, before, after = refine_training_poses(spec, model_cfg, first.state, train_ds,
+        train_ds, before, after = refine_training_poses(model_cfg, first.state, train_ds,
                                                         workdir / "refined_poses.npz",
                                                         view_subset(clean, FRACTION[row]).c2w)
         extra = {"rotation_error_deg_noisy": float(np.mean(before)), "rotation_error_deg_refined": float(np.mean(after)),
