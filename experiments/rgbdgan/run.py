@@ -32,7 +32,9 @@ train against real test images is in its summary. Findings (`nvs_jax.results.fin
 bootstrap over the objects and seeds; "held" only when the interval excludes zero): the 3D loss improves
 camera control for each generator, a conditional generator beats its own chance level, the depth floor
 and the occlusion-aware masking matter. Writes ``results.md`` / ``.json``, ``findings.md`` / ``.json`` and
-``samples_VARIANT.png`` (seed 0: four objects swept over eight azimuths, RGB and depth rows).
+from the work dirs, for each variant's seed 0, ``samples_VARIANT.png`` (four latents swept over eight
+azimuths and five elevations, RGB and depth rows) and ``turntable_VARIANT.gif``, and ``curves.png``
+(validation SWD, the 3D loss and the depth spread against the step, every seed).
 """
 
 from __future__ import annotations
@@ -91,11 +93,11 @@ CLAIMS += [
 ]
 
 
-def _write(path: Path, text: str) -> None:
+def _write(path: Path, content: str | bytes) -> None:
     from nvs_jax.data.dataset import atomic_write_bytes
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, text.encode())
+    atomic_write_bytes(path, content.encode() if isinstance(content, str) else content)
 
 
 def _fmt(x, digits=2):
@@ -116,15 +118,8 @@ def pose_regressor(data: Path, cache: Path):
     az, el = (np.asarray(a) for a in rgbdgan.angles_from_c2w(tr.c2w))
     params = rm.fit_pose_regressor(tr.images, az, el, key=jax.random.key(0), steps=1500)
     params = jax.device_get(params)
-    _write_bytes(cache, serialization.msgpack_serialize(params))
+    _write(cache, serialization.msgpack_serialize(params))
     return params
-
-
-def _write_bytes(path: Path, data: bytes) -> None:
-    from nvs_jax.data.dataset import atomic_write_bytes
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, data)
 
 
 def commanded_cameras(cfg, n: int):
@@ -210,21 +205,121 @@ def write_reference(data: Path, out: Path, regressor) -> None:
                          data=str(data.absolute()))
 
 
-def sample_grid(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), num_az=8) -> None:
+def _renderer(spec, cfg, state):
+    """(azimuths [N], elevations [N], latent seeds [N]) -> (RGB [N, H, W, 3] in [0, 1], depth [N, H, W])."""
     import jax
     import jax.numpy as jnp
 
-    from nvs_jax import camera, visual
+    from nvs_jax import camera
 
     predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
-    az = np.linspace(-np.pi, np.pi, num_az, endpoint=False).astype(np.float32)
+
+    def render(az, el, seeds):
+        c2w = camera.spherical_pose_jax(jnp.asarray(az, jnp.float32), jnp.asarray(el, jnp.float32),
+                                        cfg.camera_radius)
+        pred = predict(state, {"tgt_c2w": c2w, "seed": jnp.asarray(seeds, jnp.int32)})
+        return np.asarray(pred["image"]), np.asarray(pred["depth"])
+
+    return render
+
+
+def _depth_rows(depth: np.ndarray) -> np.ndarray:
+    from nvs_jax import visual
+
+    return np.stack([visual.colorize_depth(d, 0.5, 1.5) for d in depth])
+
+
+def sample_grid(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), num_az=8, num_el=5) -> None:
+    """Fixed latents swept over azimuth (elevation 0) and over the prior's elevation range (azimuth 0):
+    RGB and depth rows (depth shaded on [0.5, 1.5], near is bright)."""
+    from nvs_jax import visual
+
+    render = _renderer(spec, cfg, state)
+    az = np.linspace(-np.pi, np.pi, num_az, endpoint=False)
+    el = np.linspace(cfg.elevation_range[0], cfg.elevation_range[1], num_el)
     rows = {}
     for s in seeds:
-        c2w = camera.spherical_pose_jax(jnp.asarray(az), jnp.zeros(num_az), 1.0)
-        pred = predict(state, {"tgt_c2w": c2w, "seed": jnp.full((num_az,), s, jnp.int32)})
-        rows[f"rgb seed {s}"] = np.asarray(pred["image"])
-        rows[f"depth seed {s}"] = np.stack([visual.colorize_depth(d, 0.5, 1.5) for d in np.asarray(pred["depth"])])
+        rgb, d = render(az, np.zeros(num_az), np.full(num_az, s))
+        rows[f"azimuth rgb {s}"], rows[f"azimuth depth {s}"] = rgb, _depth_rows(d)
+    for s in seeds:
+        rgb, d = render(np.zeros(num_el), el, np.full(num_el, s))
+        pad = num_az - num_el  # the elevation rows are shorter: fill with white
+        white = np.ones((pad,) + rgb.shape[1:], np.float32)
+        rows[f"elevation rgb {s}"] = np.concatenate([rgb, white])
+        rows[f"elevation depth {s}"] = np.concatenate([_depth_rows(d), white])
     visual.save_png(path, visual.image_grid(rows))
+
+
+def turntable(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), frames=24, scale=2, fps=8) -> None:
+    """A GIF of one azimuth turn at elevation 0 for fixed latents: an RGB row over a depth row."""
+    import imageio.v3 as iio
+
+    from nvs_jax import visual
+
+    render = _renderer(spec, cfg, state)
+    n = len(seeds)
+    video = []
+    for a in 2 * np.pi * np.arange(frames) / frames:
+        rgb, d = render(np.full(n, a), np.zeros(n), np.asarray(seeds))
+        up = lambda x: x.repeat(scale, axis=1).repeat(scale, axis=2)  # noqa: E731
+        video.append(visual.image_grid({"rgb": up(rgb), "depth": up(_depth_rows(d))}))
+    _write(path, iio.imwrite("<bytes>", np.stack(video), extension=".gif", duration=1000.0 / fps, loop=0))
+
+
+def learning_curves(workdirs: Path, variants, path: Path) -> bool:
+    """Validation SWD, the 3D loss and the per-image depth spread against the step, one line per seed,
+    from each run's ``metrics.jsonl``. False when no run has logged anything."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from nvs_jax import visual
+
+    panels = [("val/swd", "validation SWD × 10³"), ("loss/g_3d", "3D loss (Eq. 5)"),
+              ("val/depth_std_per_image", "depth std within an image")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6))
+    drawn = False
+    for c, v in enumerate(variants):
+        for seed_dir in sorted((workdirs / v).glob("seed*")):
+            log = seed_dir / "metrics.jsonl"
+            if not log.is_file():
+                continue
+            rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+            for ax, (key, _) in zip(axes, panels):
+                pts = [(r["step"], r[key]) for r in rows if key in r and np.isfinite(r[key])]
+                if pts:
+                    x, y = zip(*pts)
+                    ax.plot(x, y, color=f"C{c}", alpha=0.8, lw=1, marker=".", ms=3,
+                            label=LABEL.get(v, v) if seed_dir.name == "seed0" else None)
+                    drawn = True
+    for ax, (_, title) in zip(axes, panels):
+        ax.set_title(title)
+        ax.set_xlabel("step")
+    axes[0].legend(fontsize=7)
+    if drawn:
+        visual.save_figure(fig, path)
+    else:
+        plt.close(fig)
+    return drawn
+
+
+def write_figures(out: Path, workdirs: Path, records: dict) -> None:
+    """Sample grids and turntables of each recorded variant's seed 0 (when its work dir is here) and the
+    learning curves of every run."""
+    from nvs_jax import train
+
+    for v, recs in records.items():
+        if v.startswith("ref_") or not any(r.get("seed") == 0 for r in recs):
+            continue
+        wd = workdirs / v / "seed0"
+        if not (wd / "config.json").is_file():
+            continue
+        spec, tc, mc, _ = train.load_run(wd)
+        state = train.restore_state(spec, tc, mc, wd, None, train.make_mesh(0), "latest")
+        sample_grid(spec, mc, state, out / f"samples_{v}.png")
+        turntable(spec, mc, state, out / f"turntable_{v}.gif")
+    learning_curves(workdirs, [v for v in records if not v.startswith("ref_")], out / "curves.png")
 
 
 def run_variant(name, seed, data, workdir, record, steps, progress, regressor, out) -> dict:
@@ -241,8 +336,6 @@ def run_variant(name, seed, data, workdir, record, steps, progress, regressor, o
     scored = train.score_run(workdir, data, "test", checkpoint="latest", keep_predictions=0)
     k = np.asarray(scored.dataset.intrinsics[0])
     per, extra = measure(spec, mc, scored.state, regressor, k)
-    if seed == 0:
-        sample_grid(spec, mc, scored.state, out / f"samples_{name}.png")
     summary = {k2: v for k2, v in scored.evaluation.summary.items()}
     return results.write_record(record, model=name, per_example=per, directions={k2: METRICS[k2] for k2 in per
                                                                                   if k2 in METRICS},
@@ -323,7 +416,7 @@ def write_report(out: Path, rows, found, args) -> None:
     fl = ["| claim | A (metric) | B (metric) | A − B | 95 % interval | n | seeds A / B | verdict |", "|---|---|---|---|---|---|---|---|"]
     for f in found:
         fl.append(f"| {f['claim']} | {LABEL[f['a']]} ({f['metric_a']}) | {LABEL[f['b']]} ({f['metric_b']}) | "
-                  f"{f['mean']:+.3f} | [{f['lo']:+.3f}, {f['hi']:+.3f}] | {f['n']} | {f['seeds_a']} / {f['seeds_b']} | "
+                  f"{f['mean']:+.3g} | [{f['lo']:+.3g}, {f['hi']:+.3g}] | {f['n']} | {f['seeds_a']} / {f['seeds_b']} | "
                   f"**{f['verdict']}** |")
     _write(out / "findings.md", "\n".join(fl) + "\n")
     _write(out / "findings.json", json.dumps(found, indent=1))
@@ -344,6 +437,7 @@ def main(argv=None) -> int:
     p.add_argument("--main", action="store_true", help="only " + ", ".join(MAIN))
     p.add_argument("--report-only", action="store_true", help="tables and findings from the records; no training")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="skip the sample grids, turntables and curves")
     args = p.parse_args(argv)
 
     from nvs_jax import results
@@ -374,8 +468,11 @@ def main(argv=None) -> int:
                 print(f"   swd {m['swd']['mean']:.1f} az err mod 180 {m['az_err_mod180']['mean']:.1f}° "
                       f"(chance {m['az_err_mod180_shuffled']['mean']:.1f}°) cons gap {m['cons_gap']['mean']:+.4f}",
                       flush=True)
-    rows, found = summarise(load_records(out, args.steps))
+    records = load_records(out, args.steps)
+    rows, found = summarise(records)
     write_report(out, rows, found, args)
+    if not args.no_figures:
+        write_figures(out, Path(args.workdirs), records)
     return 0
 
 
