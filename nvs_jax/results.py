@@ -243,3 +243,22 @@ def finding(claim: str, a, b, *, direction: str = "max", **kw) -> dict:
     else:
         verdict = "not separated"
     return {"claim": claim, "direction": direction, **r, "verdict": verdict}
+
+
+def claim_findings(claims, per_seed: Mapping[str, Sequence[Mapping[str, np.ndarray]]], **kw) -> list[dict]:
+    """`finding` for each claim ``(claim, a, metric_a, b, metric_b, direction)`` — "A's metric_a is better
+    than B's metric_b" — over ``per_seed`` (name -> one per-example mapping per seed, `read_record`'s
+    ``"per_example_values"``). A claim whose model or metric is missing, or whose seeds scored other
+    examples, is left out. Each finding carries ``a``, ``b``, ``metric_a``, ``metric_b`` (and ``metric``
+    when the two are the same)."""
+    found = []
+    for claim, a, ma, b, mb, direction in claims:
+        if a not in per_seed or b not in per_seed:
+            continue
+        try:
+            va, vb = stack_seeds(per_seed[a], ma), stack_seeds(per_seed[b], mb)
+        except (KeyError, ValueError):
+            continue
+        names = {"a": a, "b": b, "metric_a": ma, "metric_b": mb} | ({"metric": ma} if ma == mb else {})
+        found.append(names | finding(claim, va, vb, direction=direction, **kw))
+    return found

@@ -111,6 +111,41 @@ def test_finding_verdicts_follow_the_direction():
         results.finding("x", b, b, direction="up")
 
 
+def test_claim_findings_pair_the_named_metrics_and_skip_what_is_missing():
+    rng = np.random.default_rng(5)
+    idx = np.arange(40)
+
+    def seeds(offset, order=None):
+        out = []
+        for s in range(3):
+            o = idx if order is None else order
+            base = rng.normal(0.0, 1.0, 40)
+            out.append({"index": o, "err": base + offset, "chance": base + offset + 2.0})
+        return out
+
+    per_seed = {"good": seeds(0.0), "bad": seeds(1.5), "shuffled": seeds(0.0, order=idx[::-1])}
+    claims = [("good beats bad", "good", "err", "bad", "err", "min"),
+              ("good beats its chance", "good", "err", "good", "chance", "min"),
+              ("a run that is missing", "good", "err", "absent", "err", "min"),
+              ("a metric that is missing", "good", "psnr", "bad", "psnr", "max")]
+    found = results.claim_findings(claims, per_seed, num_samples=2000)
+    assert [f["claim"] for f in found] == ["good beats bad", "good beats its chance"]
+    first, second = found
+    assert first["verdict"] == second["verdict"] == "held"
+    assert first["metric"] == "err" and "metric" not in second
+    assert (second["metric_a"], second["metric_b"]) == ("err", "chance")
+    direct = results.finding("good beats bad", results.stack_seeds(per_seed["good"], "err"),
+                             results.stack_seeds(per_seed["bad"], "err"), direction="min", num_samples=2000)
+    assert first["mean"] == pytest.approx(direct["mean"]) and first["lo"] == pytest.approx(direct["lo"])
+    # the direction reaches the verdict; examples are aligned by index, not by row
+    flipped = results.claim_findings([("bad beats good", "bad", "err", "good", "err", "min")], per_seed)
+    assert flipped[0]["verdict"] == "reversed"
+    aligned = results.claim_findings([("x", "good", "err", "shuffled", "err", "min")], per_seed)[0]
+    ref = results.finding("x", results.stack_seeds(per_seed["good"], "err"),
+                          results.stack_seeds(per_seed["shuffled"], "err"), direction="min")
+    assert aligned["mean"] == pytest.approx(ref["mean"])
+
+
 def test_command_line_lists_name_the_flag():
     assert results.parse_names("a,,b", {"a", "b"}, "--rows") == ["a", "b"]
     with pytest.raises(SystemExit, match="--rows: unknown name 'c'"):

@@ -361,19 +361,8 @@ def summarise(records: dict, objects) -> tuple[list[dict], list[dict], dict]:
         per_object.setdefault(obj, []).append(
             {"row": row, "label": LABEL[row], "seeds": len(recs),
              "metrics": results.seed_table([r["per_example_values"] for r in recs], METRICS)})
-    found = []
-    for claim, a, b, metrics in CLAIMS:
-        if a not in pools or b not in pools:
-            continue
-        for metric in metrics:
-            try:
-                va = results.stack_seeds(pools[a], metric)
-                vb = results.stack_seeds(pools[b], metric)
-            except (KeyError, ValueError):
-                continue
-            found.append({"a": a, "b": b, "metric": metric,
-                          **results.finding(claim, va, vb, direction="min" if metric == "abs_rel" else "max")})
-    return rows, found, per_object
+    claims = [(claim, a, m, b, m, "min" if m == "abs_rel" else "max") for claim, a, b, ms in CLAIMS for m in ms]
+    return rows, results.claim_findings(claims, pools), per_object
 
 
 def _cell(t, seeds, digits):

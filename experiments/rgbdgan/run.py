@@ -377,18 +377,8 @@ def summarise(records: dict):
                      "train_time_s": float(np.median([r["train_time_s"] for r in recs if r.get("train_time_s")]))
                      if any(r.get("train_time_s") for r in recs) else None,
                      "paper_fid": PAPER_FID.get(m)})
-    found = []
-    for claim, a, ma, b, mb, direction in CLAIMS:
-        if a not in records or b not in records:
-            continue
-        try:
-            va = results.stack_seeds([r["per_example_values"] for r in records[a]], ma)
-            vb = results.stack_seeds([r["per_example_values"] for r in records[b]], mb)
-        except (KeyError, ValueError):
-            continue
-        found.append({"a": a, "metric_a": ma, "b": b, "metric_b": mb,
-                      **results.finding(claim, va, vb, direction=direction)})
-    return rows, found
+    per_seed = {m: [r["per_example_values"] for r in recs] for m, recs in records.items()}
+    return rows, results.claim_findings(CLAIMS, per_seed)
 
 
 def write_report(out: Path, rows, found, args) -> None:

@@ -155,19 +155,9 @@ def summarise(records: dict) -> tuple[list[dict], list[dict]]:
                      "step": recs[0].get("step"), "metrics": table,
                      "step_time_s": float(np.median([1.0 / s for s in sps])) if sps else None,
                      "train_time_s": float(np.median(tts)) if tts else None, "paper": PAPER.get(m)})
-    found = []
-    for claim, a, b, metrics in CLAIMS:
-        if a not in records or b not in records:
-            continue
-        for metric in metrics:
-            try:
-                va = results.stack_seeds([r["per_example_values"] for r in records[a]], metric)
-                vb = results.stack_seeds([r["per_example_values"] for r in records[b]], metric)
-            except (KeyError, ValueError):
-                continue
-            found.append({"a": a, "b": b, "metric": metric,
-                          **results.finding(claim, va, vb, direction="min" if metric == "abs_rel" else "max")})
-    return rows, found
+    claims = [(claim, a, m, b, m, "min" if m == "abs_rel" else "max") for claim, a, b, ms in CLAIMS for m in ms]
+    per_seed = {m: [r["per_example_values"] for r in recs] for m, recs in records.items()}
+    return rows, results.claim_findings(claims, per_seed)
 
 
 def write_report(out_dir: Path, rows: list[dict], found: list[dict], args) -> None:

@@ -107,7 +107,7 @@ def eval_batch(spec, model_cfg, ds: Dataset, indices, seed: int = 0, sources: Da
     evaluation are training views: ``spec.batch(..., source_ds=sources)``); ignored otherwise."""
     indices = np.asarray(indices, np.int64)
     rng = np.random.default_rng([seed, 1, int(indices[0])])
-    if getattr(spec, "eval_sources", False):
+    if spec.eval_sources:
         if sources is None:
             raise ConfigError(f"model {spec.name!r} takes its source views from the training split at evaluation: "
                               "pass sources= (the training Dataset)")
@@ -325,7 +325,7 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
     if val_ds is not None:
         check_data(spec, val_ds, "validation data")
     train_ds, val_ds = _sized(train_ds, cfg.image_size), _sized(val_ds, cfg.image_size)
-    if getattr(spec, "configure", None) is not None:  # what the data states about the model
+    if spec.configure is not None:  # what the data states about the model
         model_cfg = spec.configure(model_cfg, train_ds)
     mesh = make_mesh(cfg.num_devices) if mesh is None else mesh
     check_batch_size(cfg.batch_size, mesh)
@@ -532,7 +532,7 @@ def score_run(workdir, data, split: str = "test", *, model: str | None = None, c
     check_data(spec, ds, where)
     if limit is not None and limit < 1:
         raise ConfigError(f"limit must be >= 1, got {limit}")
-    if getattr(spec, "eval_sources", False):
+    if spec.eval_sources:
         if sources is None and isinstance(data, Dataset):
             raise ConfigError(f"model {spec.name!r} takes its source views from the training split: pass sources= "
                               "with data given as a Dataset")
