@@ -1,9 +1,11 @@
 """``nvs-jax train / evaluate / render / report``: the shared trainer and scoring from the command line.
 
     nvs-jax train MODEL --data DIR --workdir W [--preset P] [key=value ...]
-    nvs-jax evaluate MODEL --workdir W --data DIR [--split test] [--checkpoint best|latest|STEP]
-    nvs-jax render MODEL --workdir W [--input IMAGE_OR_VIEW] --path spiral|orbit|FILE --out OUT.gif
+    nvs-jax evaluate [MODEL] --workdir W --data DIR [--split test] [--checkpoint best|latest|STEP]
+    nvs-jax render [MODEL] --workdir W [--input IMAGE_OR_VIEW] --path spiral|orbit|FILE --out OUT.gif
     nvs-jax report RESULTS... --out report.md
+
+MODEL is optional for evaluate and render: the work dir names the model it holds.
 
 Errors a user can act on (unknown model, preset or config key; data of the wrong family; a work dir
 holding another model or config) print one line and return 2. A non-finite loss returns 1 after the
@@ -556,7 +558,7 @@ def register(subparsers) -> None:
     _collect_overrides(t)
 
     e = subparsers.add_parser("evaluate", help="score a trained model: metrics JSON + per-example CSV")
-    e.add_argument("model")
+    e.add_argument("model", nargs="?", default=None, help="registered model name (default: the work dir's)")
     e.add_argument("--workdir", required=True)
     e.add_argument("--data", required=True)
     e.add_argument("--split", default="test")
@@ -566,7 +568,7 @@ def register(subparsers) -> None:
     e.set_defaults(func=_guarded(evaluate_command))
 
     r = subparsers.add_parser("render", help="animate a camera path from one input view (GIF or MP4)")
-    r.add_argument("model")
+    r.add_argument("model", nargs="?", default=None, help="registered model name (default: the work dir's)")
     r.add_argument("--workdir", required=True)
     r.add_argument("--input", default=None, help="an image file, or SPLIT:INDEX of a frame of --data (models "
                    "conditioned on one view; models that render a camera alone take none)")

@@ -385,7 +385,7 @@ def test_train_evaluate_render_report_end_to_end(tmp_path):
     # An image file as input (resized to the training size, with the training intrinsics), a spiral path.
     photo = tmp_path / "photo.png"
     iio.imwrite(photo, (np.random.default_rng(1).random((40, 30, 3)) * 255).astype(np.uint8))
-    code, _, err = _run(["render", "im2im_pixels", "--workdir", str(work), "--input", str(photo), "--path", "spiral",
+    code, _, err = _run(["render", "--workdir", str(work), "--input", str(photo), "--path", "spiral",  # model: the work dir's
                          "--frames", "3", "--out", str(tmp_path / "photo.gif")])
     assert code == 0, err
     assert iio.imread(tmp_path / "photo.gif", index=None).shape[:3] == (3, SIZE, SIZE)
@@ -393,10 +393,10 @@ def test_train_evaluate_render_report_end_to_end(tmp_path):
                          str(tmp_path / "x.avi")])
     assert code == 2 and "--out must end in .gif or .mp4" in err
 
-    second = tmp_path / "eval_copy"
-    code, _, _ = _run(["evaluate", "im2im_pixels", "--workdir", str(work), "--data", str(data), "--split", "val",
-                       "--out", str(second)])
-    assert code == 0
+    second = tmp_path / "eval_copy"  # without the model's name: the work dir's
+    code, _, err = _run(["evaluate", "--workdir", str(work), "--data", str(data), "--split", "val", "--out", str(second)])
+    assert code == 0, err
+    assert json.loads((second / "metrics.json").read_text())["model"] == "im2im_pixels"
     report = tmp_path / "rep" / "report.md"
     code, _, err = _run(["report", str(work / "eval_test"), str(second / "metrics.json"), "--out", str(report)])
     assert code == 0, err
