@@ -381,7 +381,28 @@ def summarise(records: dict):
     return rows, results.claim_findings(CLAIMS, per_seed)
 
 
-def write_report(out: Path, rows, found, args) -> None:
+def per_seed_control(records: dict) -> list[dict]:
+    """For each camera-conditioned run and seed: does this one run obey its camera? Its azimuth error
+    mod 180° against its own shuffled-command chance level over the objects (one seed: a bootstrap over
+    the objects alone). Shows what the pooled findings average away: which seeds learned control."""
+    from nvs_jax import results
+
+    out = []
+    for v in LABEL:
+        if v.startswith("ref_") or v.endswith("_uncond") or v not in records:
+            continue
+        for r in sorted(records[v], key=lambda r: r.get("seed", 0)):
+            per = r["per_example_values"]
+            if "az_err_mod180" not in per:
+                continue
+            f = results.finding(f"{v} seed {r.get('seed')} obeys its camera", per["az_err_mod180"],
+                                per["az_err_mod180_shuffled"], direction="min")
+            out.append({"model": v, "seed": r.get("seed"), "az_err_mod180": float(np.nanmean(per["az_err_mod180"])),
+                        "chance": float(np.nanmean(per["az_err_mod180_shuffled"])), **f})
+    return out
+
+
+def write_report(out: Path, rows, found, args, seeds_found=()) -> None:
     cols = [("az_err_mod180", 1), ("az_err_mod180_shuffled", 1), ("flipped", 2), ("el_err", 1), ("cons_gap", 4),
             ("valid_fwd", 2), ("pose_rec_err", 1), ("fg_depth_median", 2), ("bg_nearer", 2)]
     lines = [f"Category cars, 32², {args.steps} steps per run (cpu preset, batch 16). Measures on {NUM_OBJECTS} "
@@ -408,9 +429,16 @@ def write_report(out: Path, rows, found, args) -> None:
         fl.append(f"| {f['claim']} | {LABEL[f['a']]} ({f['metric_a']}) | {LABEL[f['b']]} ({f['metric_b']}) | "
                   f"{f['mean']:+.3g} | [{f['lo']:+.3g}, {f['hi']:+.3g}] | {f['n']} | {f['seeds_a']} / {f['seeds_b']} | "
                   f"**{f['verdict']}** |")
+    if seeds_found:
+        fl += ["", "Per run: each seed's azimuth error mod 180° against its own chance level (48 objects).", "",
+               "| run | seed | error ° | chance ° | error − chance [95 %] | verdict |", "|---|---|---|---|---|---|"]
+        for f in seeds_found:
+            fl.append(f"| {LABEL[f['model']]} | {f['seed']} | {f['az_err_mod180']:.1f} | {f['chance']:.1f} | "
+                      f"{f['mean']:+.1f} [{f['lo']:+.1f}, {f['hi']:+.1f}] | **{f['verdict']}** |")
     _write(out / "findings.md", "\n".join(fl) + "\n")
     _write(out / "findings.json", json.dumps(found, indent=1))
-    _write(out / "results.json", json.dumps({"args": vars(args), "rows": rows, "findings": found}, indent=1,
+    _write(out / "results.json", json.dumps({"args": vars(args), "rows": rows, "findings": found,
+                                             "per_seed_control": list(seeds_found)}, indent=1,
                                             default=str))
     print("\n".join(lines))
     print("\n".join(fl))
@@ -460,7 +488,7 @@ def main(argv=None) -> int:
                       flush=True)
     records = load_records(out, args.steps)
     rows, found = summarise(records)
-    write_report(out, rows, found, args)
+    write_report(out, rows, found, args, per_seed_control(records))
     if not args.no_figures:
         write_figures(out, Path(args.workdirs), records)
     return 0
