@@ -132,22 +132,15 @@ def commanded_cameras(cfg, n: int):
 
 def measure(spec, cfg, state, regressor, intrinsics, n: int = NUM_OBJECTS) -> tuple[dict, dict]:
     """Per-object measures of one trained run (see the module docstring) and its summary extras."""
-    import jax
     import jax.numpy as jnp
 
     from nvs_jax import camera, pose_tools, rgbdgan_measures as rm
 
-    predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
-    seeds = jnp.arange(10_000, 10_000 + n, dtype=jnp.int32)
+    render = _renderer(spec, cfg, state)
+    seeds = np.arange(10_000, 10_000 + n)
     az, el = commanded_cameras(cfg, n)
-
-    def render(a, e):
-        out = predict(state, {"tgt_c2w": camera.spherical_pose_jax(jnp.asarray(a), jnp.asarray(e), cfg.camera_radius),
-                              "seed": seeds})
-        return np.asarray(out["image"]), np.asarray(out["depth"])
-
-    rgb1, d1 = render(az, el)
-    rgb2, d2 = render(az + DELTA, el)
+    rgb1, d1 = render(az, el, seeds)
+    rgb2, d2 = render(az + DELTA, el, seeds)
     pa, pe = rm.predict_pose(regressor, rgb1)
     acc = rm.pose_accuracy(pa, pe, az, el)
     shuf = rm.shuffled_pose_accuracy(pa, pe, az, el, rng=np.random.default_rng(1), permutations=8)
@@ -229,12 +222,11 @@ def _depth_rows(depth: np.ndarray) -> np.ndarray:
     return np.stack([visual.colorize_depth(d, 0.5, 1.5) for d in depth])
 
 
-def sample_grid(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), num_az=8, num_el=5) -> None:
+def sample_grid(render, cfg, path: Path, seeds=(0, 1, 2, 3), num_az=8, num_el=5) -> None:
     """Fixed latents swept over azimuth (elevation 0) and over the prior's elevation range (azimuth 0):
-    RGB and depth rows (depth shaded on [0.5, 1.5], near is bright)."""
+    RGB and depth rows (depth shaded on [0.5, 1.5], near is bright). ``render``: `_renderer`'s."""
     from nvs_jax import visual
 
-    render = _renderer(spec, cfg, state)
     az = np.linspace(-np.pi, np.pi, num_az, endpoint=False)
     el = np.linspace(cfg.elevation_range[0], cfg.elevation_range[1], num_el)
     rows = {}
@@ -250,25 +242,27 @@ def sample_grid(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), num_az=8, num_
     visual.save_png(path, visual.image_grid(rows))
 
 
-def turntable(spec, cfg, state, path: Path, seeds=(0, 1, 2, 3), frames=24, scale=2, fps=8) -> None:
-    """A GIF of one azimuth turn at elevation 0 for fixed latents: an RGB row over a depth row."""
+def turntable(render, path: Path, seeds=(0, 1, 2, 3), frames=24, scale=2, fps=8) -> None:
+    """A GIF of one azimuth turn at elevation 0 for fixed latents: an RGB row over a depth row.
+    ``render``: `_renderer`'s."""
     import imageio.v3 as iio
 
     from nvs_jax import visual
 
-    render = _renderer(spec, cfg, state)
+    def up(x):
+        return x.repeat(scale, axis=1).repeat(scale, axis=2)
+
     n = len(seeds)
     video = []
     for a in 2 * np.pi * np.arange(frames) / frames:
         rgb, d = render(np.full(n, a), np.zeros(n), np.asarray(seeds))
-        up = lambda x: x.repeat(scale, axis=1).repeat(scale, axis=2)  # noqa: E731
         video.append(visual.image_grid({"rgb": up(rgb), "depth": up(_depth_rows(d))}))
     _write(path, iio.imwrite("<bytes>", np.stack(video), extension=".gif", duration=1000.0 / fps, loop=0))
 
 
-def learning_curves(workdirs: Path, variants, path: Path) -> bool:
+def learning_curves(workdirs: Path, variants, path: Path) -> None:
     """Validation SWD, the 3D loss and the per-image depth spread against the step, one line per seed,
-    from each run's ``metrics.jsonl``. False when no run has logged anything."""
+    from each run's ``metrics.jsonl`` (nothing is written when no run has logged anything)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -301,7 +295,6 @@ def learning_curves(workdirs: Path, variants, path: Path) -> bool:
         visual.save_figure(fig, path)
     else:
         plt.close(fig)
-    return drawn
 
 
 def write_figures(out: Path, workdirs: Path, records: dict) -> None:
@@ -317,8 +310,9 @@ def write_figures(out: Path, workdirs: Path, records: dict) -> None:
             continue
         spec, tc, mc, _ = train.load_run(wd)
         state = train.restore_state(spec, tc, mc, wd, None, train.make_mesh(0), "latest")
-        sample_grid(spec, mc, state, out / f"samples_{v}.png")
-        turntable(spec, mc, state, out / f"turntable_{v}.gif")
+        render = _renderer(spec, mc, state)
+        sample_grid(render, mc, out / f"samples_{v}.png")
+        turntable(render, out / f"turntable_{v}.gif")
     learning_curves(workdirs, [v for v in records if not v.startswith("ref_")], out / "curves.png")
 
 
