@@ -5,10 +5,10 @@
 * **GT-depth splat + fill** — the source's RGB forward-splatted into the target with its ground-truth
   depth (`splat_points`, the radius SynSin uses at this size, K = 16, γ = 1, alpha compositing), the
   uncovered rest filled with the source's mean colour;
-* **GT-depth splat + fill through a 16² (32²) bottleneck** — the same image area-averaged to a quarter
-  (a half) of its side and bilinearly upsampled back: what SynSin's g loses if nothing finer than its
-  innermost level survives (two stride-2 levels and no skip connection: 16² at 64²; one level: 32²).
-  Diagnostic rows, not baselines.
+* **GT-depth splat + fill through a bottleneck** — the same image area-averaged to a quarter (a half)
+  of its side and bilinearly upsampled back: what SynSin's g loses if nothing finer than its innermost
+  level survives (two stride-2 levels and no skip connection: 16² at 64², 64² at the paper's 256²; one
+  level: 32² at 64²). Diagnostic rows, not baselines; the row's name carries the bottleneck's side.
 
 Scored by the same evaluator as the models (`nvs_jax.evaluation.view_synthesis_evaluator`: PSNR / SSIM on
 Both, Vis and InVis; SSIM as SynSin's evaluation computes it, the zero-padded same-size map averaged over
@@ -17,6 +17,8 @@ every pixel of the image or mask, `nvs_jax.metrics.ssim`). Writes ``results/refe
 the format of `nvs_jax.results`, which run.py reads):
 
     .venv/bin/python experiments/synsin/references.py            # about a minute on 2 cores
+    .venv/bin/python experiments/synsin/references.py --size 256 --data out/data/room_synsin_256 \
+        --out experiments/synsin/results/explore/references_256   # the same rooms and pairs at 256²
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", type=int, default=40)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=int, default=64, help="image side when --data is generated")
     p.add_argument("--split", default="test")
     p.add_argument("--out", default=str(HERE / "results"))
     args = p.parse_args(argv)
@@ -84,14 +87,16 @@ def main(argv=None) -> int:
 
     data = Path(args.data)
     if not (data / "meta.json").exists():
-        generate("room", data, size=64, scenes=args.scenes, views=args.views, seed=args.seed, progress=True)
+        generate("room", data, size=args.size, scenes=args.scenes, views=args.views, seed=args.seed, progress=True)
     ds = load_dataset(data, args.split)
     h = ds.image_size[0]
     radius = synsin.variant_config("synsin", "cpu").splat_radius(h)  # SynSin's footprint at this size
     ev = evaluation.view_synthesis_evaluator(vis_masks=True, ssim_padding="zero")
     rows, per_rows = {}, {}
-    for kind in ("copy_input", "mean_colour", "gt_depth_splat_fill", "gt_depth_splat_fill_16",
-                 "gt_depth_splat_fill_32"):
+    if h % 4:
+        raise SystemExit(f"{data}: image side {h} is not a multiple of 4 (the bottleneck rows need one)")
+    for kind in ("copy_input", "mean_colour", "gt_depth_splat_fill", f"gt_depth_splat_fill_{h // 4}",
+                 f"gt_depth_splat_fill_{h // 2}"):
         def score(batch, kind=kind):
             with train.dtype_policy():
                 return ev.per_batch(batch, {"image": predictions(batch, kind, radius)})
