@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", type=int, default=40)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=int, default=64, help="image side when --data is generated")
+    p.add_argument("--size", type=int, default=None, help="image side of --data (generated at it when missing; 64)")
     p.add_argument("--split", default="test")
     p.add_argument("--out", default=str(HERE / "results"))
     args = p.parse_args(argv)
@@ -87,9 +87,12 @@ def main(argv=None) -> int:
 
     data = Path(args.data)
     if not (data / "meta.json").exists():
-        generate("room", data, size=args.size, scenes=args.scenes, views=args.views, seed=args.seed, progress=True)
+        generate("room", data, size=args.size or 64, scenes=args.scenes, views=args.views, seed=args.seed,
+                 progress=True)
     ds = load_dataset(data, args.split)
     h = ds.image_size[0]
+    if args.size is not None and h != args.size:
+        raise SystemExit(f"--data {data} holds {h}² images, not --size {args.size}: pass another --data folder")
     radius = synsin.variant_config("synsin", "cpu").splat_radius(h)  # SynSin's footprint at this size
     ev = evaluation.view_synthesis_evaluator(vis_masks=True, ssim_padding="zero")
     rows, per_rows = {}, {}
