@@ -549,7 +549,7 @@ def register(subparsers) -> None:
     t.add_argument("model", help="registered model name (listed below)")
     t.add_argument("--data", default=None, help="dataset directory (required unless --show-config)")
     t.add_argument("--workdir", default=None, help="checkpoints, logs and the resolved config go here")
-    t.add_argument("--preset", default=None, help="smoke, cpu, paper, or another the model names (SynSin: released; --show-config lists a preset's values; default: the work dir's, else cpu)")
+    t.add_argument("--preset", default=None, help="smoke, cpu, paper, or another the model names (SynSin: released, gpu; --show-config lists a preset's values; default: the work dir's, else cpu)")
     t.add_argument("--val-split", default="val", help="split used for validation (default val, if present)")
     t.add_argument("--show-config", action="store_true",
                    help="print MODEL's resolved config (preset + overrides: every key and value) and exit")

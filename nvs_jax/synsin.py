@@ -559,13 +559,19 @@ _SMOKE = dict(feature_dim=8, f_blocks=((8, "id"),), g_blocks=((8, "down"), (3, "
 # The released code's optimisers: ``lr_g`` / ``lr_d`` default to 5e-4 / 2e-3, and its train scripts'
 # ``--lr 0.0001`` sets only a value the optimisers never read.
 _RELEASED = dict(lr_g=5e-4, lr_d=2e-3)
+# One GPU: the released networks at the paper's 256² (where g's two stride-2 levels leave a 64²
+# bottleneck, which costs the ground-truth-depth splat nothing: experiments/synsin/README.md), with
+# the released optimisers' learning rates and the noise projections started at zero, the two choices
+# the cpu schedule measured to train; batch 8 and 10,000 steps on the shared "gpu" schedule.
+_GPU = dict(lr_g=5e-4, lr_d=2e-3, noise_init="zero")
 
 # preset -> (model sizes, shared schedule preset): "released" trains on the paper's schedule
-PRESETS = {"smoke": (_SMOKE, "smoke"), "cpu": (_CPU, "cpu"), "paper": ({}, "paper"), "released": (_RELEASED, "paper")}
+PRESETS = {"smoke": (_SMOKE, "smoke"), "cpu": (_CPU, "cpu"), "paper": ({}, "paper"), "released": (_RELEASED, "paper"),
+           "gpu": (_GPU, "gpu")}
 
 
 def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinConfig:
-    """The `SynSinConfig` of ``variant`` at ``preset`` ("smoke", "cpu", "paper" or "released")."""
+    """The `SynSinConfig` of ``variant`` at ``preset`` ("smoke", "cpu", "paper", "released" or "gpu")."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown SynSin variant {variant!r}; choose from {sorted(VARIANTS)}")
     if preset not in PRESETS:

@@ -170,11 +170,16 @@ def test_registry_and_presets():
         assert name in names
         spec = models.get(name)
         assert spec.family == "room" and spec.needs_pairs
-        assert set(spec.presets) == {"smoke", "cpu", "paper", "released"}
+        assert set(spec.presets) == {"smoke", "cpu", "paper", "released", "gpu"}
         # "released" is the paper's network and schedule with the released optimisers' learning rates
         assert spec.presets["released"][0] == spec.presets["paper"][0] == train.schedule("room", "paper")
         released, paper = spec.presets["released"][1], spec.presets["paper"][1]
         assert dataclasses.replace(released, lr_g=paper.lr_g, lr_d=paper.lr_d) == paper
+        # "gpu": the released networks and learning rates at the paper's 256², the noise started at zero
+        gpu_sched, gpu = spec.presets["gpu"]
+        assert gpu_sched["image_size"] == 256 and gpu_sched["batch_size"] == 8
+        assert dataclasses.replace(gpu, noise_init=released.noise_init) == released
+        assert gpu.noise_init == ("released" if v == "released_noise" else "zero")  # that variant's point
     paper = synsin.variant_config("synsin", "paper")
     assert (paper.radius_256, paper.points_per_pixel, paper.gamma, paper.compositor) == (4.0, 128, 1.0, "alpha")
     assert (paper.lr_g, paper.lr_d, paper.b1, paper.b2) == (1e-4, 1e-2, 0.0, 0.9)

@@ -91,6 +91,9 @@ SCHEDULES: dict[str, dict[str, dict[str, Any]]] = {
                     eval_batches=4),
         "paper": dict(steps=50000, batch_size=32, image_size=256, log_every=100, image_every=2000,
                       ckpt_every=2000, eval_every=2000, eval_batches=16),
+        # one GPU: the paper's resolution, a quarter of its batch, a fifth of its steps
+        "gpu": dict(steps=10000, batch_size=8, image_size=256, log_every=100, image_every=1000, ckpt_every=1000,
+                    eval_every=1000, eval_batches=8),
     },
     # DeepVoxels and its baselines: one model per scene, batch 1 (the official code), 512² in the paper.
     "object": {
