@@ -50,7 +50,8 @@ Departures from the official code (vsitzmann/deepvoxels), each on purpose:
 
 Every 3D convolution uses `nvs_jax.nets.conv3d` (depth-sliced 2D convs on CPU). Poses and intrinsics are
 wrapped in ``stop_gradient`` before lifting and frustum sampling: their sampling coordinates are fixed,
-and the trilinear sampler's coordinate gradient would cost ~20× its forward pass.
+and the trilinear sampler's coordinate gradient would cost ~20× its forward pass. Pose refinement,
+which needs the render's gradient in the pose, asks for it (``predict(..., pose_gradient=True)``).
 """
 
 from __future__ import annotations
@@ -435,15 +436,16 @@ class DeepVoxelsNet(nn.Module):
         new, update = self.gru(lifted[None], old[None], train=train)
         return new[0], update[0, ..., 0]
 
-    def render(self, grid, intrinsics, c2w, *, train):
+    def render(self, grid, intrinsics, c2w, *, train, pose_gradient=False):
         """grid [R, R, R, C], intrinsics [B, 3, 3], c2w [B, 4, 4] -> {"image" [B, H, W, 3] in [0, 1],
-        "depth" [B, H, W] (with the occlusion net)}."""
+        "depth" [B, H, W] (with the occlusion net)}. ``pose_gradient``: let the gradient reach ``c2w``
+        through the frustum's sampling coordinates (pose refinement needs it; training does not)."""
         c = self.cfg
         s = c.feature_size
         coords = coord_volume(c.grid_resolution, grid.dtype)
         inpainted = self.inpaint(jnp.concatenate([grid, coords], axis=-1)[None], train=train)[0]
         k = camera.scale_intrinsics(jax.lax.stop_gradient(intrinsics), s / c.image_size)
-        c2w = jax.lax.stop_gradient(c2w)
+        c2w = c2w if pose_gradient else jax.lax.stop_gradient(c2w)
         depths = jax.vmap(lambda p: plane_depths(c, p))(c2w)
 
         def frustum(kk, pose, z):
@@ -613,19 +615,20 @@ def integrate(cfg: DeepVoxelsConfig, params, batch_stats, image, intrinsics, c2w
     return out[0] if train else out
 
 
-def predict(cfg: DeepVoxelsConfig, state: train.TrainState, inputs) -> dict:
+def predict(cfg: DeepVoxelsConfig, state: train.TrainState, inputs, *, pose_gradient: bool = False) -> dict:
     """Render the target cameras from the stored grid alone: ``{"image" [B, H, W, 3], "depth" [B, H, W]}``
-    (no depth without the occlusion net)."""
+    (no depth without the occlusion net). ``pose_gradient=True`` differentiates the render in
+    ``inputs["tgt_c2w"]`` (pose refinement); by default the poses carry no gradient (module docstring)."""
     gen, _ = _nets(cfg)
     variables = {"params": state.params["g"], **state.collections["g"]}
     grid = state.collections["grid"]["volume"]
     if cfg.test_norm == "running":
         return gen.apply(variables, grid, inputs["intrinsics"], inputs["tgt_c2w"], train=False,
-                         method=DeepVoxelsNet.render)
+                         pose_gradient=pose_gradient, method=DeepVoxelsNet.render)
 
     def one(k, c2w):  # one view at a time, so a view's prediction does not depend on its batch
         out, _ = gen.apply(variables, grid, k[None], c2w[None], train=TEST_BATCH_STATS, method=DeepVoxelsNet.render,
-                           mutable=["batch_stats"])
+                           pose_gradient=pose_gradient, mutable=["batch_stats"])
         return jax.tree.map(lambda x: x[0], out)
 
     return jax.vmap(one)(inputs["intrinsics"], inputs["tgt_c2w"])

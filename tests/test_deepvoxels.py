@@ -303,6 +303,25 @@ def test_grid_resumes_bit_identically_and_the_model_beats_a_constant(obj, tmp_pa
     assert scored.evaluation.summary["psnr"] > psnr_constant + 0.2, (scored.evaluation.summary["psnr"], psnr_constant)
     assert np.isfinite(scored.evaluation.summary["abs_rel"])
 
+    # pose refinement differentiates the render in the camera's rotation; training renders take no
+    # gradient in the pose (exact zeros)
+    from nvs_jax import pose_tools
+
+    c2w0 = jnp.asarray(test.c2w[0], jnp.float32)
+    inputs = {"intrinsics": jnp.asarray(test.intrinsics[:1])}
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=(16, 16, 3)), jnp.float32)
+
+    def rotation_grad(pose_gradient):
+        def score(v):
+            pose = pose_tools.turn_camera(c2w0, v)[None]
+            img = dv.predict(mc, learned.state, {**inputs, "tgt_c2w": pose}, pose_gradient=pose_gradient)["image"][0]
+            return jnp.sum(img * weights)
+        return np.asarray(jax.jit(jax.grad(score))(jnp.zeros(3, jnp.float32)))
+
+    g = rotation_grad(True)
+    assert np.all(np.isfinite(g)) and np.abs(g).max() > 1e-3, g
+    np.testing.assert_array_equal(rotation_grad(False), np.zeros(3))
+
 
 # --------------------------------------------------------------------------------------------------
 # Pose refinement (the pose-noise ablation's recovery)

@@ -188,7 +188,7 @@ def refine_training_poses(model_cfg, state, ds, path: Path, truth_c2w) -> tuple:
     else:
         def render(st, c2w1):
             inputs = {"tgt_c2w": c2w1[None], "intrinsics": jnp.asarray(ds.intrinsics[:1])}
-            return dv.predict(model_cfg, st, inputs)["image"][0]
+            return dv.predict(model_cfg, st, inputs, pose_gradient=True)["image"][0]
 
         border = dv.border_pixels(model_cfg.image_size)
         state = jax.device_get(state)
