@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import losses, models, rgbdgan, train
+from nvs_jax.data.dataset import atomic_write_bytes
 
 HERE = Path(__file__).resolve().parent
 # the five generators of the paper's Table 1 (the 3D-loss-free and unconditional variants share a step
@@ -141,14 +141,6 @@ class Case:
                 "g_3d_overhead": med["g_with_3d"] / med["g_without_3d"] - 1.0}
 
 
-def write_json(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def plot(res: dict, path: Path) -> None:
     import matplotlib
 
@@ -221,7 +213,7 @@ def main(argv=None) -> int:
             progress(f"repeat {i + 1}/{args.repeats} {c.variant}: step {c.times['train_step'][-1]:.3f} s")
     res["load_avg_end"] = list(os.getloadavg())
     res["rows"] = [c.row() for c in cases]
-    write_json(out / "results.json", res)
+    atomic_write_bytes(out / "results.json", (json.dumps(res, indent=1) + "\n").encode())
     plot(res, out / "step_time.png")
     for r in res["rows"]:
         print(f"{r['variant']:>20}: step {r['train_step_s']:.3f} s, G+3D {r['g_with_3d_s']:.3f} s, "
