@@ -316,13 +316,14 @@ def write_figures(out: Path, workdirs: Path, records: dict) -> None:
     learning_curves(workdirs, [v for v in records if not v.startswith("ref_")], out / "curves.png")
 
 
-def run_variant(name, seed, data, workdir, record, steps, progress, regressor, out) -> dict:
+def run_variant(name, seed, data, workdir, record, steps, progress, regressor, out, overrides=None) -> dict:
     from nvs_jax import models, results, train
     from nvs_jax.data import load_dataset
 
     spec = models.get(name)
-    tc, mc = train.resolve_config(spec, "cpu", {"seed": str(seed), "progress": str(progress).lower(),
-                                               "tensorboard": "false", "steps": str(steps)})
+    tc, mc = train.resolve_config(spec, "cpu", {**(overrides or {}), "seed": str(seed),
+                                               "progress": str(progress).lower(), "tensorboard": "false",
+                                               "steps": str(steps)})
     t0 = time.perf_counter()
     fit = train.fit(spec, load_dataset(data, "train"), workdir, tc, mc, val_ds=load_dataset(data, "val"),
                     preset="cpu", data_path=data)
@@ -336,7 +337,7 @@ def run_variant(name, seed, data, workdir, record, steps, progress, regressor, o
                                 summary=summary, preset="cpu", step=scored.step, split="test", seed=seed,
                                 data=str(Path(data).absolute()), train_time_s=train_time,
                                 steps_per_second=float(fit.steps_per_second), resumed_from=int(fit.start_step),
-                                delta=DELTA, **extra)
+                                delta=DELTA, overrides=dict(overrides or {}), **extra)
 
 
 def load_records(out: Path, steps: int) -> dict:
@@ -399,7 +400,8 @@ def per_seed_control(records: dict) -> list[dict]:
 def write_report(out: Path, rows, found, args, seeds_found=()) -> None:
     cols = [("az_err_mod180", 1), ("az_err_mod180_shuffled", 1), ("flipped", 2), ("el_err", 1), ("cons_gap", 4),
             ("valid_fwd", 2), ("pose_rec_err", 1), ("fg_depth_median", 2), ("bg_nearer", 2)]
-    lines = [f"Category cars, 32², {args.steps} steps per run (cpu preset, batch 16). Measures on {NUM_OBJECTS} "
+    changed = (" with " + ", ".join(args.set) + " set on every trained run") if getattr(args, "set", None) else ""
+    lines = [f"Category cars, 32², {args.steps} steps per run (cpu preset, batch 16{changed}). Measures on {NUM_OBJECTS} "
              f"generated objects at commanded cameras (Δ = {DELTA} rad for the pairs); mean ± standard deviation "
              "across seeds. The paper's FID (ShapeNet car, 128², Table 1) is another metric, data and scale.", "",
              "| run | seeds | SWD×10³ | azimuth err mod 180° | chance | flip rate | elevation err | consistency gap "
@@ -450,6 +452,9 @@ def main(argv=None) -> int:
     p.add_argument("--report-only", action="store_true", help="tables and findings from the records; no training")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-figures", action="store_true", help="skip the sample grids, turntables and curves")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides for every trained run (e.g. lambda_3d=10 warmup=0.5), recorded in each "
+                        "record; needs an --out and --workdirs of their own, away from the cpu-preset table")
     args = p.parse_args(argv)
 
     from nvs_jax import results
@@ -458,6 +463,15 @@ def main(argv=None) -> int:
     seeds = results.parse_seeds(args.seeds)
     if args.steps < 1:
         raise SystemExit(f"--steps must be >= 1, got {args.steps}")
+    overrides = {}
+    for item in args.set:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        overrides[key] = value
+    if overrides and (Path(args.out).resolve() == (HERE / "results").resolve()
+                      or Path(args.workdirs).resolve() == Path("out/rgbdgan_runs").resolve()):
+        raise SystemExit("--set changes the recipe: give it an --out and --workdirs other than the defaults")
     data, out = Path(args.data), Path(args.out)
     if not args.report_only:
         from nvs_jax.data import generate
@@ -475,7 +489,7 @@ def main(argv=None) -> int:
                     continue
                 print(f"== {v} seed {seed}", flush=True)
                 r = run_variant(v, seed, data, Path(args.workdirs) / v / f"seed{seed}", rec, args.steps,
-                                not args.no_progress, regressor, out)
+                                not args.no_progress, regressor, out, overrides)
                 m = r["metrics"]
                 print(f"   swd {m['swd']['mean']:.1f} az err mod 180 {m['az_err_mod180']['mean']:.1f}° "
                       f"(chance {m['az_err_mod180_shuffled']['mean']:.1f}°) cons gap {m['cons_gap']['mean']:+.4f}",

@@ -1,0 +1,162 @@
+"""Where the 3D loss of RGBD-GAN (Eq. 5, the official formula: `nvs_jax.rgbdgan.consistency_loss`) is
+lowest, on ground-truth renders of the category cars: does it prefer the true geometry to a generator
+that ignores the camera?
+
+    PYOPENGL_PLATFORM=egl python experiments/rgbdgan/loss_landscape.py [--pairs 64] [--out DIR]
+
+Pairs of cameras come from the training's own sampler (`camera.sample_camera_pair`, the cars' prior:
+azimuth full circle, elevation ±17.5°, the second camera within 0.5 rad in azimuth), one procedural car
+per pair (`scenes.car_scene`), rendered at ``--size``² (32² default) as `generate("category")` renders them. RGB is in the
+GAN's [−1, 1]; the depth of the background (where the render hits nothing) is set to ``--background``
+values, or on a sphere around the orbit centre (`sphere_depth`: the same depth map from every
+camera, so a background there is consistent between views). Each configuration is scored with the PGGAN settings (λ_geo = 1, occlusion-aware masking on,
+as after the warm-up), mean over the pairs, with the RGB and depth parts separately:
+
+* ``truth``: view 1 and view 2 rendered at their cameras, with their true depth;
+* ``truth, flat depth c``: the true views with a constant depth c in both;
+* ``ignores the camera, depth c``: view 1's image at both cameras (a generator that ignores the camera),
+  with a constant depth c;
+* ``ignores the camera, view 1's depth``: the same image at both cameras with view 1's true depth;
+* ``ignores the camera, sphere depth``: the same image at both cameras, its depth a sphere's.
+
+Writes ``landscape.json`` (every value) and ``landscape.md`` into ``--out``
+(default ``results/explore/loss_landscape``; the committed runs are ``loss_landscape_32``, ``_64``, ``_128``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+FOV = 40.0
+FLAT = (0.6, 0.8, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0, 3.0)
+SPHERES = (1.25, 1.5, 2.0, 3.0)
+
+
+def sphere_depth(k: np.ndarray, size: int, radius: float) -> np.ndarray:
+    """z-depth [size, size] of a sphere of ``radius`` (> 1) around the orbit centre, seen from inside by a
+    camera at distance 1 looking at the centre: the same map from every camera of the orbit, so a
+    background there is consistent between any two views. Solves |s r - (0, 0, 1)|² = radius² for the
+    ray r = K⁻¹ (u, v, 1) (pixel centres at integer + 0.5)."""
+    u, v = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
+    r = np.linalg.inv(k.astype(np.float64)) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    n2 = np.sum(r * r, axis=0)
+    s = (1.0 + np.sqrt(1.0 - n2 * (1.0 - radius ** 2))) / n2
+    return s.reshape(size, size).astype(np.float32)
+
+
+def render_pairs(n: int, seed: int, size: int):
+    import jax
+
+    from nvs_jax import camera
+    from nvs_jax.data import scenes
+    from nvs_jax.data.render import Renderer
+
+    cams = camera.sample_camera_pair(jax.random.key(seed), n)
+    az1, el1, az2, el2 = (np.asarray(x, np.float64) for x in (cams.azimuth1, cams.elevation1,
+                                                               cams.azimuth2, cams.elevation2))
+    k = camera.intrinsics_from_fov(FOV, (size, size)).astype(np.float32)
+    out = {"rgb1": [], "d1": [], "rgb2": [], "d2": [], "c2w1": [], "c2w2": []}
+    with Renderer((size, size)) as r:
+        for i in range(n):
+            spec = scenes.car_scene(np.random.default_rng(50_000 + seed * 1000 + i))
+            for tag, a, e in (("1", az1[i], el1[i]), ("2", az2[i], el2[i])):
+                c2w = camera.spherical_pose(a, e, 1.0)
+                rgb, d = r.render(spec, c2w, k, znear=0.05, zfar=100.0)
+                out["rgb" + tag].append(rgb * 2.0 - 1.0)
+                out["d" + tag].append(d)
+                out["c2w" + tag].append(c2w)
+    return k, {name: np.stack(v).astype(np.float32) for name, v in out.items()}, np.abs(az2 - az1)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--pairs", type=int, default=64, help="camera pairs, one car each")
+    p.add_argument("--seed", type=int, default=0, help="cameras and cars")
+    p.add_argument("--size", type=int, default=32, help="image side (the cpu preset's 32; the paper's 128)")
+    p.add_argument("--background", default="1.0,1.25,1.5,2.0,3.0", help="comma-separated depths for background pixels")
+    p.add_argument("--out", default=str(HERE / "results" / "explore" / "loss_landscape"))
+    args = p.parse_args(argv)
+    if args.size < 8:
+        raise SystemExit(f"--size must be >= 8, got {args.size}")
+    if args.pairs < 1:
+        raise SystemExit(f"--pairs must be >= 1, got {args.pairs}")
+    try:
+        backgrounds = [float(x) for x in args.background.split(",") if x]
+    except ValueError:
+        raise SystemExit(f"--background must be comma-separated numbers, got {args.background!r}")
+    if not backgrounds or min(backgrounds) <= 0:
+        raise SystemExit(f"--background depths must be positive, got {args.background!r}")
+
+    import jax
+    import jax.numpy as jnp
+
+    from nvs_jax import rgbdgan
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    k, v, daz = render_pairs(args.pairs, args.seed, args.size)
+    hit1, hit2 = v["d1"] > 0, v["d2"] > 0
+
+    @jax.jit
+    def parts(rgb1, d1, rgb2, d2):
+        kw = dict(intrinsics=jnp.asarray(k), c2w1=jnp.asarray(v["c2w1"]), c2w2=jnp.asarray(v["c2w2"]),
+                  occlusion_aware=True)
+        both = rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, depth_weight=1.0, **kw)
+        rgb = rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, depth_weight=0.0, **kw)
+        return both, rgb, both - rgb
+
+    def score(rgb1, d1, rgb2, d2):
+        return dict(zip(("loss", "rgb", "depth"), (float(x) for x in parts(rgb1, d1, rgb2, d2))))
+
+    rows = []
+    for bg in backgrounds:
+        d1 = np.where(hit1, v["d1"], bg).astype(np.float32)
+        d2 = np.where(hit2, v["d2"], bg).astype(np.float32)
+        rows.append({"case": "truth", "background": bg, **score(v["rgb1"], d1, v["rgb2"], d2)})
+        rows.append({"case": "ignores the camera, view 1's depth", "background": bg,
+                     **score(v["rgb1"], d1, v["rgb1"], d1)})
+    for radius in SPHERES:
+        sph = np.broadcast_to(sphere_depth(k, args.size, radius), v["d1"].shape)
+        d1 = np.where(hit1, v["d1"], sph).astype(np.float32)
+        d2 = np.where(hit2, v["d2"], sph).astype(np.float32)
+        rows.append({"case": "truth", "sphere": radius, **score(v["rgb1"], d1, v["rgb2"], d2)})
+        rows.append({"case": "ignores the camera, sphere depth", "sphere": radius,
+                     **score(v["rgb1"], np.ascontiguousarray(sph), v["rgb1"], np.ascontiguousarray(sph))})
+    for c in FLAT:
+        flat = np.full_like(v["d1"], c)
+        rows.append({"case": "truth, flat depth", "flat": c, **score(v["rgb1"], flat, v["rgb2"], flat)})
+        rows.append({"case": "ignores the camera, flat depth", "flat": c, **score(v["rgb1"], flat, v["rgb1"], flat)})
+
+    fg = float(np.median(np.concatenate([v["d1"][hit1], v["d2"][hit2]])))
+    record = {"pairs": args.pairs, "seed": args.seed, "size": args.size, "fov": FOV, "mean_abs_delta_azimuth_rad":
+              float(daz.mean()), "foreground_depth_median": fg, "object_share": float(hit1.mean()), "rows": rows}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "landscape.json", json.dumps(record, indent=1).encode())
+    best_truth = min(r["loss"] for r in rows if r["case"] == "truth")
+    lines = [f"L_3D (PGGAN weights: λ_geo 1, occlusion-aware) on {args.pairs} ground-truth car pairs at {args.size}², cameras "
+             f"from the training sampler (mean |Δ azimuth| {daz.mean():.2f} rad); the car covers "
+             f"{100 * hit1.mean():.0f} % of the pixels at a median depth of {fg:.2f}. Lower is what training prefers.",
+             "", "| case | depth | L_3D | RGB part | depth part |", "|---|---|---|---|---|"]
+    for r in rows:
+        if "background" in r:
+            where = f"true, background at {r['background']:g}"
+        elif "sphere" in r:
+            where = (f"true, background on the sphere of radius {r['sphere']:g}" if r["case"] == "truth"
+                     else f"the sphere of radius {r['sphere']:g} everywhere")
+        else:
+            where = f"{r['flat']:g} everywhere"
+        mark = " **(below the truth)**" if r["case"] != "truth" and r["loss"] < best_truth else ""
+        lines.append(f"| {r['case']}{mark} | {where} | {r['loss']:.4f} | {r['rgb']:.4f} | {r['depth']:.4f} |")
+    atomic_write_bytes(out / "landscape.md", ("\n".join(lines) + "\n").encode())
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
