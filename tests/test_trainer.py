@@ -167,6 +167,12 @@ def test_tuple_fields_parse_from_the_command_line():
         train.resolve_config(spec, "smoke", {"f_blocks": "((16, 'sideways'),)"})
     with pytest.raises(train.ConfigError, match="features"):
         train.resolve_config(models.get("im2im_pixels"), "smoke", {"features": "(8, 'x')"})
+    # Sequence[int] fields (RGBD-GAN's widths) parse to tuples of ints too
+    _, gan = train.resolve_config(models.get("rgbdgan_pggan"), "smoke", {"widths": "(8, 8, 8)",
+                                                                         "d_widths": "8, 8, 8"})
+    assert gan.widths == (8, 8, 8) and gan.d_widths == (8, 8, 8) and all(type(w) is int for w in gan.widths)
+    with pytest.raises(train.ConfigError, match="widths"):
+        train.resolve_config(models.get("rgbdgan_pggan"), "smoke", {"widths": "(8, 'x')"})
 
 
 def _run(argv):

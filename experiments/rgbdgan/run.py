@@ -400,8 +400,10 @@ def per_seed_control(records: dict) -> list[dict]:
 def write_report(out: Path, rows, found, args, seeds_found=()) -> None:
     cols = [("az_err_mod180", 1), ("az_err_mod180_shuffled", 1), ("flipped", 2), ("el_err", 1), ("cons_gap", 4),
             ("valid_fwd", 2), ("pose_rec_err", 1), ("fg_depth_median", 2), ("bg_nearer", 2)]
-    changed = (" with " + ", ".join(args.set) + " set on every trained run") if getattr(args, "set", None) else ""
-    lines = [f"Category cars, 32², {args.steps} steps per run (cpu preset, batch 16{changed}). Measures on {NUM_OBJECTS} "
+    changed = (", with " + ", ".join(args.set) + " set on every trained run") if getattr(args, "set", None) else ""
+    meta = Path(args.data) / "meta.json"
+    side = json.loads(meta.read_text())["image_size"][0] if meta.is_file() else 32
+    lines = [f"Category cars, {side}², {args.steps} steps per run (cpu preset, batch 16{changed}). Measures on {NUM_OBJECTS} "
              f"generated objects at commanded cameras (Δ = {DELTA} rad for the pairs); mean ± standard deviation "
              "across seeds. The paper's FID (ShapeNet car, 128², Table 1) is another metric, data and scale.", "",
              "| run | seeds | SWD×10³ | azimuth err mod 180° | chance | flip rate | elevation err | consistency gap "

@@ -9,6 +9,7 @@ never reaches a work dir.
 from __future__ import annotations
 
 import ast
+import collections.abc
 import dataclasses
 import typing
 from typing import Any, Mapping, Sequence
@@ -151,10 +152,12 @@ def _parse_value(text: str, typ, key: str):
             return float(text)
         if typ is str:
             return text
-        if typ is tuple or origin is tuple:
+        if typ is tuple or origin in (tuple, collections.abc.Sequence):  # a Sequence field is set as a tuple
             value = ast.literal_eval(text.strip()) if text.strip() else ()
             value = _to_tuple(value if isinstance(value, (list, tuple)) else (value,))
             args = typing.get_args(typ)
+            if origin is collections.abc.Sequence and args:
+                args = (args[0], Ellipsis)
             if len(args) == 2 and args[1] is Ellipsis and args[0] in (int, float):
                 if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
                     raise ValueError(text)
@@ -167,7 +170,7 @@ def _parse_value(text: str, typ, key: str):
 
 def _coerce(value, typ):
     """A JSON value back to the field's type (lists to tuples)."""
-    if typ is tuple or typing.get_origin(typ) is tuple:
+    if typ is tuple or typing.get_origin(typ) in (tuple, collections.abc.Sequence):
         return _to_tuple(value)
     if typ is float and isinstance(value, int):
         return float(value)
