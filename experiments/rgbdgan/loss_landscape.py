@@ -10,7 +10,8 @@ per pair (`scenes.car_scene`), rendered at ``--size``² (32² default) as `gener
 GAN's [−1, 1]; the depth of the background (where the render hits nothing) is set to ``--background``
 values, or on a sphere around the orbit centre (`sphere_depth`: the same depth map from every
 camera, so a background there is consistent between views). Each configuration is scored with the PGGAN settings (λ_geo = 1, occlusion-aware masking on,
-as after the warm-up), mean over the pairs, with the RGB and depth parts separately:
+as after the warm-up, with the official strict occlusion test unless ``--tolerance`` is given), mean
+over the pairs, with the RGB and depth parts separately and the share of pixels the loss counts:
 
 * ``truth``: view 1 and view 2 rendered at their cameras, with their true depth;
 * ``truth, flat depth c``: the true views with a constant depth c in both;
@@ -42,8 +43,8 @@ def sphere_depth(k: np.ndarray, size: int, radius: float) -> np.ndarray:
     """z-depth [size, size] of a sphere of ``radius`` (> 1) around the orbit centre, seen from inside by a
     camera at distance 1 looking at the centre: the same map from every camera of the orbit, so a
     background there is consistent between any two views. Solves |s r - (0, 0, 1)|² = radius² for the
-    ray r = K⁻¹ (u, v, 1) (pixel centres at integer + 0.5)."""
-    u, v = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
+    ray r = K⁻¹ (u, v, 1) (pixel (i, j) centred at u = j, v = i, the project's convention)."""
+    u, v = np.meshgrid(np.arange(size, dtype=np.float64), np.arange(size, dtype=np.float64))
     r = np.linalg.inv(k.astype(np.float64)) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
     n2 = np.sum(r * r, axis=0)
     s = (1.0 + np.sqrt(1.0 - n2 * (1.0 - radius ** 2))) / n2
@@ -79,11 +80,16 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", type=int, default=64, help="camera pairs, one car each")
     p.add_argument("--seed", type=int, default=0, help="cameras and cars")
     p.add_argument("--size", type=int, default=32, help="image side (the cpu preset's 32; the paper's 128)")
+    p.add_argument("--tolerance", type=float, default=0.0,
+                   help="occlusion tolerance: a pixel counts when its projected depth <= the warped depth × (1 + "
+                        "tolerance); 0 is the official strict test")
     p.add_argument("--background", default="1.0,1.25,1.5,2.0,3.0", help="comma-separated depths for background pixels")
     p.add_argument("--out", default=str(HERE / "results" / "explore" / "loss_landscape"))
     args = p.parse_args(argv)
     if args.size < 8:
         raise SystemExit(f"--size must be >= 8, got {args.size}")
+    if not args.tolerance >= 0:
+        raise SystemExit(f"--tolerance must be >= 0, got {args.tolerance}")
     if args.pairs < 1:
         raise SystemExit(f"--pairs must be >= 1, got {args.pairs}")
     try:
@@ -102,16 +108,21 @@ def main(argv=None) -> int:
     k, v, daz = render_pairs(args.pairs, args.seed, args.size)
     hit1, hit2 = v["d1"] > 0, v["d2"] > 0
 
+    from nvs_jax.render import warp
+
     @jax.jit
     def parts(rgb1, d1, rgb2, d2):
         kw = dict(intrinsics=jnp.asarray(k), c2w1=jnp.asarray(v["c2w1"]), c2w2=jnp.asarray(v["c2w2"]),
-                  occlusion_aware=True)
+                  occlusion_aware=True, occlusion_tolerance=args.tolerance)
         both = rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, depth_weight=1.0, **kw)
         rgb = rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, depth_weight=0.0, **kw)
-        return both, rgb, both - rgb
+        counts = jax.vmap(lambda a, b, c, d, e, f: warp.rgbd_consistency_terms(
+            a, b, c, d, kw["intrinsics"], e, f, occlusion_aware=True,
+            occlusion_tolerance=args.tolerance).count)(rgb1, d1, rgb2, d2, kw["c2w1"], kw["c2w2"])
+        return both, rgb, both - rgb, jnp.mean(counts) / (d1.shape[1] * d1.shape[2])
 
     def score(rgb1, d1, rgb2, d2):
-        return dict(zip(("loss", "rgb", "depth"), (float(x) for x in parts(rgb1, d1, rgb2, d2))))
+        return dict(zip(("loss", "rgb", "depth", "valid"), (float(x) for x in parts(rgb1, d1, rgb2, d2))))
 
     rows = []
     for bg in backgrounds:
@@ -133,16 +144,16 @@ def main(argv=None) -> int:
         rows.append({"case": "ignores the camera, flat depth", "flat": c, **score(v["rgb1"], flat, v["rgb1"], flat)})
 
     fg = float(np.median(np.concatenate([v["d1"][hit1], v["d2"][hit2]])))
-    record = {"pairs": args.pairs, "seed": args.seed, "size": args.size, "fov": FOV, "mean_abs_delta_azimuth_rad":
+    record = {"pairs": args.pairs, "seed": args.seed, "occlusion_tolerance": args.tolerance, "size": args.size, "fov": FOV, "mean_abs_delta_azimuth_rad":
               float(daz.mean()), "foreground_depth_median": fg, "object_share": float(hit1.mean()), "rows": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "landscape.json", json.dumps(record, indent=1).encode())
     best_truth = min(r["loss"] for r in rows if r["case"] == "truth")
-    lines = [f"L_3D (PGGAN weights: λ_geo 1, occlusion-aware) on {args.pairs} ground-truth car pairs at {args.size}², cameras "
+    lines = [f"L_3D (PGGAN weights: λ_geo 1, occlusion-aware, tolerance {args.tolerance:g}) on {args.pairs} ground-truth car pairs at {args.size}², cameras "
              f"from the training sampler (mean |Δ azimuth| {daz.mean():.2f} rad); the car covers "
              f"{100 * hit1.mean():.0f} % of the pixels at a median depth of {fg:.2f}. Lower is what training prefers.",
-             "", "| case | depth | L_3D | RGB part | depth part |", "|---|---|---|---|---|"]
+             "", "| case | depth | L_3D | RGB part | depth part | valid share |", "|---|---|---|---|---|---|"]
     for r in rows:
         if "background" in r:
             where = f"true, background at {r['background']:g}"
@@ -152,7 +163,7 @@ def main(argv=None) -> int:
         else:
             where = f"{r['flat']:g} everywhere"
         mark = " **(below the truth)**" if r["case"] != "truth" and r["loss"] < best_truth else ""
-        lines.append(f"| {r['case']}{mark} | {where} | {r['loss']:.4f} | {r['rgb']:.4f} | {r['depth']:.4f} |")
+        lines.append(f"| {r['case']}{mark} | {where} | {r['loss']:.4f} | {r['rgb']:.4f} | {r['depth']:.4f} | {r['valid']:.3f} |")
     atomic_write_bytes(out / "landscape.md", ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
     return 0
