@@ -170,8 +170,9 @@ class RotationFit(NamedTuple):
     steps: int
 
 
-def _render_residual(v, args):
-    render, params, image, c2w, border = args
+def _render_residual(y, args):
+    render, params, image, c2w, border, axes = args
+    v = jnp.zeros(3, y.dtype).at[jnp.asarray(axes)].set(y)
     pred = render(params, turn_camera(c2w, v))
     h, w = image.shape[:2]
     return (pred - image)[border:h - border, border:w - border].reshape(-1)
@@ -180,13 +181,16 @@ def _render_residual(v, args):
 _LM_ROT = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)
 
 
-def refine_rotation(render, params, image, c2w, *, border: int = 0, max_steps: int = 20) -> RotationFit:
+def refine_rotation(render, params, image, c2w, *, border: int = 0, max_steps: int = 20,
+                    axes=(0, 1, 2)) -> RotationFit:
     """Refine the rotation of camera ``c2w`` [4, 4] so that ``render(params, c2w) -> [H, W, C]`` explains
     ``image`` [H, W, C]: Levenberg-Marquardt (optimistix) over a rotation vector in camera axes, starting
     at zero, on the per-pixel residual with ``border`` pixels left out at each edge. The camera's position
-    is not changed (DeepVoxels' pose-noise ablation perturbs rotations only). ``render`` must be a pure
-    jax function, differentiable in the pose; ``params`` any pytree it needs. The better of the start
-    and the end is returned (LM may stop in a worse place when the residual is far from quadratic)."""
+    is not changed (DeepVoxels' pose-noise ablation perturbs rotations only). ``axes``: the components of
+    the rotation vector that are free (0 = about the camera's x axis, 1 = y, 2 = the optical axis, i.e.
+    roll); ``(0, 1)`` refines the viewing direction and keeps the roll. ``render`` must be a pure jax
+    function, differentiable in the pose; ``params`` any pytree it needs. The better of the start and the
+    end is returned (LM may stop in a worse place when the residual is far from quadratic)."""
     image = jnp.asarray(image, jnp.float32)
     c2w = jnp.asarray(c2w, jnp.float32)
     if image.ndim != 3:
@@ -195,12 +199,16 @@ def refine_rotation(render, params, image, c2w, *, border: int = 0, max_steps: i
         raise ValueError(f"c2w must be [4, 4], got shape {c2w.shape}")
     if border < 0 or 2 * border >= min(image.shape[:2]):
         raise ValueError(f"border must be in [0, {min(image.shape[:2]) // 2}), got {border}")
-    args = (render, params, image, c2w, border)
-    y0 = jnp.zeros(3, jnp.float32)
+    axes = tuple(int(a) for a in axes)
+    if not axes or len(set(axes)) != len(axes) or not set(axes) <= {0, 1, 2}:
+        raise ValueError(f"axes must be distinct entries of (0, 1, 2), got {axes}")
+    args = (render, params, image, c2w, border, axes)
+    y0 = jnp.zeros(len(axes), jnp.float32)
     start = float(jnp.mean(jnp.square(_render_residual(y0, args))))
     sol = optx.least_squares(_render_residual, _LM_ROT, y0, args=args, max_steps=max_steps, throw=False)
-    v = sol.value
-    cost = float(jnp.mean(jnp.square(_render_residual(v, args))))
+    y = sol.value
+    cost = float(jnp.mean(jnp.square(_render_residual(y, args))))
     if not np.isfinite(cost) or cost > start:
-        v, cost = y0, start
+        y, cost = y0, start
+    v = jnp.zeros(3, jnp.float32).at[jnp.asarray(axes)].set(y)
     return RotationFit(np.asarray(turn_camera(c2w, v)), np.asarray(v), start, cost, int(sol.stats["num_steps"]))

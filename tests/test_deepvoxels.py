@@ -373,3 +373,12 @@ def test_refine_rotation_recovers_a_turned_camera():
     np.testing.assert_array_equal(fit.c2w[:3, 3], np.asarray(noisy[:3, 3]))
     with pytest.raises(ValueError, match="border"):
         pose_tools.refine_rotation(render, params, image, noisy, border=16)
+    # the viewing direction alone: the roll stays exactly where it started, the direction is recovered
+    rolled = pose_tools.turn_camera(truth, jnp.deg2rad(jnp.asarray([3.0, -2.0, 0.0], jnp.float32)))
+    rolled = pose_tools.turn_camera(rolled, jnp.deg2rad(jnp.asarray([0.0, 0.0, 2.0], jnp.float32)))
+    fit2 = pose_tools.refine_rotation(render, params, image, rolled, border=1, axes=(0, 1))
+    assert fit2.v[2] == 0.0
+    z_err = np.rad2deg(np.arccos(np.clip(np.dot(fit2.c2w[:3, 2], np.asarray(truth[:3, 2])), -1, 1)))
+    assert z_err < 0.5 < pose_tools.rotation_error_deg(fit2.c2w, truth)
+    with pytest.raises(ValueError, match="axes"):
+        pose_tools.refine_rotation(render, params, image, noisy, axes=(0, 3))

@@ -168,10 +168,11 @@ def training_views(ds, row: str):
     return rotation_noise(view_subset(ds, FRACTION[row]), NOISE.get(row, 0.0))
 
 
-def refine_training_poses(model_cfg, state, ds, path: Path, truth_c2w) -> tuple:
+def refine_training_poses(model_cfg, state, ds, path: Path, truth_c2w, axes=(0, 1, 2)) -> tuple:
     """Each training view's rotation refined against the model's own render of it
     (`nvs_jax.pose_tools.refine_rotation`: Levenberg-Marquardt on the photometric residual, DeepVoxels'
-    border left out), from the grid and networks in ``state``. Saved to ``path`` (``.npz``, atomic) and
+    border left out), from the grid and networks in ``state``; ``axes``: the free components of the
+    rotation (`refine_rotation`). Saved to ``path`` (``.npz``, atomic) and
     read back on a resumed run. Returns (the dataset with refined poses, rotation errors in degrees
     against ``truth_c2w`` before and after)."""
     import io
@@ -192,7 +193,8 @@ def refine_training_poses(model_cfg, state, ds, path: Path, truth_c2w) -> tuple:
 
         border = dv.border_pixels(model_cfg.image_size)
         state = jax.device_get(state)
-        c2w = np.stack([pose_tools.refine_rotation(render, state, ds.images[i], ds.c2w[i], border=border).c2w
+        c2w = np.stack([pose_tools.refine_rotation(render, state, ds.images[i], ds.c2w[i], border=border,
+                                                   axes=axes).c2w
                         for i in range(len(ds.images))]).astype(np.float32)
         buf = io.BytesIO()
         np.savez(buf, c2w=c2w)
