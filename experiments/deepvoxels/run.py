@@ -42,7 +42,9 @@ test poses clean). Nearest neighbour picks by camera position, which the noise l
 paper, ``deepvoxels_noise1_refined`` / ``deepvoxels_noise5_refined`` train half the steps on the noisy
 poses, refine every training rotation against the model's own render (`nvs_jax.pose_tools.refine_rotation`,
 Levenberg-Marquardt with optimistix on the photometric residual) and train the other half on the refined
-poses; their records carry the mean rotation error before and after the refinement.
+poses; their records carry the mean rotation error before and after the refinement. The ``_dir`` rows
+(``deepvoxels_noise1_refined_dir``, ``deepvoxels_noise5_refined_dir``) refine the viewing direction alone
+and keep each camera's roll, which a model trained on upright cameras hardly constrains (`refine_check.py`).
 """
 
 from __future__ import annotations
@@ -79,12 +81,19 @@ ROWS = [
     ("deepvoxels_noise5", "deepvoxels", {}, 1.0, "DeepVoxels, training rotations ±5°", (23.33, None)),
     ("deepvoxels_noise1_refined", "deepvoxels", {}, 1.0, "DeepVoxels, ±1°, poses refined at half time", None),
     ("deepvoxels_noise5_refined", "deepvoxels", {}, 1.0, "DeepVoxels, ±5°, poses refined at half time", None),
+    ("deepvoxels_noise1_refined_dir", "deepvoxels", {}, 1.0,
+     "DeepVoxels, ±1°, viewing directions refined at half time (roll kept)", None),
+    ("deepvoxels_noise5_refined_dir", "deepvoxels", {}, 1.0,
+     "DeepVoxels, ±5°, viewing directions refined at half time (roll kept)", None),
 ]
 # Rotational pose noise (degrees, uniform per Euler angle) on the training views of a row.
 NOISE = {"deepvoxels_noise1": 1.0, "deepvoxels_noise5": 5.0, "deepvoxels_noise1_refined": 1.0,
-         "deepvoxels_noise5_refined": 5.0}
-# Rows whose training rotations are refined by the model itself halfway through (`refine_training_poses`).
-REFINED = ("deepvoxels_noise1_refined", "deepvoxels_noise5_refined")
+         "deepvoxels_noise5_refined": 5.0, "deepvoxels_noise1_refined_dir": 1.0, "deepvoxels_noise5_refined_dir": 5.0}
+# Rows whose training rotations are refined by the model itself halfway through (`refine_training_poses`),
+# with the rotation components left free: all three, or the viewing direction alone (the model trained on
+# upright cameras hardly constrains roll: `refine_check.py`).
+REFINED = {"deepvoxels_noise1_refined": (0, 1, 2), "deepvoxels_noise5_refined": (0, 1, 2),
+           "deepvoxels_noise1_refined_dir": (0, 1), "deepvoxels_noise5_refined_dir": (0, 1)}
 NOISE_SEED = 0  # the same perturbed poses for every training seed
 REFERENCES = [
     ("ref_nn", 1.0, "nearest neighbour", (17.96, 0.89)),
@@ -100,7 +109,8 @@ MAIN = ["deepvoxels", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"]
 TRAIN_ORDER = ["dv_tatarchenko", "dv_worrall", "dv_pix2pix", "deepvoxels", "deepvoxels_no_occlusion",
                "deepvoxels_tanh", "deepvoxels_no_occlusion_tanh", "deepvoxels_wide",
                "deepvoxels_views40", "deepvoxels_views20", "deepvoxels_grid8", "deepvoxels_grid4",
-               "deepvoxels_noise1", "deepvoxels_noise5", "deepvoxels_noise1_refined", "deepvoxels_noise5_refined"]
+               "deepvoxels_noise1", "deepvoxels_noise5", "deepvoxels_noise1_refined", "deepvoxels_noise5_refined",
+               "deepvoxels_noise5_refined_dir", "deepvoxels_noise1_refined_dir"]
 METRICS = ["psnr", "ssim", "abs_rel"]
 IMAGE_METRICS = ("psnr", "ssim")
 CLAIMS = [
@@ -126,6 +136,12 @@ CLAIMS = [
     ("pose noise hurts (±1° vs ±5°)", "deepvoxels_noise1", "deepvoxels_noise5", IMAGE_METRICS),
     ("pose refinement recovers ±1° noise", "deepvoxels_noise1_refined", "deepvoxels_noise1", IMAGE_METRICS),
     ("pose refinement recovers ±5° noise", "deepvoxels_noise5_refined", "deepvoxels_noise5", IMAGE_METRICS),
+    ("refining the viewing direction recovers ±1° noise", "deepvoxels_noise1_refined_dir", "deepvoxels_noise1",
+     IMAGE_METRICS),
+    ("refining the viewing direction recovers ±5° noise", "deepvoxels_noise5_refined_dir", "deepvoxels_noise5",
+     IMAGE_METRICS),
+    ("refining the viewing direction beats refining all three axes (±5°)", "deepvoxels_noise5_refined_dir",
+     "deepvoxels_noise5_refined", IMAGE_METRICS),
 ]
 
 
@@ -250,7 +266,7 @@ def run_row(row: str, data: Path, workdir: Path, record: Path, steps: int, seed:
         t1 = time.perf_counter()
         train_ds, before, after = refine_training_poses(model_cfg, first.state, train_ds,
                                                         workdir / "refined_poses.npz",
-                                                        view_subset(clean, FRACTION[row]).c2w)
+                                                        view_subset(clean, FRACTION[row]).c2w, REFINED[row])
         extra = {"rotation_error_deg_noisy": float(np.mean(before)), "rotation_error_deg_refined": float(np.mean(after)),
                  "rotation_error_deg_noisy_median": float(np.median(before)),
                  "rotation_error_deg_refined_median": float(np.median(after)), "refine_time_s": time.perf_counter() - t1}
