@@ -104,11 +104,10 @@ def main(argv=None) -> int:
 
     from nvs_jax import rgbdgan
     from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.render import warp
 
     k, v, daz = render_pairs(args.pairs, args.seed, args.size)
     hit1, hit2 = v["d1"] > 0, v["d2"] > 0
-
-    from nvs_jax.render import warp
 
     @jax.jit
     def parts(rgb1, d1, rgb2, d2):
@@ -144,8 +143,9 @@ def main(argv=None) -> int:
         rows.append({"case": "ignores the camera, flat depth", "flat": c, **score(v["rgb1"], flat, v["rgb1"], flat)})
 
     fg = float(np.median(np.concatenate([v["d1"][hit1], v["d2"][hit2]])))
-    record = {"pairs": args.pairs, "seed": args.seed, "occlusion_tolerance": args.tolerance, "size": args.size, "fov": FOV, "mean_abs_delta_azimuth_rad":
-              float(daz.mean()), "foreground_depth_median": fg, "object_share": float(hit1.mean()), "rows": rows}
+    record = {"pairs": args.pairs, "seed": args.seed, "occlusion_tolerance": args.tolerance, "size": args.size,
+              "fov": FOV, "mean_abs_delta_azimuth_rad": float(daz.mean()), "foreground_depth_median": fg,
+              "object_share": float(hit1.mean()), "rows": rows}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "landscape.json", json.dumps(record, indent=1).encode())
