@@ -79,7 +79,10 @@ def main(argv=None) -> int:
         tmp.unlink(missing_ok=True)
         _, before, after = dv_run.refine_training_poses(model_cfg, scored.state, start, tmp, clean.c2w, axes)
         refined = np.load(tmp)["c2w"]
-        look = lambda c2w: np.rad2deg(np.arccos(np.clip(np.sum(c2w[:, :3, 2] * clean.c2w[:, :3, 2], -1), -1, 1)))  # noqa: E731
+
+        def look(c2w):  # the angle between the optical axes, degrees
+            return np.rad2deg(np.arccos(np.clip(np.sum(c2w[:, :3, 2] * clean.c2w[:, :3, 2], -1), -1, 1)))
+
         rows.append({"noise_deg": level, "before": before.tolist(), "after": after.tolist(),
                      "look_before": look(start.c2w).tolist(), "look_after": look(refined).tolist(),
                      "seconds": time.perf_counter() - t0})

@@ -6,22 +6,24 @@ that ignores the camera?
 
 Pairs of cameras come from the training's own sampler (`camera.sample_camera_pair`, the cars' prior:
 azimuth full circle, elevation ±17.5°, the second camera within 0.5 rad in azimuth), one procedural car
-per pair (`scenes.car_scene`), rendered at ``--size``² (32² default) as `generate("category")` renders them. RGB is in the
-GAN's [−1, 1]; the depth of the background (where the render hits nothing) is set to ``--background``
-values, or on a sphere around the orbit centre (`sphere_depth`: the same depth map from every
-camera, so a background there is consistent between views). Each configuration is scored with the PGGAN settings (λ_geo = 1, occlusion-aware masking on,
-as after the warm-up, with the official strict occlusion test unless ``--tolerance`` is given), mean
-over the pairs, with the RGB and depth parts separately and the share of pixels the loss counts:
+per pair (`scenes.car_scene`), rendered at ``--size``² (32² default) as `generate("category")` renders
+them. RGB is in the GAN's [−1, 1]; the depth of the background (where the render hits nothing) is set
+to the ``--background`` values, or put on a sphere around the orbit's centre (`sphere_depth`: the same
+depth map from every camera, so a background there is consistent between views). Each configuration is
+scored with the PGGAN settings (λ_geo = 1, occlusion-aware masking on, as after the warm-up; the
+official strict occlusion test unless ``--tolerance`` is given), mean over the pairs, with the RGB and
+depth parts separately and the share of pixels the loss counts:
 
 * ``truth``: view 1 and view 2 rendered at their cameras, with their true depth;
 * ``truth, flat depth c``: the true views with a constant depth c in both;
-* ``ignores the camera, depth c``: view 1's image at both cameras (a generator that ignores the camera),
-  with a constant depth c;
+* ``ignores the camera, flat depth c``: view 1's image at both cameras (a generator that ignores the
+  camera), with a constant depth c;
 * ``ignores the camera, view 1's depth``: the same image at both cameras with view 1's true depth;
 * ``ignores the camera, sphere depth``: the same image at both cameras, its depth a sphere's.
 
-Writes ``landscape.json`` (every value) and ``landscape.md`` into ``--out``
-(default ``results/explore/loss_landscape``; the committed runs are ``loss_landscape_32``, ``_64``, ``_128``).
+Writes ``landscape.json`` (every value) and ``landscape.md`` into ``--out`` (default
+``results/explore/loss_landscape``; the committed runs are ``loss_landscape_SIZE`` and
+``loss_landscape_SIZE_tol0.01`` for SIZE 32, 64, 128).
 """
 
 from __future__ import annotations
@@ -150,7 +152,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out / "landscape.json", json.dumps(record, indent=1).encode())
     best_truth = min(r["loss"] for r in rows if r["case"] == "truth")
-    lines = [f"L_3D (PGGAN weights: λ_geo 1, occlusion-aware, tolerance {args.tolerance:g}) on {args.pairs} ground-truth car pairs at {args.size}², cameras "
+    lines = [f"L_3D (PGGAN weights: λ_geo 1, occlusion-aware, tolerance {args.tolerance:g}) on {args.pairs} "
+             f"ground-truth car pairs at {args.size}², cameras "
              f"from the training sampler (mean |Δ azimuth| {daz.mean():.2f} rad); the car covers "
              f"{100 * hit1.mean():.0f} % of the pixels at a median depth of {fg:.2f}. Lower is what training prefers.",
              "", "| case | depth | L_3D | RGB part | depth part | valid share |", "|---|---|---|---|---|---|"]
@@ -163,7 +166,8 @@ def main(argv=None) -> int:
         else:
             where = f"{r['flat']:g} everywhere"
         mark = " **(below the truth)**" if r["case"] != "truth" and r["loss"] < best_truth else ""
-        lines.append(f"| {r['case']}{mark} | {where} | {r['loss']:.4f} | {r['rgb']:.4f} | {r['depth']:.4f} | {r['valid']:.3f} |")
+        lines.append(f"| {r['case']}{mark} | {where} | {r['loss']:.4f} | {r['rgb']:.4f} | {r['depth']:.4f} "
+                     f"| {r['valid']:.3f} |")
     atomic_write_bytes(out / "landscape.md", ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
     return 0
