@@ -3,7 +3,7 @@ trained on the *clean* poses? An upper bound for the ``deepvoxels_noise*_refined
 
     PYOPENGL_PLATFORM=egl python experiments/deepvoxels/refine_check.py \\
         [--workdir out/deepvoxels_runs/pedestal/deepvoxels/seed0] [--data out/data/deepvoxels/pedestal] \\
-        [--noise 1,5] [--views 16] [--out experiments/deepvoxels/results/explore/refine_check]
+        [--noise 1,5] [--views 16] [--axes 0,1,2] [--sensitivity] [--out DIR]
 
 From the DeepVoxels run in ``--workdir`` (its latest checkpoint, trained on clean poses), each of the
 first ``--views`` training views is refined three ways with the same Levenberg-Marquardt
@@ -37,6 +37,9 @@ def main(argv=None) -> int:
     p.add_argument("--axes", default="0,1,2", help="free rotation components: 0,1,2 (all) or 0,1 (the viewing "
                                                     "direction; the roll is kept)")
     p.add_argument("--views", type=int, default=16, help="the first N training views (each ~3 s per start)")
+    p.add_argument("--sensitivity", action="store_true",
+                   help="instead: the PSNR of each view's render at its true pose and turned by ±2° and ±5° about "
+                        "each camera axis (sensitivity.json / .md); no refinement")
     p.add_argument("--out", default=str(HERE / "results" / "explore" / "refine_check"))
     args = p.parse_args(argv)
     try:
@@ -72,6 +75,8 @@ def main(argv=None) -> int:
     rows = []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.sensitivity:
+        return sensitivity(model_cfg, scored, clean, out, spec.name)
     for level in [0.0] + levels:
         start = first(dv_run.rotation_noise(full, level)) if level > 0 else clean
         t0 = time.perf_counter()
@@ -106,6 +111,52 @@ def main(argv=None) -> int:
                      f"| {int(np.sum(a < b))} of {len(b)} | {np.mean(r['look_before']):.2f} / "
                      f"{np.mean(r['look_after']):.2f} | {r['seconds']:.0f} s |")
     atomic_write_bytes(out / "refine_check.md", ("\n".join(lines) + "\n").encode())
+    print("\n".join(lines))
+    return 0
+
+
+def sensitivity(model_cfg, scored, clean, out: Path, name: str) -> int:
+    """How much the render of each view changes when its camera turns about each of its own axes."""
+    import jax
+    import jax.numpy as jnp
+
+    from nvs_jax import deepvoxels as dv
+    from nvs_jax import pose_tools
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    state = jax.device_get(scored.state)
+    k = jnp.asarray(clean.intrinsics[:1])
+    render = jax.jit(lambda c2w: dv.predict(model_cfg, state, {"tgt_c2w": c2w[None], "intrinsics": k})["image"][0])
+    b = dv.border_pixels(model_cfg.image_size)
+    angles = (-5.0, -2.0, 2.0, 5.0)
+
+    def psnr(pred, img):
+        return float(-10 * np.log10(np.mean(np.square(np.asarray(pred) - img)[b:-b, b:-b])))
+
+    per = []
+    for i in range(len(clean.images)):
+        c2w, img = jnp.asarray(clean.c2w[i]), clean.images[i]
+        row = {"view": i, "truth": psnr(render(c2w), img)}
+        for axis in range(3):
+            for a in angles:
+                v = np.zeros(3, np.float32)
+                v[axis] = np.deg2rad(a)
+                row[f"axis{axis}_{a:+g}"] = psnr(render(pose_tools.turn_camera(c2w, jnp.asarray(v))), img)
+        per.append(row)
+    atomic_write_bytes(out / "sensitivity.json", json.dumps({"model": name, "step": scored.step, "views": per},
+                                                            indent=1).encode())
+    names = {0: "x (pitch)", 1: "y (yaw)", 2: "the optical axis (roll)"}
+    lines = [f"PSNR of the {name} render (step {scored.step}) of each of {len(per)} training views against its "
+             "image, at the true pose and with the camera turned about one of its own axes (mean over the views; the drop "
+             f"from the true pose's {np.mean([r['truth'] for r in per]):.2f} dB in brackets).", "",
+             "| turned about | " + " | ".join(f"{a:+g}°" for a in angles) + " |", "|---|" + "---|" * len(angles)]
+    for axis in range(3):
+        cells = []
+        for a in angles:
+            m = np.mean([r[f"axis{axis}_{a:+g}"] for r in per])
+            cells.append(f"{m:.2f} ({m - np.mean([r['truth'] for r in per]):+.2f})")
+        lines.append(f"| {names[axis]} | " + " | ".join(cells) + " |")
+    atomic_write_bytes(out / "sensitivity.md", ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
     return 0
 
