@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -345,3 +346,19 @@ def test_render_drives_a_model_that_renders_a_camera_alone(tmp_path, toy_referen
     for c2w in poses:  # every camera looks at the origin: its optical axis passes through it
         to_origin = -c2w[:3, 3] / np.linalg.norm(c2w[:3, 3])
         np.testing.assert_allclose(c2w[:3, 2], to_origin, atol=1e-6)
+
+
+def test_compiled_memory_reports_xla_buffers():
+    """`train.compiled_memory`: XLA's byte counts of a compiled function, with peak = temporaries +
+    arguments + outputs; an argument of 1,000 float32 and an output of 2,000 float32 are counted."""
+    x = jnp.ones(1000, jnp.float32)
+    compiled = jax.jit(lambda a: jnp.concatenate([jnp.sin(a), jnp.cos(a)])).lower(x).compile()
+    m = train.compiled_memory(compiled)
+    assert m["argument_size_in_bytes"] >= 4000 and m["output_size_in_bytes"] >= 8000
+    assert m["peak_bytes"] == m["temp_size_in_bytes"] + m["argument_size_in_bytes"] + m["output_size_in_bytes"]
+
+    class NoReport:  # a backend without buffer analysis
+        def memory_analysis(self):
+            raise NotImplementedError
+
+    assert train.compiled_memory(NoReport()) is None

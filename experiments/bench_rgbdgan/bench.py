@@ -43,19 +43,6 @@ def progress(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def memory(compiled) -> dict | None:
-    try:
-        m = compiled.memory_analysis()
-    except Exception:  # not every backend reports it
-        return None
-    if m is None:
-        return None
-    out = {k: int(getattr(m, k)) for k in ("temp_size_in_bytes", "argument_size_in_bytes",
-                                           "output_size_in_bytes", "alias_size_in_bytes")}
-    out["peak_bytes"] = out["temp_size_in_bytes"] + out["argument_size_in_bytes"] + out["output_size_in_bytes"]
-    return out
-
-
 def n_params(tree) -> int:
     return int(sum(np.prod(a.shape) for a in jax.tree.leaves(tree)))
 
@@ -110,7 +97,7 @@ class Case:
             t = time.perf_counter()
             compiled = jax.jit(step).lower(state, batch, key, frac).compile()
             self.compile_s = time.perf_counter() - t
-            self.memory = memory(compiled)
+            self.memory = train.compiled_memory(compiled)
             self.fns = {
                 "train_step": (compiled, (state, batch, key, frac)),
                 "g_with_3d": (jax.jit(jax.grad(lambda gp: g_loss(gp, True))), (g,)),

@@ -98,20 +98,7 @@ def compile_fn(fn, *args):
     t = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     seconds = time.perf_counter() - t
-    return compiled, seconds, memory(compiled)
-
-
-def memory(compiled) -> dict | None:
-    try:
-        m = compiled.memory_analysis()
-    except Exception:  # not every backend reports it
-        return None
-    if m is None:
-        return None
-    out = {k: int(getattr(m, k)) for k in ("temp_size_in_bytes", "argument_size_in_bytes",
-                                           "output_size_in_bytes", "alias_size_in_bytes")}
-    out["peak_bytes"] = out["temp_size_in_bytes"] + out["argument_size_in_bytes"] + out["output_size_in_bytes"]
-    return out
+    return compiled, seconds, train.compiled_memory(compiled)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -162,6 +162,22 @@ def _watched(name: str) -> bool:
 
 
 @functools.lru_cache(maxsize=16)
+def compiled_memory(compiled) -> dict | None:
+    """XLA's buffer assignment of a compiled function (``jax.jit(f).lower(...).compile()``): its temporary,
+    argument, output and aliased bytes, and ``peak_bytes`` = temporaries + arguments + outputs; None
+    when the backend does not report it. What the benchmarks record as a step's memory."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # not every backend reports it
+        return None
+    if m is None:
+        return None
+    out = {k: int(getattr(m, k)) for k in ("temp_size_in_bytes", "argument_size_in_bytes",
+                                           "output_size_in_bytes", "alias_size_in_bytes")}
+    out["peak_bytes"] = out["temp_size_in_bytes"] + out["argument_size_in_bytes"] + out["output_size_in_bytes"]
+    return out
+
+
 def make_train_step(spec: models_lib.ModelSpec, model_cfg, mesh, *, nan_guard: bool = True):
     """``step(state, halted, batch, steps) -> (state, halted, metrics)``, jitted, the state buffers donated.
 
