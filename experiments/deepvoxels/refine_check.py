@@ -62,8 +62,10 @@ def main(argv=None) -> int:
     spec, train_cfg, model_cfg, _ = train.load_run(args.workdir)
     if not spec.name.startswith("deepvoxels"):
         raise SystemExit(f"--workdir {args.workdir} holds a {spec.name} run, not a DeepVoxels one")
-    scored = train.score_run(args.workdir, args.data, "val", checkpoint="latest", keep_predictions=0,
-                             mesh=train.make_mesh(1), limit=1)
+    import jax
+
+    state = train.restore_state(spec, train_cfg, model_cfg, args.workdir, None, train.make_mesh(1), "latest")
+    step = int(jax.device_get(state.step))
     full = load_dataset(args.data, "train", image_size=train_cfg.image_size)
     n = min(args.views, len(full.images))
 
@@ -76,13 +78,13 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.sensitivity:
-        return sensitivity(model_cfg, scored, clean, out, spec.name)
+        return sensitivity(model_cfg, state, step, clean, out, spec.name)
     for level in [0.0] + levels:
         start = first(dv_run.rotation_noise(full, level)) if level > 0 else clean
         t0 = time.perf_counter()
         tmp = out / f".refined_{level:g}.npz"
         tmp.unlink(missing_ok=True)
-        _, before, after = dv_run.refine_training_poses(model_cfg, scored.state, start, tmp, clean.c2w, axes)
+        _, before, after = dv_run.refine_training_poses(model_cfg, state, start, tmp, clean.c2w, axes)
         refined = np.load(tmp)["c2w"]
 
         def look(c2w):  # the angle between the optical axes, degrees
@@ -94,10 +96,10 @@ def main(argv=None) -> int:
         tmp.unlink(missing_ok=True)
         print(f"noise {level:g}°: {np.mean(before):.2f}° -> {np.mean(after):.2f}° "
               f"(median {np.median(before):.2f}° -> {np.median(after):.2f}°)", flush=True)
-    record = {"workdir": str(args.workdir), "model": spec.name, "step": scored.step, "views": n, "axes": axes,
+    record = {"workdir": str(args.workdir), "model": spec.name, "step": step, "views": n, "axes": axes,
               "rows": rows}
     atomic_write_bytes(out / "refine_check.json", json.dumps(record, indent=1).encode())
-    lines = [f"Rotation refinement (`pose_tools.refine_rotation`) by the {spec.name} run at step {scored.step} "
+    lines = [f"Rotation refinement (`pose_tools.refine_rotation`) by the {spec.name} run at step {step} "
              f"trained on clean poses (`{args.workdir}`), on its first {n} training views, rotation components "
              f"{axes} free (2 = roll). Rotation error "
              "against the true rotations, degrees.", "",
@@ -115,7 +117,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def sensitivity(model_cfg, scored, clean, out: Path, name: str) -> int:
+def sensitivity(model_cfg, state, step: int, clean, out: Path, name: str) -> int:
     """How much the render of each view changes when its camera turns about each of its own axes."""
     import jax
     import jax.numpy as jnp
@@ -124,7 +126,7 @@ def sensitivity(model_cfg, scored, clean, out: Path, name: str) -> int:
     from nvs_jax import pose_tools
     from nvs_jax.data.dataset import atomic_write_bytes
 
-    state = jax.device_get(scored.state)
+    state = jax.device_get(state)
     k = jnp.asarray(clean.intrinsics[:1])
     render = jax.jit(lambda c2w: dv.predict(model_cfg, state, {"tgt_c2w": c2w[None], "intrinsics": k})["image"][0])
     b = dv.border_pixels(model_cfg.image_size)
@@ -143,10 +145,10 @@ def sensitivity(model_cfg, scored, clean, out: Path, name: str) -> int:
                 v[axis] = np.deg2rad(a)
                 row[f"axis{axis}_{a:+g}"] = psnr(render(pose_tools.turn_camera(c2w, jnp.asarray(v))), img)
         per.append(row)
-    atomic_write_bytes(out / "sensitivity.json", json.dumps({"model": name, "step": scored.step, "views": per},
+    atomic_write_bytes(out / "sensitivity.json", json.dumps({"model": name, "step": step, "views": per},
                                                             indent=1).encode())
     names = {0: "x (pitch)", 1: "y (yaw)", 2: "the optical axis (roll)"}
-    lines = [f"PSNR of the {name} render (step {scored.step}) of each of {len(per)} training views against its "
+    lines = [f"PSNR of the {name} render (step {step}) of each of {len(per)} training views against its "
              "image, at the true pose and with the camera turned about one of its own axes (mean over the views; the drop "
              f"from the true pose's {np.mean([r['truth'] for r in per]):.2f} dB in brackets).", "",
              "| turned about | " + " | ".join(f"{a:+g}°" for a in angles) + " |", "|---|" + "---|" * len(angles)]
