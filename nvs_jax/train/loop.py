@@ -161,7 +161,6 @@ def _watched(name: str) -> bool:
     return name == "loss" or name.startswith("loss/") or name.startswith("grad_norm/")
 
 
-@functools.lru_cache(maxsize=16)
 def compiled_memory(compiled) -> dict | None:
     """XLA's buffer assignment of a compiled function (``jax.jit(f).lower(...).compile()``): its temporary,
     argument, output and aliased bytes, and ``peak_bytes`` = temporaries + arguments + outputs; None
@@ -178,6 +177,7 @@ def compiled_memory(compiled) -> dict | None:
     return out
 
 
+@functools.lru_cache(maxsize=16)
 def make_train_step(spec: models_lib.ModelSpec, model_cfg, mesh, *, nan_guard: bool = True):
     """``step(state, halted, batch, steps) -> (state, halted, metrics)``, jitted, the state buffers donated.
 
