@@ -125,6 +125,7 @@ CLAIMS = [
     ("DeepVoxels at the official widths beats nearest neighbour", "deepvoxels_wide", "ref_nn", IMAGE_METRICS),
     ("more views help (all vs ~40 %)", "deepvoxels", "deepvoxels_views40", IMAGE_METRICS),
     ("more views help (~40 % vs ~20 %)", "deepvoxels_views40", "deepvoxels_views20", IMAGE_METRICS),
+    ("more views help (all vs ~20 %)", "deepvoxels", "deepvoxels_views20", IMAGE_METRICS),
     ("a finer grid helps (16 vs 8)", "deepvoxels", "deepvoxels_grid8", IMAGE_METRICS),
     ("a finer grid helps (8 vs 4)", "deepvoxels_grid8", "deepvoxels_grid4", IMAGE_METRICS),
     ("DeepVoxels on ~40 % of the views beats nearest neighbour on them", "deepvoxels_views40", "ref_nn_views40",
