@@ -4,7 +4,7 @@ the depth alone, with the RGB fixed to ground-truth renders of the category cars
 cameras, from the generator's own start (depth 1 everywhere).
 
     PYOPENGL_PLATFORM=egl python experiments/rgbdgan/depth_descent.py [--size 32] [--tolerance 0.01]
-        [--param pixels|net] [--steps 3000] [--out DIR]
+        [--param pixels|net] [--rgb truth|ignores|generator --workdir RUN] [--steps 600] [--out DIR]
 
 `loss_landscape.py` shows where L_3D is lowest; this script asks whether its gradient leads there from
 the flat start. In the GAN the depth and the image come from one generator, and the image's camera
@@ -109,7 +109,7 @@ def generated_pairs(workdir, n: int, seed: int, size: int):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--pairs", type=int, default=64, help="camera pairs, one car each")
+    p.add_argument("--pairs", type=int, default=32, help="camera pairs, one car each")
     p.add_argument("--seed", type=int, default=0, help="cameras and cars (and the net's initialisation)")
     p.add_argument("--size", type=int, default=32, help="image side (the cpu preset's 32; the paper's 128)")
     p.add_argument("--tolerance", type=float, default=0.0, help="occlusion tolerance (0: the official strict test)")
@@ -119,9 +119,9 @@ def main(argv=None) -> int:
                         "ignores the camera, the control); generator: a trained RGBD-GAN's images (--workdir)")
     p.add_argument("--workdir", default=None, help="with --rgb generator: the RGBD-GAN run whose EMA generator "
                                                    "draws the pairs (its latest checkpoint)")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=600)
     p.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (the generator's 1e-3)")
-    p.add_argument("--every", type=int, default=100, help="steps between records")
+    p.add_argument("--every", type=int, default=50, help="steps between records")
     p.add_argument("--out", default=None, help="default results/explore/depth_descent/SIZE_tolT_PARAM")
     p.add_argument("--plot", action="store_true", help="also plot every run under the output's parent folder")
     args = p.parse_args(argv)
@@ -226,10 +226,13 @@ def main(argv=None) -> int:
     lines = [f"Depth by gradient descent on L_3D + depth floor, the RGB fixed: {n} car pairs at "
              f"{args.size}², RGB {what[args.rgb]}, "
              f"occlusion tolerance {args.tolerance:g}, depth from {args.param}, Adam {args.lr:g}, "
-             f"{args.steps} steps. Car pixels only; the true depth's median is {summary['true_fg_median']:.3f}.",
+             f"{args.steps} steps. "
+             + (f"Car pixels only; the true depth's median is {summary['true_fg_median']:.3f}." if args.rgb != "generator"
+                else f"Every pixel; the generator's own depth's median is {summary['true_fg_median']:.3f}."),
              "", "| step | L_3D | AbsRel | median depth | spread / true spread | correlation with truth |",
              "|---|---|---|---|---|---|"]
-    for r in rows if len(rows) <= 12 else rows[:: max(1, len(rows) // 10)] + [last]:
+    shown = rows if len(rows) <= 12 else rows[:: max(1, len(rows) // 10)]
+    for r in shown + ([] if shown[-1] is last else [last]):
         lines.append(f"| {r['step']} | {r['l3d']:.4f} | {r['abs_rel']:.4f} | {r['fg_median']:.3f} | "
                      f"{r['spread_ratio']:.3f} | {r['correlation']:+.3f} |")
     lines += ["", f"AbsRel {first['abs_rel']:.4f} at the flat start, {last['abs_rel']:.4f} at the end "
