@@ -23,12 +23,15 @@ The loss is the PGGAN generator's 3D terms: L_3D with λ_geo = 1, occlusion-awar
 ``--tolerance``; 0 is the official strict test) + λ_d mean(relu(0.6 − d)²) with λ_d = 10, minimised with
 Adam (β 0, 0.999, the generator's; ``--lr``) on all pairs at once. The control, ``--rgb ignores``, puts
 view 1's render at both cameras (the image of a generator that ignores the camera; its depth is scored
-against view 1's depth in both views). Every ``--every`` steps the record
+against view 1's depth in both views). ``--rgb generator --workdir RUN`` takes the pairs from a trained
+RGBD-GAN's EMA generator instead (one z per pair, the same sampler's cameras): its own depth stands in for
+the truth, on every pixel, and the record adds the L_3D of that depth, to say whether the generator's depth
+is the best one for its own images. Every ``--every`` steps the record
 takes L_3D and, on the car's pixels (where the render hit it), the depth's AbsRel against the truth, the
 ratio of the depth's spread to the truth's and the mean per-view correlation with the true depth; the
 flat start's values are step 0. Writes ``descent.json`` and ``descent.md`` into ``--out`` (default
-``results/explore/depth_descent/SIZE_tolT_PARAM``) and, with ``--plot``, ``descent.png`` comparing every
-run under the parent folder.
+``results/explore/depth_descent/SIZE_tolT_PARAM[_RGB]``) and, with ``--plot``, ``descent.png`` comparing
+every run under the parent folder. Measured: `experiments/rgbdgan/README.md`.
 """
 
 from __future__ import annotations
