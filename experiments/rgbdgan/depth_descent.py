@@ -46,13 +46,6 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-D_MIN, LAMBDA_D = 0.6, 10.0  # the cars' depth floor and its weight (official)
-
-
-def _softplus_inv(y: float) -> float:
-    return float(np.log(np.expm1(y)))
-
-
 def depth_net(x, params):
     """h [B, H, W] from rgb [B, H, W, 3]: five 3×3 convs (dilations 1, 2, 4, 8, 1), leaky ReLU between."""
     import jax
@@ -70,11 +63,13 @@ def init_net(key, width: int = 32):
     import jax
     import jax.numpy as jnp
 
+    from nvs_jax.rgbdgan import DEPTH_BIAS
+
     params, cin = [], 3
     for i, k in enumerate(jax.random.split(key, 5)):
         cout = 1 if i == 4 else width
         if i == 4:  # the RGBD head: weight 0, bias softplus⁻¹(1) -> depth 1 everywhere at the start
-            w, b = jnp.zeros((3, 3, cin, cout)), jnp.full((cout,), _softplus_inv(1.0))
+            w, b = jnp.zeros((3, 3, cin, cout)), jnp.full((cout,), DEPTH_BIAS)
         else:
             w = jax.random.normal(k, (3, 3, cin, cout)) * np.sqrt(2.0 / (9 * cin))
             b = jnp.zeros((cout,))
@@ -90,7 +85,7 @@ def generated_pairs(workdir, n: int, seed: int, size: int):
     import jax
     import jax.numpy as jnp
 
-    from nvs_jax import camera, rgbdgan, train
+    from nvs_jax import rgbdgan, train
 
     spec, train_cfg, cfg, _ = train.load_run(workdir)
     if not spec.name.startswith("rgbdgan"):
@@ -125,7 +120,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (the generator's 1e-3)")
     p.add_argument("--every", type=int, default=50, help="steps between records")
-    p.add_argument("--out", default=None, help="default results/explore/depth_descent/SIZE_tolT_PARAM")
+    p.add_argument("--out", default=None, help="default results/explore/depth_descent/SIZE_tolT_PARAM[_RGB]")
     p.add_argument("--plot", action="store_true", help="also plot every run under the output's parent folder")
     args = p.parse_args(argv)
     for name in ("pairs", "steps", "every"):
@@ -160,25 +155,26 @@ def main(argv=None) -> int:
     true = np.concatenate([v["d1"], v["d1"] if args.rgb == "ignores" else v["d2"]])
     hit = true > 0  # for the generator: every pixel (its own depth stands in for the truth)
     n = args.pairs
+    cfg = rgbdgan.variant_config("pggan", "cpu")  # the PGGAN generator's λ_geo, d_min and λ_d
     kw = dict(intrinsics=jnp.asarray(k), c2w1=jnp.asarray(v["c2w1"]), c2w2=jnp.asarray(v["c2w2"]),
               occlusion_aware=True, occlusion_tolerance=args.tolerance)
 
     if args.param == "pixels":
-        params = jnp.full(true.shape, _softplus_inv(1.0), jnp.float32)
+        params = jnp.full(true.shape, rgbdgan.DEPTH_BIAS, jnp.float32)
         to_h = lambda prm: prm  # noqa: E731
     else:
         params = init_net(jax.random.key(args.seed))
         to_h = lambda prm: depth_net(rgb, prm)  # noqa: E731
 
     def depth_of(prm):
-        return 1.0 / (jax.nn.softplus(to_h(prm)) + 1e-4)
+        return 1.0 / (jax.nn.softplus(to_h(prm)) + rgbdgan.DEPTH_EPS)
 
     def l3d(d):
-        return rgbdgan.consistency_loss(rgb[:n], d[:n], rgb[n:], d[n:], depth_weight=1.0, **kw)
+        return rgbdgan.consistency_loss(rgb[:n], d[:n], rgb[n:], d[n:], depth_weight=cfg.geo_weight, **kw)
 
     def loss_fn(prm):
         d = depth_of(prm)
-        return l3d(d) + LAMBDA_D * rgbdgan.depth_floor(d, D_MIN)
+        return l3d(d) + cfg.lambda_depth * rgbdgan.depth_floor(d, cfg.depth_min)
 
     opt = optax.adam(args.lr, b1=0.0, b2=0.999)
 
