@@ -5,6 +5,8 @@ ablation tables), at the cpu preset, one evaluation record per object, row and s
     PYOPENGL_PLATFORM=egl python experiments/deepvoxels/run.py                 # every row, every object
         [--objects pedestal,chair,mug] [--seeds 0,1,2] [--rows deepvoxels,dv_pix2pix,...] [--steps 2000]
     python experiments/deepvoxels/run.py --report-only                         # tables from the records
+    PYOPENGL_PLATFORM=egl python experiments/deepvoxels/run.py --main --steps 6000 \
+        --out experiments/deepvoxels/results/steps6000 --workdirs out/deepvoxels_runs6k  # three times the steps
 
 Data: one ``object`` dataset per object (64², ``--views`` training views on the upper hemisphere,
 `nvs_jax.data.generate`), generated on first use under ``--data``. The held-out views scored are the
