@@ -137,6 +137,7 @@ CLAIMS = [
     ("Pix2Pix beats nearest neighbour (its source)", "dv_pix2pix", "ref_nn", IMAGE_METRICS),
     ("pose noise hurts (0 vs ±1°)", "deepvoxels", "deepvoxels_noise1", IMAGE_METRICS),
     ("pose noise hurts (±1° vs ±5°)", "deepvoxels_noise1", "deepvoxels_noise5", IMAGE_METRICS),
+    ("pose noise hurts (0 vs ±5°)", "deepvoxels", "deepvoxels_noise5", IMAGE_METRICS),
     ("pose refinement recovers ±1° noise", "deepvoxels_noise1_refined", "deepvoxels_noise1", IMAGE_METRICS),
     ("pose refinement recovers ±5° noise", "deepvoxels_noise5_refined", "deepvoxels_noise5", IMAGE_METRICS),
     ("refining the viewing direction recovers ±1° noise", "deepvoxels_noise1_refined_dir", "deepvoxels_noise1",
