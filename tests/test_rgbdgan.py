@@ -281,16 +281,21 @@ def test_smoke_fit_predict_and_evaluate(tmp_path):
 @pytest.mark.parametrize("variant", ["pggan_uncond", "stylegan_uncond"])
 def test_the_unconditional_baseline_ignores_the_camera(variant):
     """The paper's baseline rows are unconditional GANs: the same z at two cameras gives the same image,
-    where the conditional generator of the same weights gives two (breaks if the camera code leaks in)."""
+    where the conditional generator of the same weights gives two (breaks if the camera code leaks in).
+    Each camera is its own call of one compiled function, so the two images come from the same program
+    on the same inputs unless the camera enters: bit-identical. (Two rows of one batch need not be: XLA's
+    CPU kernels may round batch rows differently.)"""
     cfg = _cfg(variant)
     assert not cfg.conditional and not cfg.use_3d
+    cond = dataclasses.replace(cfg, conditional=True)
     with train.dtype_policy():
-        p = _params(cfg)
-        rgb, _ = jax.jit(lambda g: _gen(cfg, g, [4, 4], [0.0, 2.0], [0.0, 0.3]))(_g(p))
-        cond = dataclasses.replace(cfg, conditional=True)
-        rgb_c, _ = jax.jit(lambda g: _gen(cond, g, [4, 4], [0.0, 2.0], [0.0, 0.3]))(_g(p))
-    np.testing.assert_array_equal(np.asarray(rgb[0]), np.asarray(rgb[1]))
-    assert float(jnp.max(jnp.abs(rgb_c[0] - rgb_c[1]))) > 1e-3
+        g = _g(_params(cfg))
+        gen, gen_c = (jax.jit(lambda g, az, el, c=c: _gen(c, g, [4], az, el)[0]) for c in (cfg, cond))
+        a, b = (jnp.array([0.0]), jnp.array([0.0])), (jnp.array([2.0]), jnp.array([0.3]))
+        rgb_a, rgb_b = gen(g, *a), gen(g, *b)
+        rgb_ca, rgb_cb = gen_c(g, *a), gen_c(g, *b)
+    np.testing.assert_array_equal(np.asarray(rgb_a), np.asarray(rgb_b))
+    assert float(jnp.max(jnp.abs(rgb_ca - rgb_cb))) > 1e-3
     with pytest.raises(ValueError, match="use_3d=False"):
         rgbdgan.variant_config("pggan", "smoke", conditional=False)
 
