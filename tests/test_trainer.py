@@ -350,12 +350,19 @@ def test_render_drives_a_model_that_renders_a_camera_alone(tmp_path, toy_referen
 
 def test_compiled_memory_reports_xla_buffers():
     """`train.compiled_memory`: XLA's byte counts of a compiled function, with peak = temporaries +
-    arguments + outputs; an argument of 1,000 float32 and an output of 2,000 float32 are counted."""
+    arguments + outputs; an argument of 1,000 float32 and an output of 2,000 float32 are counted, and a
+    donated argument's aliased output is subtracted once in live_bytes."""
     x = jnp.ones(1000, jnp.float32)
     compiled = jax.jit(lambda a: jnp.concatenate([jnp.sin(a), jnp.cos(a)])).lower(x).compile()
     m = train.compiled_memory(compiled)
     assert m["argument_size_in_bytes"] >= 4000 and m["output_size_in_bytes"] >= 8000
     assert m["peak_bytes"] == m["temp_size_in_bytes"] + m["argument_size_in_bytes"] + m["output_size_in_bytes"]
+    assert m["alias_size_in_bytes"] == 0 and m["live_bytes"] == m["peak_bytes"]
+    # A donated argument: the output is written into its buffer, which live_bytes counts once.
+    donated = jax.jit(lambda a: a * 2.0, donate_argnums=0).lower(x).compile()
+    d = train.compiled_memory(donated)
+    assert d["alias_size_in_bytes"] == 4000
+    assert d["live_bytes"] == d["peak_bytes"] - 4000
 
     class NoReport:  # a backend without buffer analysis
         def memory_analysis(self):

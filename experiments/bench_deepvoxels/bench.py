@@ -3,7 +3,7 @@
     nice -n 10 python experiments/bench_deepvoxels/bench.py [--preset cpu] [--repeats 10] [--data DIR]
 
 One run, medians over ``--repeats`` steps after a warm-up step; the compiled step's memory (XLA's
-``memory_analysis``: arguments, outputs, temporaries) and the load average beside them. The 3D share is measured by timing,
+buffer plan, `nvs_jax.train.compiled_memory`) and the load average beside them. The 3D share is measured by timing,
 at the step's own shapes, forward + backward of the three 3D networks alone (integration GRU, inpainting
 U-Net, occlusion net on the two target frusta), all of whose convolutions are `nvs_jax.nets.conv3d`'s,
 and dividing their sum by the step's median. Writes results.json next to this file.
@@ -56,10 +56,7 @@ def main(argv=None):
     t = time.perf_counter()
     compiled = step.lower(state, batch, key).compile()
     compile_s = time.perf_counter() - t
-    mem = compiled.memory_analysis()
-    memory = {k: int(getattr(mem, k)) for k in ("argument_size_in_bytes", "output_size_in_bytes",
-                                                 "temp_size_in_bytes", "generated_code_size_in_bytes")
-              if mem is not None and hasattr(mem, k)}
+    memory = train.compiled_memory(compiled) or {}
     ts = []
     for i in range(args.repeats + 1):
         b = train.train_batch(spec, mc, ds, tc, i)

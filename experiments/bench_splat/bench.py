@@ -6,8 +6,8 @@
 
 Writes ``results.json`` (``results_gpu.json`` with --gpu) and PNG plots into the output folder
 (default: this folder). Times are medians of repeated runs of a jitted function after a warm-up
-call; memory is XLA's own buffer plan for the compiled function (arguments + outputs + temporaries,
-``compiled.memory_analysis()``), the peak a run needs. Sections:
+call; memory is XLA's own buffer plan for the compiled function (arguments + outputs + temporaries, less
+aliased bytes: ``live_bytes`` of `nvs_jax.train.compiled_memory`), the peak a run needs. Sections:
 
 * ``scaling``: forward and forward+backward time and memory vs N, image size, radius, K and C,
   plus SynSin's configuration (256^2, 65,536 points, r = 4, K = 128, C = 64, batch 1 and 6).
@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nvs_jax import camera
+from nvs_jax import camera, train
 from nvs_jax.render.splat import choose_points_per_pixel, splat_points
 
 HERE = Path(__file__).resolve().parent
@@ -99,12 +99,8 @@ def time_fn(fn, *args, reps=5, budget_s=4.0):
 
 
 def memory_bytes(fn, *args):
-    try:
-        m = fn.lower(*args).compile().memory_analysis()
-        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-                   - m.alias_size_in_bytes)
-    except Exception:  # memory_analysis is not available on every backend
-        return None
+    m = train.compiled_memory(fn.lower(*args).compile())  # None where the backend does not report it
+    return None if m is None else m["live_bytes"]
 
 
 def make_fns(kmat, image_size, batch=None, **opts):

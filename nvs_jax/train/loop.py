@@ -163,8 +163,10 @@ def _watched(name: str) -> bool:
 
 def compiled_memory(compiled) -> dict | None:
     """XLA's buffer assignment of a compiled function (``jax.jit(f).lower(...).compile()``): its temporary,
-    argument, output and aliased bytes, and ``peak_bytes`` = temporaries + arguments + outputs; None
-    when the backend does not report it. What the benchmarks record as a step's memory."""
+    argument, output and aliased bytes; ``peak_bytes`` = temporaries + arguments + outputs, an upper
+    bound, and ``live_bytes`` = ``peak_bytes`` − aliased bytes, the same without counting twice an output
+    written into a donated argument's buffer. None when the backend does not report it. What every
+    benchmark records as a step's memory."""
     try:
         m = compiled.memory_analysis()
     except Exception:  # not every backend reports it
@@ -174,6 +176,7 @@ def compiled_memory(compiled) -> dict | None:
     out = {k: int(getattr(m, k)) for k in ("temp_size_in_bytes", "argument_size_in_bytes",
                                            "output_size_in_bytes", "alias_size_in_bytes")}
     out["peak_bytes"] = out["temp_size_in_bytes"] + out["argument_size_in_bytes"] + out["output_size_in_bytes"]
+    out["live_bytes"] = out["peak_bytes"] - out["alias_size_in_bytes"]
     return out
 
 
