@@ -105,6 +105,10 @@ class RGBDGANConfig:
     camera code is zero for every sample, so G cannot depend on it; needs ``use_3d=False``).
     occlusion_aware: after the warm-up L_3D masks pixels occluded in the other view (the official
     switch; False keeps every projected pixel, an ablation). lambda_depth 0 drops the depth floor.
+    occlusion_tolerance: the relative depth margin of that mask; 0 is the official strict test, which
+    masks every pixel of an inward-curved depth and so lets a camera-ignoring generator reach L_3D = 0
+    (``experiments/rgbdgan/README.md``, the loss landscape); 0.01 closes that hole. The default stays
+    the official 0: at the cpu schedule the 1 % run ended as flat as the strict ones.
     """
 
     generator: str = "stylegan"
