@@ -18,7 +18,9 @@ commanded camera drawn once from the data's prior, rng 0) — per example, so th
   (`rgbdgan_measures.fit_pose_regressor`, trained once on the *real* train split's ground-truth cameras)
   against the commanded camera, after the best global sign and offset (`pose_accuracy`);
   ``az_err_mod180_shuffled``: the same with the commands permuted (8 permutations averaged per object:
-  the chance level of this run);
+  the chance level of this run). Each record names its regressor (``pose_regressor``, a hash of its
+  weights); a claim on these measures between rows read by different regressors is reported as not
+  paired instead of being computed;
 * ``cons_rgb_fwd`` / ``cons_rgb_rev`` / ``cons_gap`` / ``valid_fwd``: the warp consistency of view a and
   view a + Δ (Δ = 0.5 rad) judged at the commanded +Δ and the reversed −Δ (foreground only), their
   difference (positive: the commanded direction explains the pair better) and the valid share;
@@ -72,6 +74,8 @@ NUM_OBJECTS = 48
 METRICS = {"az_err_mod180": "min", "az_err": "min", "flipped": "min", "el_err": "min", "az_err_mod180_shuffled": "min",
            "cons_rgb_fwd": "min", "cons_rgb_rev": "min", "cons_gap": "max", "valid_fwd": "max", "pose_rec_err": "min",
            "fg_depth_median": "min", "bg_nearer": "min"}
+# The measures read by the pose regressor: two runs are paired on them only when one regressor read both.
+POSE_METRICS = ("az_err_mod180", "az_err", "flipped", "el_err", "az_err_mod180_shuffled")
 # (claim, A, metric of A, B, metric of B, direction): "A is better than B"
 CLAIMS = []
 for gen in ("pggan", "stylegan", "deepvoxels"):
@@ -122,6 +126,15 @@ def pose_regressor(data: Path, cache: Path):
     return params
 
 
+def regressor_id(cache: Path) -> str:
+    """The pose regressor's identity, recorded with every measured run: the SHA-256 of its saved weights
+    (first 16 hex digits). The same code, data and key retrained on another machine reads the same floor
+    but other per-image angles, so pose measures from two regressors are not paired."""
+    import hashlib
+
+    return hashlib.sha256(cache.read_bytes()).hexdigest()[:16]
+
+
 def commanded_cameras(cfg, n: int):
     """The N commanded cameras (azimuth, elevation) every run is measured at: uniform over the prior."""
     rng = np.random.default_rng(0)
@@ -168,7 +181,7 @@ def _shuffled_per_example(shuf, n):
     return np.asarray(shuf["azimuth_error_mod180_deg"], np.float64).reshape(-1, n).mean(0)
 
 
-def write_reference(data: Path, out: Path, regressor) -> None:
+def write_reference(data: Path, out: Path, regressor, rid: str | None = None) -> None:
     """``ref_real``: the regressor on the real test images (the floor), real depth statistics, real SWD."""
     import jax
 
@@ -195,7 +208,7 @@ def write_reference(data: Path, out: Path, regressor) -> None:
     swd = np.asarray(metrics.sliced_wasserstein_distance(tr.images[:n], te.images, key=jax.random.key(0)))
     results.write_record(rec, model="ref_real", per_example=per, directions={k: METRICS[k] for k in per if k in METRICS},
                          summary={"swd": float(np.mean(swd) * 1e3)}, preset="cpu", step=0, split="test", seed=0,
-                         data=str(data.absolute()))
+                         data=str(data.absolute()), pose_regressor=rid)
 
 
 def _renderer(spec, cfg, state):
@@ -316,7 +329,8 @@ def write_figures(out: Path, workdirs: Path, records: dict) -> None:
     learning_curves(workdirs, [v for v in records if not v.startswith("ref_")], out / "curves.png")
 
 
-def run_variant(name, seed, data, workdir, record, steps, progress, regressor, out, overrides=None) -> dict:
+def run_variant(name, seed, data, workdir, record, steps, progress, regressor, out, overrides=None,
+                rid: str | None = None) -> dict:
     from nvs_jax import models, results, train
     from nvs_jax.data import load_dataset
 
@@ -337,7 +351,7 @@ def run_variant(name, seed, data, workdir, record, steps, progress, regressor, o
                                 summary=summary, preset="cpu", step=scored.step, split="test", seed=seed,
                                 data=str(Path(data).absolute()), train_time_s=train_time,
                                 steps_per_second=float(fit.steps_per_second), resumed_from=int(fit.start_step),
-                                delta=DELTA, overrides=dict(overrides or {}), **extra)
+                                delta=DELTA, overrides=dict(overrides or {}), pose_regressor=rid, **extra)
 
 
 def load_records(out: Path, steps: int) -> dict:
@@ -373,7 +387,25 @@ def summarise(records: dict):
                      if any(r.get("train_time_s") for r in recs) else None,
                      "paper_fid": PAPER_FID.get(m)})
     per_seed = {m: [r["per_example_values"] for r in recs] for m, recs in records.items()}
-    return rows, results.claim_findings(CLAIMS, per_seed)
+    claims, unpaired = paired_claims(records)
+    return rows, results.claim_findings(claims, per_seed), unpaired
+
+
+def paired_claims(records: dict) -> tuple[list, list[dict]]:
+    """`CLAIMS` less those on a pose measure whose two rows' records were read by different pose
+    regressors (`regressor_id`; a record without one counts as one unnamed regressor, that of the
+    records made before the id was recorded): those come back as ``{"claim", "a", "b", "regressors"}``."""
+    rids = {m: {r.get("pose_regressor") for r in recs} for m, recs in records.items()}
+    keep, unpaired = [], []
+    for c in CLAIMS:
+        claim, a, ma, b, mb, _ = c
+        both = rids.get(a, set()) | rids.get(b, set())
+        if (ma in POSE_METRICS or mb in POSE_METRICS) and a in rids and b in rids and len(both) > 1:
+            unpaired.append({"claim": claim, "a": a, "b": b, "metric": ma,
+                             "regressors": sorted(x or "unrecorded" for x in both)})
+        else:
+            keep.append(c)
+    return keep, unpaired
 
 
 def per_seed_control(records: dict) -> list[dict]:
@@ -397,7 +429,7 @@ def per_seed_control(records: dict) -> list[dict]:
     return out
 
 
-def write_report(out: Path, rows, found, args, seeds_found=()) -> None:
+def write_report(out: Path, rows, found, args, seeds_found=(), unpaired=()) -> None:
     cols = [("az_err_mod180", 1), ("az_err_mod180_shuffled", 1), ("flipped", 2), ("el_err", 1), ("cons_gap", 4),
             ("valid_fwd", 2), ("pose_rec_err", 1), ("fg_depth_median", 2), ("bg_nearer", 2)]
     changed = (", with " + ", ".join(args.set) + " set on every trained run") if getattr(args, "set", None) else ""
@@ -427,6 +459,9 @@ def write_report(out: Path, rows, found, args, seeds_found=()) -> None:
         fl.append(f"| {f['claim']} | {LABEL[f['a']]} ({f['metric_a']}) | {LABEL[f['b']]} ({f['metric_b']}) | "
                   f"{f['mean']:+.3g} | [{f['lo']:+.3g}, {f['hi']:+.3g}] | {f['n']} | {f['seeds_a']} / {f['seeds_b']} | "
                   f"**{f['verdict']}** |")
+    for u in unpaired:
+        fl.append(f"| {u['claim']} | {LABEL[u['a']]} ({u['metric']}) | {LABEL[u['b']]} ({u['metric']}) | — | — | — | — | "
+                  f"**not paired**: read by different pose regressors ({', '.join(u['regressors'])}) |")
     if seeds_found:
         fl += ["", "Per run: each seed's azimuth error mod 180° against its own chance level (48 objects).", "",
                "| run | seed | error ° | chance ° | error − chance [95 %] | verdict |", "|---|---|---|---|---|---|"]
@@ -436,7 +471,8 @@ def write_report(out: Path, rows, found, args, seeds_found=()) -> None:
     _write(out / "findings.md", "\n".join(fl) + "\n")
     _write(out / "findings.json", json.dumps(found, indent=1))
     _write(out / "results.json", json.dumps({"args": vars(args), "rows": rows, "findings": found,
-                                             "per_seed_control": list(seeds_found)}, indent=1,
+                                             "per_seed_control": list(seeds_found), "not_paired": list(unpaired)},
+                                            indent=1,
                                             default=str))
     print("\n".join(lines))
     print("\n".join(fl))
@@ -480,8 +516,9 @@ def main(argv=None) -> int:
 
         if not (data / "meta.json").is_file():
             generate("category", data, size=32, seed=0, progress=not args.no_progress)
-        regressor = pose_regressor(data, Path(args.workdirs) / "pose_regressor.msgpack")
-        write_reference(data, out, regressor)
+        cache = Path(args.workdirs) / "pose_regressor.msgpack"
+        regressor, rid = pose_regressor(data, cache), regressor_id(cache)
+        write_reference(data, out, regressor, rid)
         for seed in seeds:  # seed-major: a stopped run leaves complete seeds
             for v in chosen:
                 rec = out / "runs" / v / f"seed{seed}"
@@ -491,14 +528,14 @@ def main(argv=None) -> int:
                     continue
                 print(f"== {v} seed {seed}", flush=True)
                 r = run_variant(v, seed, data, Path(args.workdirs) / v / f"seed{seed}", rec, args.steps,
-                                not args.no_progress, regressor, out, overrides)
+                                not args.no_progress, regressor, out, overrides, rid)
                 m = r["metrics"]
                 print(f"   swd {m['swd']['mean']:.1f} az err mod 180 {m['az_err_mod180']['mean']:.1f}° "
                       f"(chance {m['az_err_mod180_shuffled']['mean']:.1f}°) cons gap {m['cons_gap']['mean']:+.4f}",
                       flush=True)
     records = load_records(out, args.steps)
-    rows, found = summarise(records)
-    write_report(out, rows, found, args, per_seed_control(records))
+    rows, found, unpaired = summarise(records)
+    write_report(out, rows, found, args, per_seed_control(records), unpaired)
     if not args.no_figures:
         write_figures(out, Path(args.workdirs), records)
     return 0
