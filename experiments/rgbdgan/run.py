@@ -399,10 +399,10 @@ def paired_claims(records: dict) -> tuple[list, list[dict]]:
     keep, unpaired = [], []
     for c in CLAIMS:
         claim, a, ma, b, mb, _ = c
-        both = rids.get(a, set()) | rids.get(b, set())
-        if (ma in POSE_METRICS or mb in POSE_METRICS) and a in rids and b in rids and len(both) > 1:
+        pose = ma in POSE_METRICS or mb in POSE_METRICS
+        if pose and a in rids and b in rids and len(rids[a] | rids[b]) > 1:
             unpaired.append({"claim": claim, "a": a, "b": b, "metric": ma,
-                             "regressors": sorted(x or "unrecorded" for x in both)})
+                             "regressors": sorted(x or "unrecorded" for x in rids[a] | rids[b])})
         else:
             keep.append(c)
     return keep, unpaired
