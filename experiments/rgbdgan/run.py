@@ -15,8 +15,8 @@ Measures, on the same N generated objects for every run (object i = latent seed 
 commanded camera drawn once from the data's prior, rng 0) — per example, so that two runs are paired:
 
 * ``az_err_mod180`` / ``az_err`` / ``flipped`` / ``el_err``: the pose a regressor reads from the image
-  (`rgbdgan_measures.fit_pose_regressor`, trained once on the *real* train split's ground-truth cameras)
-  against the commanded camera, after the best global sign and offset (`pose_accuracy`);
+  (`rgbdgan_measures.fit_pose_regressor`, trained once on the *real* train split's ground-truth cameras;
+  its weights are committed, ``--regressor``) against the commanded camera, after the best global sign and offset (`pose_accuracy`);
   ``az_err_mod180_shuffled``: the same with the commands permuted (8 permutations averaged per object:
   the chance level of this run). Each record names its regressor (``pose_regressor``, a hash of its
   weights); a claim on these measures between rows read by different regressors is reported as not
@@ -483,6 +483,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=str(HERE / "data"), help="category dataset (generated when missing)")
     p.add_argument("--out", default=str(HERE / "results"), help="records, tables, findings and figures")
     p.add_argument("--workdirs", default="out/rgbdgan_runs", help="one work dir per variant and seed")
+    p.add_argument("--regressor", default=str(HERE / "results" / "pose_regressor.msgpack"),
+                   help="the pose regressor's weights (trained on the real train split and saved here when "
+                        "missing; the committed file keeps the pose measures of runs on different machines paired)")
     p.add_argument("--steps", type=int, default=3000, help="steps per run (the cpu preset's 3,000)")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
     p.add_argument("--variants", default=",".join(TRAIN_ORDER), help="trained in this order")
@@ -516,7 +519,7 @@ def main(argv=None) -> int:
 
         if not (data / "meta.json").is_file():
             generate("category", data, size=32, seed=0, progress=not args.no_progress)
-        cache = Path(args.workdirs) / "pose_regressor.msgpack"
+        cache = Path(args.regressor)
         regressor, rid = pose_regressor(data, cache), regressor_id(cache)
         write_reference(data, out, regressor, rid)
         for seed in seeds:  # seed-major: a stopped run leaves complete seeds
