@@ -439,6 +439,24 @@ def _latents(cfg, seed):
     return z, noise_keys
 
 
+def check_intrinsics(cfg, k) -> None:
+    """The DeepVoxels-based generator renders with the static intrinsics of ``fov_deg`` at ``image_size``
+    (its frustum is built once); data ``k`` [3, 3] with other intrinsics is refused, naming fov_deg."""
+    k = np.asarray(k, np.float64)
+    if not np.allclose(k, cfg.intrinsics(), rtol=1e-3, atol=1e-3):
+        raise ValueError(f"the deepvoxels generator renders with fov_deg={cfg.fov_deg} (intrinsics "
+                         f"{cfg.intrinsics().tolist()}), the data's are {k.tolist()}: set fov_deg to the data's")
+
+
+def configure(cfg, ds):
+    """What the training data states about the model (`nvs_jax.train.fit` calls this on the host data,
+    before tracing ``init``): the DeepVoxels-based generator's intrinsics are checked against the data's
+    (`check_intrinsics`); nothing is changed."""
+    if cfg.generator == "deepvoxels" and len(ds) > 0:
+        check_intrinsics(cfg, ds.intrinsics[0])
+    return cfg
+
+
 def init(cfg, batch, *, key):
     b, h, w = batch["image"].shape[:3]
     if (h, w) != (cfg.image_size, cfg.image_size):
@@ -450,10 +468,9 @@ def init(cfg, batch, *, key):
     theta = jnp.zeros((1, 4), jnp.float32)
     g = {}
     if cfg.generator == "deepvoxels":
-        k = np.asarray(batch["intrinsics"][0], np.float64) if "intrinsics" in batch else None
-        if k is not None and not np.allclose(k, cfg.intrinsics(), rtol=1e-3, atol=1e-3):
-            raise ValueError(f"the deepvoxels generator renders with fov_deg={cfg.fov_deg} (intrinsics "
-                             f"{cfg.intrinsics().tolist()}), the data's are {k.tolist()}: set fov_deg to the data's")
+        k = batch.get("intrinsics")
+        if k is not None and not isinstance(k, jax.core.Tracer):  # traced (the trainer): `configure` checked
+            check_intrinsics(cfg, k[0])
         z1 = z[:, : cfg.z_dim // 2]
         g["map"] = nets["map"].init(km, z1)["params"]
         wv = nets["map"].apply({"params": g["map"]}, z1)
@@ -648,6 +665,6 @@ for _variant in VARIANTS:
         name=f"rgbdgan_{_variant}", family="category", config=RGBDGANConfig,
         presets={p: (_schedule(_variant, p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,
-        evaluator=evaluator,
+        evaluator=evaluator, configure=configure,
         description=f"RGBD-GAN ({_variant.replace('_', ' ')}): {_kind} generation of one category"),
         replace=True)

@@ -278,6 +278,24 @@ def test_smoke_fit_predict_and_evaluate(tmp_path):
     assert 0.0 <= img1.min() and img1.max() <= 1.0 and p1["depth"].shape == (4, S, S)
 
 
+def test_the_deepvoxels_generator_trains_through_fit(tmp_path):
+    """The DeepVoxels-based generator through `train.fit` (where ``init`` is traced, so its intrinsics
+    check runs on the host data in `configure`): two finite steps with the 3D loss, and data whose
+    intrinsics differ from the generator's static ones refused before the work dir is written."""
+    spec = models.get("rgbdgan_deepvoxels")
+    tc, mc = train.resolve_config(spec, "smoke", {"progress": "false", "tensorboard": "false", "steps": "2"})
+    ds = _tiny_category(8, "train")
+    ds = dataclasses.replace(ds, intrinsics=np.repeat(mc.intrinsics()[None], len(ds), 0))
+    res = train.fit(spec, ds, tmp_path / "run", tc, mc)
+    assert res.state.step == 2
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(res.state.params))
+    wide = dataclasses.replace(ds, intrinsics=ds.intrinsics * np.array([[2.0, 1, 1], [1, 2.0, 1], [1, 1, 1]],
+                                                                        np.float32))
+    with pytest.raises(ValueError, match="fov_deg"):
+        train.fit(spec, wide, tmp_path / "wide", tc, mc)
+    assert not (tmp_path / "wide").exists()
+
+
 @pytest.mark.parametrize("variant", ["pggan_uncond", "stylegan_uncond"])
 def test_the_unconditional_baseline_ignores_the_camera(variant):
     """The paper's baseline rows are unconditional GANs: the same z at two cameras gives the same image,
