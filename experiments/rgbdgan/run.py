@@ -82,7 +82,8 @@ for gen in ("pggan", "stylegan", "deepvoxels"):
     a, b = f"rgbdgan_{gen}", f"rgbdgan_{gen}_no3d"
     CLAIMS += [(f"the 3D loss improves camera control ({gen})", a, m, b, m, METRICS[m])
                for m in ("az_err_mod180", "cons_gap", "pose_rec_err")]
-for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d"):
+for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
+          "rgbdgan_deepvoxels_no3d"):
     CLAIMS.append((f"{v[8:]} obeys its camera (beats its own chance level)", v, "az_err_mod180", v,
                    "az_err_mod180_shuffled", "min"))
 CLAIMS += [
