@@ -30,7 +30,7 @@ import numpy as np
 
 from nvs_jax.data.dataset import atomic_write_bytes
 
-__all__ = ["parse_names", "parse_seeds", "metric_stats", "write_record", "read_record", "read_per_example", "seed_table",
+__all__ = ["parse_names", "parse_seeds", "metric_stats", "machine_info", "write_record", "read_record", "read_per_example", "seed_table",
            "bootstrap_difference", "finding", "stack_seeds"]
 
 
@@ -70,6 +70,29 @@ def _fmt(v) -> str:
     return "nan" if not np.isfinite(v) else f"{float(v):.6g}"
 
 
+def machine_info() -> dict:
+    """The machine a result was measured on: CPU model and core count, OS platform, JAX backend and
+    devices, and the JAX / jaxlib / NumPy versions. Training is not bit-reproducible across machines
+    (or XLA versions), and timings only compare within one, so every record and benchmark names it."""
+    import os
+    import platform
+
+    import jax
+    import jaxlib
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.partition(":")[2].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpus": os.cpu_count(), "arch": platform.machine(), "platform": platform.platform(),
+            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__}
+
+
 def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], directions: Mapping[str, str],
                  summary: Mapping[str, float] | None = None, pairs: np.ndarray | None = None,
                  **meta) -> dict:
@@ -78,7 +101,8 @@ def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], dire
     per_example: ``{"index": [N] int, metric: [N] float, ...}``; summary: metrics of the whole split
     (no per-example values, e.g. SWD) as floats; pairs: the dataset's ``[num_pairs, 2]`` (src, tgt)
     view table, so each row names its views; meta: anything else for ``metrics.json`` (preset, step,
-    split, data, seed, ...). Returns the record written to ``metrics.json``.
+    split, data, seed, ...); ``machine`` defaults to `machine_info`. Returns the record written to
+    ``metrics.json``.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -101,6 +125,7 @@ def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], dire
             v = summary[k]
             metrics[k] = {"mean": float(v) if v is not None and np.isfinite(v) else None, "std": None,
                           "median": None, "count": None}
+    meta.setdefault("machine", machine_info())
     record = {"model": model, **meta, "num_examples": int(index.size), "metrics": metrics,
               "directions": {k: directions[k] for k in order if k in directions and k in metrics},
               "per_example": "per_example.csv"}

@@ -35,6 +35,7 @@ jax.config.update("jax_platforms", "cpu")  # this compares the two CPU paths
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from nvs_jax import results  # noqa: E402
 from nvs_jax.nets.conv3d import conv3d, conv3d_transpose  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -180,7 +181,7 @@ def main():
     rows = run(configs, repeats, args.max_time)
     result = dict(
         date=datetime.datetime.now().isoformat(timespec="seconds"), jax=jax.__version__,
-        backend=jax.default_backend(), cpu_count=os.cpu_count(), machine=platform.machine(),
+        backend=jax.default_backend(), cpu_count=os.cpu_count(), machine=results.machine_info(),
         python=platform.python_version(), load_average_start=load0, load_average_end=os.getloadavg(),
         wall_s=time.time() - t0, repeats=repeats, max_time_s=args.max_time, configs=rows)
     args.out.mkdir(parents=True, exist_ok=True)

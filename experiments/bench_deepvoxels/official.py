@@ -285,6 +285,7 @@ def main(argv=None):
     jax.config.update("jax_compilation_cache_dir", "/tmp/jax_cache_bench_dv_official")
 
     from nvs_jax import models, train
+    from nvs_jax.results import machine_info
     from nvs_jax.data import generate, load_dataset
 
     load_start = os.getloadavg()
@@ -361,7 +362,7 @@ def main(argv=None):
         | {"depth_planes": mc.depth_planes, "grid_side": mc.grid_side},
         "config_mapping": mapping,
         "versions": {"torch": torch.__version__, "jax": jax.__version__, "python": sys.version.split()[0]},
-        "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
+        "backend": jax.default_backend(), "cpu_count": os.cpu_count(), "machine": machine_info(),
         "loadavg": {"start": load_start, "end": os.getloadavg()},
         "notes": notes,
     }

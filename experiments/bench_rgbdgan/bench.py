@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nvs_jax import losses, models, rgbdgan, train
+from nvs_jax import losses, models, results, rgbdgan, train
 from nvs_jax.data.dataset import atomic_write_bytes
 
 HERE = Path(__file__).resolve().parent
@@ -187,7 +186,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "repeats": args.repeats,
-           "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+           "machine": results.machine_info(), "cpus": os.cpu_count(),
            "backend": jax.default_backend(), "jax": jax.__version__, "load_avg_start": list(os.getloadavg())}
     cases = []
     for v in names:

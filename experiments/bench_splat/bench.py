@@ -24,7 +24,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nvs_jax import camera, train
+from nvs_jax import camera, results, train
 from nvs_jax.render.splat import choose_points_per_pixel, splat_points
 
 HERE = Path(__file__).resolve().parent
@@ -466,7 +465,7 @@ def main():
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
     meta = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
-                cpu_count=os.cpu_count(), machine=platform.machine(), quick=args.quick,
+                cpu_count=os.cpu_count(), machine=results.machine_info(), quick=args.quick,
                 load_avg_start=list(os.getloadavg()), started=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
     t0 = time.perf_counter()
     if args.gpu:

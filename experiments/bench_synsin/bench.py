@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -40,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nvs_jax import camera, models, synsin, train
+from nvs_jax import camera, models, results, synsin, train
 from nvs_jax.data import Dataset, get_batch, load_dataset
 
 HERE = Path(__file__).resolve().parent
@@ -302,7 +301,7 @@ def main():
     args.out.mkdir(parents=True, exist_ok=True)
     dev = jax.devices()[0]
     res = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", jax=jax.__version__,
-               cpu_count=os.cpu_count(), machine=platform.machine(), quick=args.quick,
+               cpu_count=os.cpu_count(), machine=results.machine_info(), quick=args.quick,
                load_avg_start=list(os.getloadavg()),
                started=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
     t0 = time.perf_counter()

@@ -29,6 +29,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from nvs_jax import camera, models, train  # noqa: E402
+from nvs_jax.results import machine_info  # noqa: E402
 from nvs_jax.data import Dataset, get_batch  # noqa: E402
 
 HERE = Path(__file__).parent
@@ -89,7 +90,8 @@ def main():
     repeats = args.repeats or repeats
     root = Path(tempfile.mkdtemp())
     results = {"jax": jax.__version__, "devices": [str(d) for d in jax.devices()], "steps_per_run": n,
-               "repeats": repeats, "cpu_count": os.cpu_count(), "load_avg_start": os.getloadavg(), "settings": []}
+               "repeats": repeats, "cpu_count": os.cpu_count(), "machine": machine_info(),
+               "load_avg_start": os.getloadavg(), "settings": []}
     for name, size, preset, over in settings:
         base = {**over, "steps": str(n), "progress": "false", "tensorboard": "false", "image_every": "0",
                 "eval_every": "0", "ckpt_every": "0", "log_every": "50", "num_devices": "1"}

@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import resource
 import time
 from functools import partial
@@ -37,6 +36,7 @@ import numpy as np
 
 from nvs_jax import camera
 from nvs_jax.render import voxels as vx
+from nvs_jax.results import machine_info
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -374,7 +374,9 @@ def summary(results) -> str:
     for r in results["lift_res_sweep"] + results["lift_image_sweep"]:
         lines.append(f"| {r['res']} | {r['image']}² | {r['channels']} | {r['fwd_s'] * 1e3:.2f} | "
                      f"{r['fwd_bwd_s'] * 1e3:.2f} | {r['hit_fraction']:.3f} |")
-    lines += ["", f"machine: {results['machine']}, wall {results['wall_s']:.0f} s"]
+    m = results["machine"]
+    lines += ["", f"machine: {m.get('cpu', '?')}, {m.get('cpus', m.get('cpu_count', '?'))} cores, "
+              f"{m.get('backend', '?')}, jax {m.get('jax', '?')}, wall {results['wall_s']:.0f} s"]
     return "\n".join(lines) + "\n"
 
 
@@ -401,9 +403,7 @@ def main():
     start = time.perf_counter()
     results = {"preset": args.preset, "settings": dict(cfg, near=NEAR, far=FAR, fov_deg=FOV, distance=DISTANCE,
                                                         side=SIDE, object_radius=OBJECT_RADIUS),
-               "machine": {"jax": jax.__version__, "backend": jax.default_backend(),
-                           "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
-                           "platform": platform.platform()}}
+               "machine": machine_info()}
     print("DeepVoxels configuration", flush=True)
     results["deepvoxels"] = deepvoxels_case(cfg)  # first, so that its RSS is not someone else's peak
 

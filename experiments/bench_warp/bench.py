@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -166,11 +165,13 @@ def main():
             msg = "  ".join(f"{k}={v['median_s'] * 1e3:8.2f}ms" for k, v in row.items() if isinstance(v, dict))
             print(f"B={b:3d} {s:4d}^2  {msg}  valid={row['valid_fraction']:.2f}", flush=True)
 
+    from nvs_jax.results import machine_info
+
     result = {
         "backend": jax.default_backend(),
         "device": str(jax.devices()[0]),
         "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
+        "machine": machine_info(),
         "jax": jax.__version__,
         "total_s": time.perf_counter() - t_start,
         # Other jobs share the cores: the load average says how much of them this run had.

@@ -136,27 +136,6 @@ def regressor_id(cache: Path) -> str:
     return hashlib.sha256(cache.read_bytes()).hexdigest()[:16]
 
 
-def machine() -> dict:
-    """Where a run trained and was measured (GAN training is not bit-reproducible across machines, so
-    two records of one variant and seed from different machines are two samples, not one run)."""
-    import os
-    import platform
-
-    import jax
-    import jaxlib
-
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.partition(":")[2].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cpus": os.cpu_count(), "platform": platform.platform(), "backend": jax.default_backend(),
-            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__}
-
-
 def commanded_cameras(cfg, n: int):
     """The N commanded cameras (azimuth, elevation) every run is measured at: uniform over the prior."""
     rng = np.random.default_rng(0)
@@ -373,7 +352,7 @@ def run_variant(name, seed, data, workdir, record, steps, progress, regressor, o
                                 summary=summary, preset="cpu", step=scored.step, split="test", seed=seed,
                                 data=str(Path(data).absolute()), train_time_s=train_time,
                                 steps_per_second=float(fit.steps_per_second), resumed_from=int(fit.start_step),
-                                delta=DELTA, overrides=dict(overrides or {}), pose_regressor=rid, machine=machine(),
+                                delta=DELTA, overrides=dict(overrides or {}), pose_regressor=rid,
                                 **extra)
 
 
