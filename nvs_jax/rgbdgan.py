@@ -499,7 +499,11 @@ def optimizers(cfg):
 
 def train_step(cfg, state, batch, *, key, fraction, optimizers):
     """One simultaneous G / D update (as the official updater: D's loss uses the fakes of the G that
-    was just differentiated, before its update)."""
+    was just differentiated, before its update).
+
+    Logged: ``loss/g_3d`` and ``loss/g_depth_floor`` are the raw terms (Eq. 5 and the floor), measured
+    from step 0 so that a curve shows what the generator does before it is asked to be consistent;
+    they enter ``loss/g`` (× λ_3D) only while ``warmup_on`` is 1."""
     real = 2.0 * batch["image"] - 1.0
     b = real.shape[0]
     if b % 2:
