@@ -289,18 +289,21 @@ def learning_curves(workdirs: Path, variants, path: Path) -> None:
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6))
     drawn = False
     for c, v in enumerate(variants):
+        seeds = []
         for seed_dir in sorted((workdirs / v).glob("seed*")):
             log = seed_dir / "metrics.jsonl"
             if not log.is_file():
                 continue
             rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+            seeds.append(seed_dir.name.removeprefix("seed"))
             for ax, (key, _) in zip(axes, panels):
                 pts = [(r["step"], r[key]) for r in rows if key in r and np.isfinite(r[key])]
                 if pts:
                     x, y = zip(*pts)
-                    ax.plot(x, y, color=f"C{c}", alpha=0.8, lw=1, marker=".", ms=3,
-                            label=LABEL.get(v, v) if seed_dir.name == "seed0" else None)
+                    ax.plot(x, y, color=f"C{c}", alpha=0.8, lw=1, marker=".", ms=3)
                     drawn = True
+        if seeds:  # one legend entry per variant, naming the seeds drawn
+            axes[0].plot([], [], color=f"C{c}", marker=".", label=f"{LABEL.get(v, v)} (seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)})")
     for ax, (_, title) in zip(axes, panels):
         ax.set_title(title)
         ax.set_xlabel("step")
