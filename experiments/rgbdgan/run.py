@@ -34,8 +34,9 @@ train against real test images is in its summary. Findings (`nvs_jax.results.fin
 bootstrap over the objects and seeds; "held" only when the interval excludes zero): the 3D loss improves
 camera control for each generator, a conditional generator beats its own chance level, the depth floor
 and the occlusion-aware masking matter. Writes ``results.md`` / ``.json``, ``findings.md`` / ``.json`` and
-from the work dirs, for each variant's seed 0, ``samples_VARIANT.png`` (four latents swept over eight
-azimuths and five elevations, RGB and depth rows) and ``turntable_VARIANT.gif``, and ``curves.png``
+from the work dirs, for every recorded run found there, ``samples_VARIANT.png`` (seed 0; other seeds
+``samples_VARIANT_seedS.png``: four latents swept over eight azimuths and five elevations, RGB and depth
+rows) and ``turntable_VARIANT[_seedS].gif``, and ``curves.png``
 (validation SWD, the 3D loss and the depth spread against the step, every seed).
 """
 
@@ -315,21 +316,24 @@ def learning_curves(workdirs: Path, variants, path: Path) -> None:
 
 
 def write_figures(out: Path, workdirs: Path, records: dict) -> None:
-    """Sample grids and turntables of each recorded variant's seed 0 (when its work dir is here) and the
-    learning curves of every run."""
+    """Sample grids and turntables of every recorded run whose work dir is here (``samples_VARIANT.png``
+    for seed 0, ``samples_VARIANT_seedS.png`` for the others; likewise the turntables) and the learning
+    curves of every run."""
     from nvs_jax import train
 
     for v, recs in records.items():
-        if v.startswith("ref_") or not any(r.get("seed") == 0 for r in recs):
+        if v.startswith("ref_"):
             continue
-        wd = workdirs / v / "seed0"
-        if not (wd / "config.json").is_file():
-            continue
-        spec, tc, mc, _ = train.load_run(wd)
-        state = train.restore_state(spec, tc, mc, wd, None, train.make_mesh(0), "latest")
-        render = _renderer(spec, mc, state)
-        sample_grid(render, mc, out / f"samples_{v}.png")
-        turntable(render, out / f"turntable_{v}.gif")
+        for seed in sorted({r.get("seed") for r in recs if isinstance(r.get("seed"), int)}):
+            wd = workdirs / v / f"seed{seed}"
+            if not (wd / "config.json").is_file():
+                continue
+            spec, tc, mc, _ = train.load_run(wd)
+            state = train.restore_state(spec, tc, mc, wd, None, train.make_mesh(0), "latest")
+            render = _renderer(spec, mc, state)
+            tag = v if seed == 0 else f"{v}_seed{seed}"
+            sample_grid(render, mc, out / f"samples_{tag}.png")
+            turntable(render, out / f"turntable_{tag}.gif")
     learning_curves(workdirs, [v for v in records if not v.startswith("ref_")], out / "curves.png")
 
 
