@@ -362,6 +362,12 @@ def pose_accuracy(pred_az, pred_el, cmd_az, cmd_el, *, align: bool = True) -> di
     * ``azimuth_error_deg``: |wrap(pred − s · cmd − o)| in [0°, 180°];
     * ``azimuth_error_mod180_deg``: min(e, 180° − e), the error if front and back are not told apart;
     * ``flipped``: e > 90°, closer to a half turn than to none (a car drawn facing the other way);
+    * ``azimuth_error_mod180_aligned_deg``: the error modulo 180° after a sign s₂ and offset o₂ of its
+      own, fitted with front and back not told apart: o₂ is half the circular mean of 2 · (pred − s₂ ·
+      cmd), so o₂ is defined modulo 180°. ``azimuth_error_mod180_deg`` folds the full-circle fit's error,
+      and when about half the images are flipped that fit's offset can land near 90° from the true one
+      and inflate the folded error past chance (a pose read as θ + 10° or θ + 170° by halves: the
+      full-circle mean points 90° away, every folded error is 80°, this one 10°);
     * ``elevation_error_deg``: |pred_el − cmd_el| (not aligned: elevation has a sign the regressor reads,
       up and down differ).
 
@@ -375,7 +381,8 @@ def pose_accuracy(pred_az, pred_el, cmd_az, cmd_el, *, align: bool = True) -> di
     Returns:
       dict: the per-example [N] arrays above; their means ``mean_azimuth_error_deg``,
       ``median_azimuth_error_deg``, ``mean_azimuth_error_mod180_deg``, ``flip_rate``,
-      ``mean_elevation_error_deg``; the fitted ``sign`` (int) and ``offset_deg``.
+      ``mean_elevation_error_deg``, ``mean_azimuth_error_mod180_aligned_deg``; the fitted ``sign`` (int)
+      and ``offset_deg``, and ``sign_mod180`` / ``offset_mod180_deg`` (in [−90°, 90°)).
     """
     pa = _angles(pred_az, "pred_az")
     n = pa.shape[0]
@@ -390,6 +397,15 @@ def pose_accuracy(pred_az, pred_el, cmd_az, cmd_el, *, align: bool = True) -> di
         if best is None or err.mean() < best[2].mean() - 1e-12:
             best = (sign, offset, err)
     sign, offset, err = best
+    best2 = None
+    for sign2 in ((1, -1) if align else (1,)):
+        r = pa - sign2 * ca
+        offset2 = float(np.angle(np.mean(np.exp(2j * r)))) / 2.0 if align else 0.0
+        e = np.abs(_wrap(r - offset2))
+        m = np.minimum(e, np.pi - e)
+        if best2 is None or m.mean() < best2[2].mean() - 1e-12:
+            best2 = (sign2, offset2, m)
+    sign2, offset2, m180 = best2
     err_deg = np.rad2deg(err)
     mod180 = np.minimum(err_deg, 180.0 - err_deg)
     flipped = err > np.pi / 2
@@ -399,7 +415,10 @@ def pose_accuracy(pred_az, pred_el, cmd_az, cmd_el, *, align: bool = True) -> di
             "mean_azimuth_error_deg": float(err_deg.mean()), "median_azimuth_error_deg": float(np.median(err_deg)),
             "mean_azimuth_error_mod180_deg": float(mod180.mean()), "flip_rate": float(flipped.mean()),
             "mean_elevation_error_deg": float(el_err.mean()), "sign": int(sign),
-            "offset_deg": float(np.rad2deg(offset))}
+            "offset_deg": float(np.rad2deg(offset)),
+            "azimuth_error_mod180_aligned_deg": np.rad2deg(m180),
+            "mean_azimuth_error_mod180_aligned_deg": float(np.rad2deg(m180).mean()),
+            "sign_mod180": int(sign2), "offset_mod180_deg": float(np.rad2deg(offset2))}
 
 
 def shuffled_pose_accuracy(pred_az, pred_el, cmd_az, cmd_el, *, rng: np.random.Generator,
@@ -423,7 +442,7 @@ def shuffled_pose_accuracy(pred_az, pred_el, cmd_az, cmd_el, *, rng: np.random.G
     out = {}
     for k in runs[0]:
         vals = [r[k] for r in runs]
-        if isinstance(vals[0], np.ndarray) or k in ("sign", "offset_deg"):
+        if isinstance(vals[0], np.ndarray) or k in ("sign", "offset_deg", "sign_mod180", "offset_mod180_deg"):
             out[k] = np.stack(vals)
         else:
             out[k] = float(np.mean(vals))

@@ -133,6 +133,28 @@ def test_pose_accuracy_counts_front_back_flips():
     assert acc["mean_azimuth_error_deg"] > 50.0
 
 
+def test_mod180_error_has_its_own_front_back_blind_fit():
+    """Half the poses read 10° past the (sign +1, offset 2.5 rad) command and half 170° past it, as when
+    a regressor or generator does not tell front from back: the full-circle mean offset points 90° away
+    and folds every error to 80°, worse than chance; the mod-180 fit (doubled angles) finds the offset
+    modulo 180° and an error of 10° (breaks if it fits single angles, or reuses the full-circle offset)."""
+    cmd_az, el = np.linspace(-np.pi, np.pi, 40, endpoint=False) + 0.01, np.zeros(40)  # even: sign −1 fits nothing
+    flip = np.arange(40) % 2 == 1
+    pred = _wrap(cmd_az + 2.5 + np.deg2rad(np.where(flip, 170.0, 10.0)))
+    acc = M.pose_accuracy(pred, el, cmd_az, el)
+    np.testing.assert_allclose(acc["azimuth_error_mod180_deg"], 80.0, atol=1e-4)
+    np.testing.assert_allclose(acc["azimuth_error_mod180_aligned_deg"], 10.0, atol=1e-4)
+    np.testing.assert_allclose(acc["mean_azimuth_error_mod180_aligned_deg"], 10.0, atol=1e-4)
+    assert acc["sign_mod180"] == 1
+    np.testing.assert_allclose(acc["offset_mod180_deg"], np.rad2deg(2.5) - 180.0, atol=1e-4)
+    raw = M.pose_accuracy(pred, el, cmd_az, el, align=False)  # the floor's convention: no fit at all
+    np.testing.assert_allclose(raw["azimuth_error_mod180_aligned_deg"], raw["azimuth_error_mod180_deg"])
+    assert raw["sign_mod180"] == 1 and raw["offset_mod180_deg"] == 0.0
+    sh = M.shuffled_pose_accuracy(pred, el, cmd_az, el, rng=np.random.default_rng(0), permutations=2)
+    assert sh["azimuth_error_mod180_aligned_deg"].shape == (2, 40) and sh["offset_mod180_deg"].shape == (2,)
+    assert sh["mean_azimuth_error_mod180_aligned_deg"] > 25.0
+
+
 def test_shuffled_control_is_chance_level():
     """Perfect predictions score 0 and their shuffled control ~90° (half the errors past 90°: flip rate
     ~0.5), reproducibly for one rng seed (breaks if the commands are not permuted, or only their azimuths are:

@@ -20,7 +20,11 @@ commanded camera drawn once from the data's prior, rng 0) — per example, so th
   ``az_err_mod180_shuffled``: the same with the commands permuted (8 permutations averaged per object:
   the chance level of this run). Each record names its regressor (``pose_regressor``, a hash of its
   weights); a claim on these measures between rows read by different regressors is reported as not
-  paired instead of being computed;
+  paired instead of being computed. ``az_err_mod180`` folds the error of the full-circle fit, which
+  is biased when about half the images are flipped; records written since carry
+  ``az_err_mod180_aligned`` (the mod-180 error under its own front/back-blind fit) and its
+  ``_shuffled`` chance, and the read and commanded angles (``pred_az``, ``pred_el``, ``cmd_az``,
+  ``cmd_el``, degrees), which `remeasure_pose.py` also writes for older runs whose work dirs are here;
 * ``cons_rgb_fwd`` / ``cons_rgb_rev`` / ``cons_gap`` / ``valid_fwd``: the warp consistency of view a and
   view a + Δ (Δ = 0.5 rad) judged at the commanded +Δ and the reversed −Δ (foreground only), their
   difference (positive: the commanded direction explains the pair better) and the valid share;
@@ -172,15 +176,27 @@ def measure(spec, cfg, state, regressor, intrinsics, n: int = NUM_OBJECTS) -> tu
            "cons_rgb_fwd": cons["forward"]["rgb_error"], "cons_rgb_rev": cons["reversed"]["rgb_error"],
            "cons_gap": cons["rgb_difference"], "valid_fwd": cons["forward"]["valid_fraction"],
            "pose_rec_err": np.rad2deg(rec), "fg_depth_median": fg_med,
-           "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)}
+           "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan),
+           **_pose_columns(acc, shuf, pa, pe, az, el, n)}
     extra = {"pose_sign": int(acc["sign"]), "pose_offset_deg": float(acc["offset_deg"]),
+             "pose_sign_mod180": int(acc["sign_mod180"]), "pose_offset_mod180_deg": float(acc["offset_mod180_deg"]),
              "forward_better_rate": float(cons["forward_better_rate"])}
     return per, extra
 
 
-def _shuffled_per_example(shuf, n):
+def _shuffled_per_example(shuf, n, key: str = "azimuth_error_mod180_deg"):
     """Each example's error against the permuted commands, averaged over the permutations: [N]."""
-    return np.asarray(shuf["azimuth_error_mod180_deg"], np.float64).reshape(-1, n).mean(0)
+    return np.asarray(shuf[key], np.float64).reshape(-1, n).mean(0)
+
+
+def _pose_columns(acc, shuf, pa, pe, az, el, n) -> dict:
+    """The per-example columns that let a record be refitted later: the mod-180 error under its own
+    front/back-blind fit (`pose_accuracy`'s ``azimuth_error_mod180_aligned_deg``) and its chance level,
+    and the read and commanded angles in degrees."""
+    deg = lambda a: np.rad2deg(np.asarray(a, np.float64))
+    return {"az_err_mod180_aligned": acc["azimuth_error_mod180_aligned_deg"],
+            "az_err_mod180_aligned_shuffled": _shuffled_per_example(shuf, n, "azimuth_error_mod180_aligned_deg"),
+            "pred_az": deg(pa), "pred_el": deg(pe), "cmd_az": deg(az), "cmd_el": deg(el)}
 
 
 def write_reference(data: Path, out: Path, regressor, rid: str | None = None) -> None:
@@ -206,7 +222,8 @@ def write_reference(data: Path, out: Path, regressor, rid: str | None = None) ->
            "flipped": acc["flipped"].astype(np.float64), "el_err": acc["elevation_error_deg"],
            "az_err_mod180_shuffled": _shuffled_per_example(shuf, n),
            "fg_depth_median": rm.depth_percentiles(te.depths, fg, q=(50.0,))[:, 0],
-           "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)}
+           "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan),
+           **_pose_columns(acc, shuf, pa, pe, az, el, n)}
     swd = np.asarray(metrics.sliced_wasserstein_distance(tr.images[:n], te.images, key=jax.random.key(0)))
     results.write_record(rec, model="ref_real", per_example=per, directions={k: METRICS[k] for k in per if k in METRICS},
                          summary={"swd": float(np.mean(swd) * 1e3)}, preset="cpu", step=0, split="test", seed=0,
