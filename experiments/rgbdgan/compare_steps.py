@@ -1,7 +1,8 @@
 """DeepVoxels-generator runs continued to more steps against their own earlier records, paired over the 48
 objects and pooled over the seeds both folders hold (two-level bootstrap, `nvs_jax.results.finding`).
 Writes LATER/longer_vs_EARLIER-name.json: per variant, each measure's (earlier, later) mean over those seeds,
-the per-seed values, and the findings "later is better" and "later beats its own chance level".
+the per-seed values, and the findings "later is better" and "later beats its own chance level"; also for the
+mod-180 error under its own front/back-blind fit where `remeasure_pose.py` has read both folders.
 
     python experiments/rgbdgan/compare_steps.py                                   # 4,500 vs 3,000
     python experiments/rgbdgan/compare_steps.py --later explore/deepvoxels_steps5500 \\
@@ -56,6 +57,18 @@ for v in ["rgbdgan_deepvoxels", "rgbdgan_deepvoxels_no3d"]:
         out["find_" + m] = (f["mean"], f["lo"], f["hi"], f["verdict"])
     f = results.finding("beats chance", pa["az_err_mod180"], pa["az_err_mod180_shuffled"], direction="min")
     out[f"chance_{step_a}"] = (f["mean"], f["lo"], f["hi"], f["verdict"])
+    # the mod-180 error under its own front/back-blind fit, where remeasure_pose.py has read both folders
+    ja, jb = (R / d / "pose_mod180_aligned.json" for d in (args.later, args.earlier))
+    if ja.is_file() and jb.is_file():
+        ra, rb = (json.loads(j.read_text())["runs"].get(v, {}) for j in (ja, jb))
+        if all(str(s) in ra and str(s) in rb for s in seeds):
+            col = lambda r, k: np.stack([np.asarray(r[str(s)]["per_example"][k]) for s in seeds])
+            a2, b2 = col(ra, "az_err_mod180_aligned"), col(rb, "az_err_mod180_aligned")
+            out["az_err_mod180_aligned"] = (float(b2.mean()), float(a2.mean()))
+            f = results.finding(f"{step_a} vs {step_b} az_err_mod180_aligned", a2, b2, direction="min")
+            out["find_az_err_mod180_aligned"] = (f["mean"], f["lo"], f["hi"], f["verdict"])
+            f = results.finding("beats chance (aligned)", a2, col(ra, "az_err_mod180_aligned_shuffled"), direction="min")
+            out[f"chance_aligned_{step_a}"] = (f["mean"], f["lo"], f["hi"], f["verdict"])
     rows.append(out)
     print(json.dumps(out, default=float))
 name = "3000" if args.earlier == "." else Path(args.earlier).name.removeprefix("deepvoxels_steps")
