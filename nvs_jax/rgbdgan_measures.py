@@ -382,7 +382,7 @@ def pose_accuracy(pred_az, pred_el, cmd_az, cmd_el, *, align: bool = True) -> di
       dict: the per-example [N] arrays above; their means ``mean_azimuth_error_deg``,
       ``median_azimuth_error_deg``, ``mean_azimuth_error_mod180_deg``, ``flip_rate``,
       ``mean_elevation_error_deg``, ``mean_azimuth_error_mod180_aligned_deg``; the fitted ``sign`` (int)
-      and ``offset_deg``, and ``sign_mod180`` / ``offset_mod180_deg`` (in [−90°, 90°)).
+      and ``offset_deg``, and ``sign_mod180`` / ``offset_mod180_deg`` (in (−90°, 90°]).
     """
     pa = _angles(pred_az, "pred_az")
     n = pa.shape[0]
