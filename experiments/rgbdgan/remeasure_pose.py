@@ -30,7 +30,6 @@ import run as R  # noqa: E402  (this folder's experiment: its renderer, cameras 
 
 
 def remeasure(wd: Path, record: dict, regressor) -> dict:
-    from nvs_jax import rgbdgan_measures as rm
     from nvs_jax import train
 
     spec, tc, mc, _ = train.load_run(wd)
@@ -41,9 +40,7 @@ def remeasure(wd: Path, record: dict, regressor) -> dict:
     n = R.NUM_OBJECTS
     az, el = R.commanded_cameras(mc, n)
     rgb, _ = R._renderer(spec, mc, state)(az, el, np.arange(10_000, 10_000 + n))
-    pa, pe = rm.predict_pose(regressor, rgb)
-    acc = rm.pose_accuracy(pa, pe, az, el)
-    shuf = rm.shuffled_pose_accuracy(pa, pe, az, el, rng=np.random.default_rng(1), permutations=8)
+    pa, pe, acc, shuf = R.read_pose(regressor, rgb, az, el)
     cols = R._pose_columns(acc, shuf, pa, pe, az, el, n)
     old = np.asarray(record["per_example_values"]["az_err_mod180"], np.float64)
     return {"step": step, "folded_record": float(old.mean()),

@@ -149,6 +149,17 @@ def commanded_cameras(cfg, n: int):
     return az.astype(np.float32), el.astype(np.float32)
 
 
+def read_pose(regressor, rgb, az, el):
+    """The regressor's reading of generated images at commanded cameras: the read angles, `pose_accuracy`
+    and its chance level (8 permutations, rng 1), the same for every run."""
+    from nvs_jax import rgbdgan_measures as rm
+
+    pa, pe = rm.predict_pose(regressor, rgb)
+    acc = rm.pose_accuracy(pa, pe, az, el)
+    shuf = rm.shuffled_pose_accuracy(pa, pe, az, el, rng=np.random.default_rng(1), permutations=8)
+    return pa, pe, acc, shuf
+
+
 def measure(spec, cfg, state, regressor, intrinsics, n: int = NUM_OBJECTS) -> tuple[dict, dict]:
     """Per-object measures of one trained run (see the module docstring) and its summary extras."""
     import jax.numpy as jnp
@@ -160,9 +171,7 @@ def measure(spec, cfg, state, regressor, intrinsics, n: int = NUM_OBJECTS) -> tu
     az, el = commanded_cameras(cfg, n)
     rgb1, d1 = render(az, el, seeds)
     rgb2, d2 = render(az + DELTA, el, seeds)
-    pa, pe = rm.predict_pose(regressor, rgb1)
-    acc = rm.pose_accuracy(pa, pe, az, el)
-    shuf = rm.shuffled_pose_accuracy(pa, pe, az, el, rng=np.random.default_rng(1), permutations=8)
+    pa, pe, acc, shuf = read_pose(regressor, rgb1, az, el)
     c2w1 = np.asarray(camera.spherical_pose_jax(jnp.asarray(az), jnp.asarray(el), cfg.camera_radius))
     m1, m2 = rm.foreground_mask(rgb1), rm.foreground_mask(rgb2)
     cons = rm.consistency_forward_reversed(rgb1, d1, rgb2, d2, intrinsics, c2w1, DELTA, mask1=m1, mask2=m2)
