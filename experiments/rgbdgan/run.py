@@ -24,7 +24,9 @@ commanded camera drawn once from the data's prior, rng 0) — per example, so th
   is biased when about half the images are flipped; records written since carry
   ``az_err_mod180_aligned`` (the mod-180 error under its own front/back-blind fit) and its
   ``_shuffled`` chance, and the read and commanded angles (``pred_az``, ``pred_el``, ``cmd_az``,
-  ``cmd_el``, degrees), which `remeasure_pose.py` also writes for older runs whose work dirs are here;
+  ``cmd_el``, degrees), which `remeasure_pose.py` also writes for older runs whose work dirs are here
+  (``pose_mod180_aligned.json``, merged into those records when read). The table and the claims read the
+  aligned error over the seeds that carry it, and the folded one only where a row has none (`AZ`);
 * ``cons_rgb_fwd`` / ``cons_rgb_rev`` / ``cons_gap`` / ``valid_fwd``: the warp consistency of view a and
   view a + Δ (Δ = 0.5 rad) judged at the commanded +Δ and the reversed −Δ (foreground only), their
   difference (positive: the commanded direction explains the pair better) and the valid share;
@@ -77,27 +79,31 @@ TRAIN_ORDER = MAIN + [v for v, _, _ in VARIANTS if v not in MAIN]
 DELTA = 0.5
 NUM_OBJECTS = 48
 METRICS = {"az_err_mod180": "min", "az_err": "min", "flipped": "min", "el_err": "min", "az_err_mod180_shuffled": "min",
-           "cons_rgb_fwd": "min", "cons_rgb_rev": "min", "cons_gap": "max", "valid_fwd": "max", "pose_rec_err": "min",
+           "az_err_mod180_aligned": "min", "az_err_mod180_aligned_shuffled": "min", "cons_rgb_fwd": "min", "cons_rgb_rev": "min", "cons_gap": "max", "valid_fwd": "max", "pose_rec_err": "min",
            "fg_depth_median": "min", "bg_nearer": "min"}
 # The measures read by the pose regressor: two runs are paired on them only when one regressor read both.
-POSE_METRICS = ("az_err_mod180", "az_err", "flipped", "el_err", "az_err_mod180_shuffled")
+POSE_METRICS = ("az_err_mod180", "az_err", "flipped", "el_err", "az_err_mod180_shuffled", "az_err_mod180_aligned",
+                "az_err_mod180_aligned_shuffled")
+# The azimuth error the claims and the table read: the mod-180 error under its own front/back-blind fit,
+# over the seeds whose records carry it (from the run or from `remeasure_pose.py`'s re-read); a claim
+# whose two rows have no such seed falls back to the folded error of the full-circle fit, over all seeds.
+AZ, AZ_CHANCE = "az_err_mod180_aligned", "az_err_mod180_aligned_shuffled"
+FOLDED = {AZ: "az_err_mod180", AZ_CHANCE: "az_err_mod180_shuffled"}
 # (claim, A, metric of A, B, metric of B, direction): "A is better than B"
 CLAIMS = []
 for gen in ("pggan", "stylegan", "deepvoxels"):
     a, b = f"rgbdgan_{gen}", f"rgbdgan_{gen}_no3d"
     CLAIMS += [(f"the 3D loss improves camera control ({gen})", a, m, b, m, METRICS[m])
-               for m in ("az_err_mod180", "cons_gap", "pose_rec_err")]
+               for m in (AZ, "cons_gap", "pose_rec_err")]
 for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
           "rgbdgan_deepvoxels_no3d"):
-    CLAIMS.append((f"{v[8:]} obeys its camera (beats its own chance level)", v, "az_err_mod180", v,
-                   "az_err_mod180_shuffled", "min"))
+    CLAIMS.append((f"{v[8:]} obeys its camera (beats its own chance level)", v, AZ, v, AZ_CHANCE, "min"))
 CLAIMS += [
     ("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "valid_fwd", "rgbdgan_stylegan_no_floor",
      "valid_fwd", "max"),
     ("the depth floor keeps the background behind", "rgbdgan_stylegan", "bg_nearer", "rgbdgan_stylegan_no_floor",
      "bg_nearer", "min"),
-    ("occlusion-aware masking matters (pose)", "rgbdgan_stylegan", "az_err_mod180", "rgbdgan_stylegan_no_occlusion",
-     "az_err_mod180", "min"),
+    ("occlusion-aware masking matters (pose)", "rgbdgan_stylegan", AZ, "rgbdgan_stylegan_no_occlusion", AZ, "min"),
     ("occlusion-aware masking matters (consistency)", "rgbdgan_stylegan", "cons_gap", "rgbdgan_stylegan_no_occlusion",
      "cons_gap", "max"),
 ]
@@ -400,7 +406,35 @@ def load_records(out: Path, steps: int) -> dict:
         recs = [r for r in recs if m.startswith("ref_") or r.get("step") == steps]
         if recs:
             found[m] = recs
+    reread = out / "pose_mod180_aligned.json"
+    if reread.is_file():  # `remeasure_pose.py`'s re-read of older runs: the same renders, read with the new fit
+        runs = json.loads(reread.read_text())["runs"]
+        for m, recs in found.items():
+            for r in recs:
+                rr = runs.get(m, {}).get(str(r.get("seed")))
+                per = r["per_example_values"]
+                if rr and rr["step"] == r.get("step") and AZ not in per:
+                    for k in (AZ, AZ_CHANCE):
+                        per[k] = np.asarray(rr["per_example"][k], np.float64)
+                    r["aligned_from"] = reread.name
     return found
+
+
+def _carrying(recs, metric):
+    return [r for r in recs if metric in r["per_example_values"]]
+
+
+def pose_claim(claim, records):
+    """A claim on the azimuth error resolved to what the two rows' records hold: ``(claim with metric
+    names, {row: records})`` — the aligned error over the seeds that carry it when both rows have one,
+    else the folded error over all seeds (see `AZ`)."""
+    name, a, ma, b, mb, d = claim
+    if ma not in FOLDED and mb not in FOLDED:
+        return claim, {a: records[a], b: records[b]}
+    ra, rb = _carrying(records[a], ma), _carrying(records[b], mb)
+    if ra and rb:
+        return claim, {a: ra, b: rb}
+    return (name, a, FOLDED.get(ma, ma), b, FOLDED.get(mb, mb), d), {a: records[a], b: records[b]}
 
 
 def summarise(records: dict):
@@ -412,6 +446,10 @@ def summarise(records: dict):
             continue
         recs = records[m]
         table = results.seed_table([r["per_example_values"] for r in recs], list(METRICS))
+        aligned = _carrying(recs, AZ)  # over the seeds that carry it
+        if aligned and AZ not in table:
+            table |= {k: v | {"of_seeds": len(aligned)} for k, v in
+                      results.seed_table([r["per_example_values"] for r in aligned], [AZ, AZ_CHANCE]).items()}
         swd = [r["metrics"].get("swd", {}).get("mean") for r in recs]
         swd = [x for x in swd if x is not None]
         sps = [r.get("steps_per_second") for r in recs if r.get("steps_per_second")]
@@ -421,21 +459,27 @@ def summarise(records: dict):
                      "train_time_s": float(np.median([r["train_time_s"] for r in recs if r.get("train_time_s")]))
                      if any(r.get("train_time_s") for r in recs) else None,
                      "paper_fid": PAPER_FID.get(m)})
-    per_seed = {m: [r["per_example_values"] for r in recs] for m, recs in records.items()}
     claims, unpaired = paired_claims(records)
-    return rows, results.claim_findings(claims, per_seed), unpaired
+    found = []
+    for c in claims:
+        c, recs = pose_claim(c, records)
+        found += results.claim_findings([c], {m: [r["per_example_values"] for r in rs] for m, rs in recs.items()})
+    return rows, found, unpaired
 
 
 def paired_claims(records: dict) -> tuple[list, list[dict]]:
     """`CLAIMS` less those on a pose measure whose two rows' records were read by different pose
     regressors (`regressor_id`; a record without one counts as one unnamed regressor, that of the
     records made before the id was recorded): those come back as ``{"claim", "a", "b", "regressors"}``."""
-    rids = {m: {r.get("pose_regressor") for r in recs} for m, recs in records.items()}
     keep, unpaired = [], []
     for c in CLAIMS:
+        if c[1] not in records or c[3] not in records:
+            continue
+        c, recs = pose_claim(c, records)
         claim, a, ma, b, mb, _ = c
+        rids = {m: {r.get("pose_regressor") for r in rs} for m, rs in recs.items()}
         pose = ma in POSE_METRICS or mb in POSE_METRICS
-        if pose and a in rids and b in rids and len(rids[a] | rids[b]) > 1:
+        if pose and len(rids[a] | rids[b]) > 1:
             unpaired.append({"claim": claim, "a": a, "b": b, "metric": ma,
                              "regressors": sorted(x or "unrecorded" for x in rids[a] | rids[b])})
         else:
@@ -455,17 +499,17 @@ def per_seed_control(records: dict) -> list[dict]:
             continue
         for r in sorted(records[v], key=lambda r: r.get("seed", 0)):
             per = r["per_example_values"]
-            if "az_err_mod180" not in per:
+            ma, mc = (AZ, AZ_CHANCE) if AZ in per else (FOLDED[AZ], FOLDED[AZ_CHANCE])
+            if ma not in per:
                 continue
-            f = results.finding(f"{v} seed {r.get('seed')} obeys its camera", per["az_err_mod180"],
-                                per["az_err_mod180_shuffled"], direction="min")
-            out.append({"model": v, "seed": r.get("seed"), "az_err_mod180": float(np.nanmean(per["az_err_mod180"])),
-                        "chance": float(np.nanmean(per["az_err_mod180_shuffled"])), **f})
+            f = results.finding(f"{v} seed {r.get('seed')} obeys its camera", per[ma], per[mc], direction="min")
+            out.append({"model": v, "seed": r.get("seed"), "metric": ma, "error": float(np.nanmean(per[ma])),
+                        "chance": float(np.nanmean(per[mc])), **f})
     return out
 
 
 def write_report(out: Path, rows, found, args, seeds_found=(), unpaired=()) -> None:
-    cols = [("az_err_mod180", 1), ("az_err_mod180_shuffled", 1), ("flipped", 2), ("el_err", 1), ("cons_gap", 4),
+    cols = [(AZ, 1), (AZ_CHANCE, 1), ("az_err_mod180", 1), ("flipped", 2), ("el_err", 1), ("cons_gap", 4),
             ("valid_fwd", 2), ("pose_rec_err", 1), ("fg_depth_median", 2), ("bg_nearer", 2)]
     changed = (", with " + ", ".join(args.set) + " set on every trained run") if getattr(args, "set", None) else ""
     meta = Path(args.data) / "meta.json"
@@ -473,16 +517,23 @@ def write_report(out: Path, rows, found, args, seeds_found=(), unpaired=()) -> N
     lines = [f"Category cars, {side}², {args.steps} steps per run (cpu preset, batch 16{changed}). Measures on {NUM_OBJECTS} "
              f"generated objects at commanded cameras (Δ = {DELTA} rad for the pairs); mean ± standard deviation "
              "across seeds. The paper's FID (ShapeNet car, 128², Table 1) is another metric, data and scale.", "",
-             "| run | seeds | SWD×10³ | azimuth err mod 180° | chance | flip rate | elevation err | consistency gap "
-             "(rev − fwd) | valid share | recovered-Δ err ° | fg depth median | bg nearer | step time | paper FID |",
-             "|" + "---|" * 14]
+             "Azimuth error mod 180°: under its own front/back-blind sign and offset, and its chance level (shuffled "
+             "commands), over the seeds whose records carry it (their number in brackets when fewer); the folded "
+             "column is the error of the full-circle fit folded to 180°, biased when about half the images read "
+             "half a turn off, kept for the records that have nothing else.", "",
+             "| run | seeds | SWD×10³ | azimuth err mod 180° | chance | folded (full-circle fit) | flip rate | "
+             "elevation err | consistency gap (rev − fwd) | valid share | recovered-Δ err ° | fg depth median | "
+             "bg nearer | step time | paper FID |",
+             "|" + "---|" * 15]
     for r in rows:
         s = r["seeds"]
         cells = []
         for k, dig in cols:
             t = r["metrics"].get(k)
-            cells.append("—" if t is None else (f"{_fmt(t['mean'], dig)} ± {_fmt(t['std_seeds'], dig)}" if s > 1
-                                                else _fmt(t["mean"], dig)))
+            k_seeds = t.get("of_seeds", s) if t is not None else s
+            cell = "—" if t is None else (f"{_fmt(t['mean'], dig)} ± {_fmt(t['std_seeds'], dig)}" if k_seeds > 1
+                                          else _fmt(t["mean"], dig))
+            cells.append(cell + (f" ({k_seeds})" if t is not None and k_seeds < s else ""))
         swd = "—" if r["swd"] is None else (f"{r['swd'][0]:.1f} ± {r['swd'][1]:.1f}" if s > 1 else f"{r['swd'][0]:.1f}")
         step = "—" if r["step_time_s"] is None else f"{r['step_time_s']:.2f} s"
         fid = "—" if r["paper_fid"] is None else f"{r['paper_fid']}"
@@ -498,10 +549,13 @@ def write_report(out: Path, rows, found, args, seeds_found=(), unpaired=()) -> N
         fl.append(f"| {u['claim']} | {LABEL[u['a']]} ({u['metric']}) | {LABEL[u['b']]} ({u['metric']}) | — | — | — | — | "
                   f"**not paired**: read by different pose regressors ({', '.join(u['regressors'])}) |")
     if seeds_found:
-        fl += ["", "Per run: each seed's azimuth error mod 180° against its own chance level (48 objects).", "",
-               "| run | seed | error ° | chance ° | error − chance [95 %] | verdict |", "|---|---|---|---|---|---|"]
+        fl += ["", "Per run: each seed's azimuth error mod 180° against its own chance level (48 objects), under "
+               "its own fit where the record carries it, else folded from the full-circle fit.", "",
+               "| run | seed | fit | error ° | chance ° | error − chance [95 %] | verdict |",
+               "|---|---|---|---|---|---|---|"]
         for f in seeds_found:
-            fl.append(f"| {LABEL[f['model']]} | {f['seed']} | {f['az_err_mod180']:.1f} | {f['chance']:.1f} | "
+            fit = "own mod-180" if f["metric"] == AZ else "folded"
+            fl.append(f"| {LABEL[f['model']]} | {f['seed']} | {fit} | {f['error']:.1f} | {f['chance']:.1f} | "
                       f"{f['mean']:+.1f} [{f['lo']:+.1f}, {f['hi']:+.1f}] | **{f['verdict']}** |")
     _write(out / "findings.md", "\n".join(fl) + "\n")
     _write(out / "findings.json", json.dumps(found, indent=1))
@@ -568,9 +622,8 @@ def main(argv=None) -> int:
                 r = run_variant(v, seed, data, Path(args.workdirs) / v / f"seed{seed}", rec, args.steps,
                                 not args.no_progress, regressor, out, overrides, rid)
                 m = r["metrics"]
-                print(f"   swd {m['swd']['mean']:.1f} az err mod 180 {m['az_err_mod180']['mean']:.1f}° "
-                      f"(chance {m['az_err_mod180_shuffled']['mean']:.1f}°) cons gap {m['cons_gap']['mean']:+.4f}",
-                      flush=True)
+                print(f"   swd {m['swd']['mean']:.1f} az err mod 180 {m[AZ]['mean']:.1f}° "
+                      f"(chance {m[AZ_CHANCE]['mean']:.1f}°) cons gap {m['cons_gap']['mean']:+.4f}", flush=True)
     records = load_records(out, args.steps)
     rows, found, unpaired = summarise(records)
     write_report(out, rows, found, args, per_seed_control(records), unpaired)
