@@ -95,12 +95,14 @@ def machine_info() -> dict:
 
 def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], directions: Mapping[str, str],
                  summary: Mapping[str, float] | None = None, pairs: np.ndarray | None = None,
-                 **meta) -> dict:
+                 unsummarised: Sequence[str] = (), **meta) -> dict:
     """Write an evaluation record into directory ``out`` (created; files replaced atomically).
 
     per_example: ``{"index": [N] int, metric: [N] float, ...}``; summary: metrics of the whole split
     (no per-example values, e.g. SWD) as floats; pairs: the dataset's ``[num_pairs, 2]`` (src, tgt)
-    view table, so each row names its views; meta: anything else for ``metrics.json`` (preset, step,
+    view table, so each row names its views; unsummarised: per-example columns that are data, not
+    metrics (e.g. the angles a measure read), kept in ``per_example.csv`` without a summary in
+    ``metrics.json``; meta: anything else for ``metrics.json`` (preset, step,
     split, data, seed, ...); ``machine`` defaults to `machine_info`. Returns the record written to
     ``metrics.json``.
     """
@@ -114,11 +116,16 @@ def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], dire
     for k in names:
         if np.shape(per_example[k]) != index.shape:
             raise ValueError(f"per_example[{k!r}] has shape {np.shape(per_example[k])}, index {index.shape}")
+    missing = [k for k in unsummarised if k not in names]
+    if missing:
+        raise ValueError(f"unsummarised names columns not in per_example: {missing}")
     summary = dict(summary or {})
     order = list(directions) + [k for k in names if k not in directions]
     order += [k for k in summary if k not in order]
     metrics = {}
     for k in order:
+        if k in unsummarised:
+            continue
         if k in per_example:
             metrics[k] = metric_stats(per_example[k])
         elif k in summary:

@@ -32,6 +32,18 @@ def test_record_round_trip_with_pairs_nan_and_a_whole_split_metric(tmp_path):
     assert json.loads((tmp_path / "r2" / "metrics.json").read_text())["directions"] == {"psnr": "max"}
 
 
+def test_unsummarised_columns_are_kept_per_example_without_a_summary(tmp_path):
+    per = {"index": np.arange(3), "err": np.array([1.0, 2.0, 3.0]), "angle": np.array([10.0, -20.0, 30.0])}
+    rec = results.write_record(tmp_path / "rec", model="m", per_example=per, directions={"err": "min"},
+                               unsummarised=["angle"])
+    assert set(rec["metrics"]) == {"err"} and rec["metrics"]["err"]["mean"] == 2.0
+    back = results.read_record(tmp_path / "rec")
+    assert "angle" not in back["metrics"]
+    np.testing.assert_array_equal(back["per_example_values"]["angle"], per["angle"])
+    with pytest.raises(ValueError, match="unsummarised.*'tilt'"):
+        results.write_record(tmp_path / "bad", model="m", per_example=per, directions={}, unsummarised=["tilt"])
+
+
 def test_record_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match="index"):
         results.write_record(tmp_path / "a", model="m", per_example={"psnr": np.zeros(2)}, directions={})

@@ -89,6 +89,7 @@ POSE_METRICS = ("az_err_mod180", "az_err", "flipped", "el_err", "az_err_mod180_s
 # whose two rows have no such seed falls back to the folded error of the full-circle fit, over all seeds.
 AZ, AZ_CHANCE = "az_err_mod180_aligned", "az_err_mod180_aligned_shuffled"
 FOLDED = {AZ: "az_err_mod180", AZ_CHANCE: "az_err_mod180_shuffled"}
+ANGLES = ("pred_az", "pred_el", "cmd_az", "cmd_el")  # per-example data for later fits, not metrics
 # (claim, A, metric of A, B, metric of B, direction): "A is better than B"
 CLAIMS = []
 for gen in ("pggan", "stylegan", "deepvoxels"):
@@ -241,7 +242,8 @@ def write_reference(data: Path, out: Path, regressor, rid: str | None = None) ->
            **_pose_columns(acc, shuf, pa, pe, az, el, n)}
     swd = np.asarray(metrics.sliced_wasserstein_distance(tr.images[:n], te.images, key=jax.random.key(0)))
     results.write_record(rec, model="ref_real", per_example=per, directions={k: METRICS[k] for k in per if k in METRICS},
-                         summary={"swd": float(np.mean(swd) * 1e3)}, preset="cpu", step=0, split="test", seed=0,
+                         summary={"swd": float(np.mean(swd) * 1e3)}, unsummarised=ANGLES, preset="cpu", step=0,
+                         split="test", seed=0,
                          data=str(data.absolute()), pose_regressor=rid)
 
 
@@ -388,7 +390,8 @@ def run_variant(name, seed, data, workdir, record, steps, progress, regressor, o
     summary = {k2: v for k2, v in scored.evaluation.summary.items()}
     return results.write_record(record, model=name, per_example=per, directions={k2: METRICS[k2] for k2 in per
                                                                                   if k2 in METRICS},
-                                summary=summary, preset="cpu", step=scored.step, split="test", seed=seed,
+                                summary=summary, unsummarised=ANGLES, preset="cpu", step=scored.step, split="test",
+                                seed=seed,
                                 data=str(Path(data).absolute()), train_time_s=train_time,
                                 steps_per_second=float(fit.steps_per_second), resumed_from=int(fit.start_step),
                                 delta=DELTA, overrides=dict(overrides or {}), pose_regressor=rid,
