@@ -72,8 +72,11 @@ def _fmt(v) -> str:
 
 def machine_info() -> dict:
     """The machine a result was measured on: CPU model and core count, OS platform, JAX backend and
-    devices, and the JAX / jaxlib / NumPy versions. Training is not bit-reproducible across machines
-    (or XLA versions), and timings only compare within one, so every record and benchmark names it."""
+    devices, the JAX / jaxlib / NumPy versions and ``usable_cpus``, the cores the process may run on
+    (its affinity: XLA's CPU backend splits its reductions by the threads it has, so one pinned core
+    and two give gradients that differ in the last bits, which GAN training amplifies). Training is not
+    bit-reproducible across machines, XLA versions or core counts, and timings only compare within
+    one, so every record and benchmark names it."""
     import os
     import platform
 
@@ -88,7 +91,9 @@ def machine_info() -> dict:
                 break
     except OSError:
         pass
-    return {"cpu": cpu, "cpus": os.cpu_count(), "arch": platform.machine(), "platform": platform.platform(),
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cpu": cpu, "cpus": os.cpu_count(), "usable_cpus": usable, "arch": platform.machine(),
+            "platform": platform.platform(),
             "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
             "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__}
 

@@ -18,6 +18,7 @@ def test_record_round_trip_with_pairs_nan_and_a_whole_split_metric(tmp_path):
     assert written == {k: v for k, v in rec.items() if k != "per_example_values"}
     assert rec["model"] == "m" and rec["seed"] == 7 and rec["num_examples"] == 3
     assert rec["machine"] == results.machine_info() and rec["machine"]["cpus"] >= 1  # where it was measured
+    assert 1 <= rec["machine"]["usable_cpus"] <= rec["machine"]["cpus"]  # and on how many of its cores
     assert rec["metrics"]["psnr"] == {"mean": 21.25, "std": 1.25, "median": 21.25, "count": 2}  # NaN left out
     assert rec["metrics"]["swd"] == {"mean": 3.5, "std": None, "median": None, "count": None}
     assert rec["directions"] == {"psnr": "max", "swd": "min"}
