@@ -368,7 +368,16 @@ def write_figures(out: Path, workdirs: Path, records: dict) -> None:
             tag = v if seed == 0 else f"{v}_seed{seed}"
             sample_grid(render, mc, out / f"samples_{tag}.png")
             turntable(render, out / f"turntable_{tag}.gif")
-    learning_curves(workdirs, [v for v in records if not v.startswith("ref_")], out / "curves.png")
+    # The curves come from the work dirs' logs, which the records do not carry: a figure drawn from only
+    # some of the recorded runs would silently replace one drawn from all of them, so it is kept instead.
+    missing = [f"{v} seed {r['seed']}" for v, recs in records.items() if not v.startswith("ref_")
+               for r in recs if isinstance(r.get("seed"), int)
+               and not (workdirs / v / f"seed{r['seed']}" / "metrics.jsonl").is_file()]
+    if missing and (out / "curves.png").is_file():
+        print(f"curves.png kept: {len(missing)} recorded runs have no training log under {workdirs} "
+              f"({', '.join(missing[:4])}{', ...' if len(missing) > 4 else ''})", flush=True)
+    else:
+        learning_curves(workdirs, [v for v in records if not v.startswith("ref_")], out / "curves.png")
 
 
 def run_variant(name, seed, data, workdir, record, steps, progress, regressor, out, overrides=None,
