@@ -502,17 +502,19 @@ def paired_claims(records: dict) -> tuple[list, list[dict]]:
 def per_seed_control(records: dict) -> list[dict]:
     """For each camera-conditioned run and seed: does this one run obey its camera? Its azimuth error
     mod 180° against its own shuffled-command chance level over the objects (one seed: a bootstrap over
-    the objects alone). Shows what the pooled findings average away: which seeds learned control."""
+    the objects alone). Shows what the pooled findings average away: which seeds learned control.
+    The unconditional runs, read under their own fit, are the measure's negative control: with no
+    camera input they cannot follow one, so their verdict must come out not separated."""
     from nvs_jax import results
 
     out = []
     for v in LABEL:
-        if v.startswith("ref_") or v.endswith("_uncond") or v not in records:
+        if v.startswith("ref_") or v not in records:
             continue
         for r in sorted(records[v], key=lambda r: r.get("seed", 0)):
             per = r["per_example_values"]
             ma, mc = (AZ, AZ_CHANCE) if AZ in per else (FOLDED[AZ], FOLDED[AZ_CHANCE])
-            if ma not in per:
+            if ma not in per or (v.endswith("_uncond") and ma != AZ):
                 continue
             f = results.finding(f"{v} seed {r.get('seed')} obeys its camera", per[ma], per[mc], direction="min")
             out.append({"model": v, "seed": r.get("seed"), "metric": ma, "error": float(np.nanmean(per[ma])),
@@ -567,7 +569,8 @@ def write_report(out: Path, rows, found, args, seeds_found=(), unpaired=()) -> N
                "|---|---|---|---|---|---|---|"]
         for f in seeds_found:
             fit = "own mod-180" if f["metric"] == AZ else "folded"
-            fl.append(f"| {LABEL[f['model']]} | {f['seed']} | {fit} | {f['error']:.1f} | {f['chance']:.1f} | "
+            name = LABEL[f["model"]] + (" (no camera input: the negative control)" if f["model"].endswith("_uncond") else "")
+            fl.append(f"| {name} | {f['seed']} | {fit} | {f['error']:.1f} | {f['chance']:.1f} | "
                       f"{f['mean']:+.1f} [{f['lo']:+.1f}, {f['hi']:+.1f}] | **{f['verdict']}** |")
     _write(out / "findings.md", "\n".join(fl) + "\n")
     _write(out / "findings.json", json.dumps(found, indent=1))
