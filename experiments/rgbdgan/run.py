@@ -97,7 +97,7 @@ for gen in ("pggan", "stylegan", "deepvoxels"):
     CLAIMS += [(f"the 3D loss improves camera control ({gen})", a, m, b, m, METRICS[m])
                for m in (AZ, "cons_gap", "pose_rec_err")]
 for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
-          "rgbdgan_deepvoxels_no3d"):
+          "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion"):
     CLAIMS.append((f"{v[8:]} obeys its camera (beats its own chance level)", v, AZ, v, AZ_CHANCE, "min"))
 CLAIMS += [
     ("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "valid_fwd", "rgbdgan_stylegan_no_floor",
