@@ -10,12 +10,16 @@ put side by side from the files alone.
 A **seed table** aggregates records of several seeds of one model: the mean over seeds of each
 seed's mean over examples, the standard deviation across seeds, and each seed's value.
 
-A **finding** "A beats B on metric m" is judged by `bootstrap_difference`: a two-level paired
-bootstrap that resamples the examples (the same draw for both models: the examples are paired) and,
-independently for each model, its seeds, and reports the percentile interval of the mean difference.
-With one seed it is the usual paired bootstrap over examples. A finding is *held* when the interval
-excludes zero in the claimed direction; *reversed* when it excludes zero the other way; otherwise
-*not separated*.
+A **finding** "A beats B on metric m" is judged by `compare`: the difference of the two rows' means
+over the same examples, paired where the data pair (the same examples for both rows; seed by seed when
+seed s of both rows shares data and batch order), with clusters of examples that are not independent
+(the pairs of one room, blocks of views along a spiral: `blocks`) counted as one, fixed groups (the
+objects of a pooled table) as strata, and the seed variance estimated without the (S − 1) / S
+understatement of a bootstrap over S seeds; a t interval on conservative degrees of freedom.
+"A beats its own chance level" is a sign-flip permutation test on the paired readings
+(`chance_test`). A finding is *held* when it is separated from zero in the claimed direction
+(`verdict`); *reversed* when it is separated the other way; otherwise *not separated*. A table states
+how many claims it makes and gives each its Holm-adjusted p-value (`adjust`).
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import numpy as np
 from nvs_jax.data.dataset import atomic_write_bytes
 
 __all__ = ["parse_names", "parse_seeds", "metric_stats", "machine_info", "write_record", "read_record", "read_per_example", "seed_table",
-           "bootstrap_difference", "finding", "stack_seeds"]
+           "blocks", "compare", "chance_test", "verdict", "holm", "finding", "adjust", "stack_seeds"]
 
 
 def parse_names(text: str, known, flag: str) -> list[str]:
@@ -220,74 +224,239 @@ def seed_table(per_seed: Sequence[Mapping[str, np.ndarray]], metrics: Sequence[s
     return table
 
 
-def bootstrap_difference(a, b, *, num_samples: int = 10000, confidence: float = 0.95, seed: int = 0) -> dict:
-    """Two-level paired bootstrap of ``mean(a) − mean(b)``.
+# ---------------------------------------------------------------------------------------------------
+# Inference: one scheme for every claim of every table.
 
-    a: ``[S_a, N]`` (seeds × examples) of model A, b: ``[S_b, N]`` of model B on the same N examples
-    (a 1-D array is one seed). An example is kept when every seed of both models scored it finitely.
-    Each replicate draws N examples with replacement (shared by A and B), S_a seeds of A and S_b seeds
-    of B with replacement (independently), and takes the difference of the two means over the drawn
-    cells. Returns ``{"mean", "lo", "hi", "n", "seeds_a", "seeds_b"}`` (the point estimate is the
-    difference of the full means).
-    """
+
+def blocks(index, length: int, *, path_size: int | None = None) -> np.ndarray:
+    """Cluster labels of examples along a path (views of a spiral, frames of an orbit): consecutive
+    runs of ``length`` positions form one cluster. ``index`` [N] are the positions; with ``path_size``,
+    position ``index % path_size`` along path ``index // path_size`` (pooled records renumber each
+    path's examples by a multiple of the path size), and blocks never straddle two paths."""
+    if length < 1:
+        raise ValueError(f"length must be >= 1, got {length}")
+    index = np.asarray(index, np.int64)
+    if path_size is None:
+        return index // length
+    return (index // path_size) * (path_size // length + 1) + (index % path_size) // length
+
+
+def _cells(x, clusters, weights):
+    """``x`` [S, N] -> [S, C]: each seed's mean over each cluster's examples (``clusters`` [N] codes)."""
+    sums = np.zeros((x.shape[0], weights.size))
+    np.add.at(sums.T, clusters, x.T)
+    return sums / np.bincount(clusters, minlength=weights.size)
+
+
+def _cluster_variance(m, weights, strata):
+    """Variance of ``Σ_c w_c m_c`` from independent clusters within strata (each stratum's clusters
+    about that stratum's weighted mean, with the C_h / (C_h − 1) small-sample factor), and its degrees
+    of freedom (clusters less strata)."""
+    v = 0.0
+    for h in np.unique(strata):
+        sel = strata == h
+        c = int(sel.sum())
+        if c < 2:
+            raise ValueError("every stratum needs at least two clusters to estimate the example variance")
+        w, x = weights[sel], m[sel]
+        e = w * (x - (w * x).sum() / w.sum())
+        v += c / (c - 1) * float((e ** 2).sum())
+    return v, int(weights.size - np.unique(strata).size)
+
+
+def _seed_variance(r):
+    """Variance of the mean of S independent seed values ``r`` (ddof 1, so not understated for small
+    S), and its degrees of freedom; (0, 0) for one seed."""
+    s = r.size
+    return (float(np.var(r, ddof=1)) / s, s - 1) if s > 1 else (0.0, 0)
+
+
+def _t_interval(theta, parts, confidence):
+    """θ ± t·√V with V the sum of independent variance terms ``parts`` [(v, df)], and the two-sided
+    p-value of θ = 0. The degrees of freedom are those of the least-determined term that carries at
+    least a quarter of V: Hsu's conservative choice for a sum of variances, over the terms that matter.
+    Welch–Satterthwaite's df is liberal when a term has two (three seeds): on tables like DeepVoxels'
+    it separated 6.4 % of zero effects at 95 %, this rule 2.6 % (`tests/test_results.py`)."""
+    from scipy import stats
+
+    v = sum(p for p, _ in parts)
+    terms = [(p, d) for p, d in parts if p > 0 and d > 0]
+    if v <= 0 or not terms:
+        exact = 0.0 if theta != 0 else 1.0
+        return theta, theta, 0.0, float("inf"), exact
+    df = float(min(d for p, d in terms if p >= 0.25 * v))
+    se = float(np.sqrt(v))
+    q = float(stats.t.ppf(0.5 + confidence / 2, df))
+    p = float(2 * stats.t.sf(abs(theta) / se, df))
+    return theta - q * se, theta + q * se, se, df, p
+
+
+def _prepare(a, b, clusters, strata):
     a = np.atleast_2d(np.asarray(a, np.float64))
     b = np.atleast_2d(np.asarray(b, np.float64))
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
         raise ValueError(f"a and b must be [seeds, N] over the same N examples, got {a.shape} and {b.shape}")
+    n = a.shape[1]
+    clusters = np.arange(n) if clusters is None else np.asarray(clusters)
+    strata = np.zeros(n, np.int64) if strata is None else np.asarray(strata)
+    if clusters.shape != (n,) or strata.shape != (n,):
+        raise ValueError(f"clusters and strata must be [N] = [{n}], got {clusters.shape} and {strata.shape}")
+    keep = np.isfinite(a).all(0) & np.isfinite(b).all(0)
+    a, b, clusters, strata = a[:, keep], b[:, keep], clusters[keep], strata[keep]
+    # a cluster belongs to one stratum: code clusters within strata
+    _, codes = np.unique(np.stack([strata, clusters]), axis=1, return_inverse=True)
+    codes = codes.reshape(-1)
+    weights = np.bincount(codes).astype(np.float64) / max(codes.size, 1)
+    cstrata = np.zeros(weights.size, strata.dtype)
+    cstrata[codes] = strata
+    return a, b, codes, weights, cstrata
+
+
+def compare(a, b, *, clusters=None, strata=None, paired_seeds: bool | None = None,
+            confidence: float = 0.95) -> dict:
+    """The difference ``mean(a) − mean(b)`` of two rows on the same examples, with its interval.
+
+    a: ``[S_a, N]`` (seeds × examples), b: ``[S_b, N]`` on the same N examples (a 1-D array is one seed;
+    a non-learned row is one seed and has no seed variance). clusters: ``[N]`` labels of examples that
+    are not independent (the pairs of one room, a block of views along a spiral: `blocks`); default
+    every example its own. strata: ``[N]`` labels of fixed groups (the objects of a pooled table):
+    clusters are independent within a stratum and the strata are not sampled. paired_seeds: seed s of
+    A and seed s of B share their data and batch order (default: when both rows have the same S > 1),
+    so the difference is taken seed by seed.
+
+    The estimate is the mean over seeds of each seed's mean over the kept examples (an example is kept
+    when every seed of both rows scored it finitely). Its variance is the sum of two terms, each from
+    the data: the seed term, the variance of the per-seed values (of the paired differences, or of each
+    row's seed means) divided by S with ddof 1 — the unbiased estimate that a bootstrap over S seeds
+    understates by (S − 1) / S —, and the example term, the variance between the clusters of the
+    seed-averaged difference within strata. Counting the seed × example noise in both terms makes it
+    conservative by that noise over S·N. The interval is t-based (`_t_interval` for its degrees of
+    freedom): with three seeds the seed term has two, and a normal or percentile interval would cover
+    81 % where it claims 95 % (`tests/test_results.py` calibrates this on simulated tables).
+
+    Returns ``{"mean", "lo", "hi", "se", "df", "p", "n", "clusters", "seeds_a", "seeds_b",
+    "paired_seeds"}`` (``p``: two-sided, of a zero difference).
+    """
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    keep = np.isfinite(a).all(0) & np.isfinite(b).all(0)
-    a, b = a[:, keep], b[:, keep]
-    n = a.shape[1]
-    base = {"n": int(n), "seeds_a": int(a.shape[0]), "seeds_b": int(b.shape[0])}
-    if n == 0:
-        return {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), **base}
-    rng = np.random.default_rng(seed)
-    diffs = np.empty(num_samples)
-    chunk = max(1, min(num_samples, 2_000_000 // max(n, 1)))
-    for start in range(0, num_samples, chunk):
-        k = min(chunk, num_samples - start)
-        ex = rng.integers(0, n, (k, n))
-        sa = rng.integers(0, a.shape[0], (k, a.shape[0]))
-        sb = rng.integers(0, b.shape[0], (k, b.shape[0]))
-        # mean over drawn seeds of the per-seed example mean over the drawn examples
-        ma = np.stack([a[sa[:, j][:, None], ex].mean(1) for j in range(a.shape[0])], 1).mean(1)
-        mb = np.stack([b[sb[:, j][:, None], ex].mean(1) for j in range(b.shape[0])], 1).mean(1)
-        diffs[start:start + k] = ma - mb
-    tail = 100 * (1 - confidence) / 2
-    return {"mean": float(a.mean() - b.mean()), "lo": float(np.percentile(diffs, tail)),
-            "hi": float(np.percentile(diffs, 100 - tail)), **base}
+    a, b, codes, w, cstrata = _prepare(a, b, clusters, strata)
+    sa, sb = a.shape[0], b.shape[0]
+    if paired_seeds is None:
+        paired_seeds = sa == sb and sa > 1
+    if paired_seeds and sa != sb:
+        raise ValueError(f"paired seeds need as many seeds in both rows, got {sa} and {sb}")
+    base = {"n": int(codes.size), "clusters": int(w.size), "seeds_a": sa, "seeds_b": sb,
+            "paired_seeds": bool(paired_seeds)}
+    if codes.size == 0:
+        nan = float("nan")
+        return {"mean": nan, "lo": nan, "hi": nan, "se": nan, "df": nan, "p": nan, **base}
+    ca, cb = _cells(a, codes, w), _cells(b, codes, w)
+    theta = float((ca.mean(0) - cb.mean(0)) @ w)
+    if paired_seeds:
+        parts = [_seed_variance((ca - cb) @ w)]
+    else:
+        parts = [_seed_variance(ca @ w), _seed_variance(cb @ w)]
+    parts.append(_cluster_variance(ca.mean(0) - cb.mean(0), w, cstrata))
+    lo, hi, se, df, p = _t_interval(theta, parts, confidence)
+    return {"mean": theta, "lo": float(lo), "hi": float(hi), "se": se, "df": df, "p": p, **base}
 
 
-def finding(claim: str, a, b, *, direction: str = "max", **kw) -> dict:
-    """Judge the claim "A is better than B": ``direction`` "max" (higher is better) or "min".
+def chance_test(a, chance, *, clusters=None, strata=None, confidence: float = 0.95, permutations: int = 20000,
+                seed: int = 0) -> dict:
+    """Does a row beat its own chance level? ``a`` [S, N] and ``chance`` [S, N] are two readings of the
+    same runs on the same examples (the error against the commanded cameras and against shuffled
+    ones), so seeds and examples pair.
 
-    Returns `bootstrap_difference`'s fields plus ``claim`` and ``verdict``: ``"held"`` when the interval
-    excludes zero on the better side, ``"reversed"`` when it excludes zero on the other, else
-    ``"not separated"``.
+    The null hypothesis is that the runs ignore their input: then each cluster's seed-averaged
+    difference is as likely to have either sign, and the p-value is that of the observed mean among
+    the means under every sign flip of the clusters (within strata nothing changes: the flip is per
+    cluster) — exact by enumeration up to 16 clusters, else ``permutations`` Monte-Carlo flips
+    (p = (1 + #{|T*| ≥ |T|}) / (1 + permutations)). The test conditions on the trained runs (seed
+    variance does not enter: under the null every run ignores its input), and so does the interval,
+    a t interval over the clusters. Returns `compare`'s fields with ``p`` from the permutation test and
+    ``test``: ``"exact sign flip"`` or ``"Monte-Carlo sign flip"``.
     """
+    a, c, codes, w, cstrata = _prepare(a, chance, clusters, strata)
+    if a.shape[0] != c.shape[0]:
+        raise ValueError(f"a and chance must hold the same seeds, got {a.shape[0]} and {c.shape[0]}")
+    m = _cells(a, codes, w).mean(0) - _cells(c, codes, w).mean(0)
+    theta = float(m @ w)
+    lo, hi, se, df, _ = _t_interval(theta, [_cluster_variance(m, w, cstrata)], confidence)
+    k = w.size
+    x = w * m
+    if k <= 16:
+        signs = 1 - 2 * ((np.arange(2 ** k)[:, None] >> np.arange(k)) & 1)
+        t = signs @ x
+        p = float(np.mean(np.abs(t) >= abs(theta) - 1e-12))
+        test = "exact sign flip"
+    else:
+        rng = np.random.default_rng(seed)
+        t = np.concatenate([rng.choice((-1.0, 1.0), (min(5000, permutations - i), k)) @ x
+                            for i in range(0, permutations, 5000)])
+        p = float((1 + np.sum(np.abs(t) >= abs(theta) - 1e-12)) / (1 + permutations))
+        test = "Monte-Carlo sign flip"
+    return {"mean": theta, "lo": float(lo), "hi": float(hi), "se": se, "df": df, "p": p, "n": int(codes.size),
+            "clusters": int(k), "seeds_a": int(a.shape[0]), "seeds_b": int(c.shape[0]), "paired_seeds": True,
+            "test": test}
+
+
+def verdict(result: Mapping, direction: str, *, alpha: float = 0.05) -> str:
+    """``"held"`` when the claim "A is better" (``direction`` "max": higher is better, or "min") is
+    separated from zero on its side — the interval excludes zero, or for a permutation test p < alpha
+    —, ``"reversed"`` when it is separated the other way, else ``"not separated"``."""
     if direction not in ("max", "min"):
         raise ValueError(f"direction must be 'max' or 'min', got {direction!r}")
-    r = bootstrap_difference(a, b, **kw)
-    sign = 1.0 if direction == "max" else -1.0
-    lo, hi = sorted((sign * r["lo"], sign * r["hi"]))
-    if not np.isfinite(lo):
-        verdict = "not separated"
-    elif lo > 0:
-        verdict = "held"
-    elif hi < 0:
-        verdict = "reversed"
+    mean = result["mean"]
+    if not np.isfinite(mean):
+        return "not separated"
+    if "test" in result:
+        separated = result["p"] < alpha
     else:
-        verdict = "not separated"
-    return {"claim": claim, "direction": direction, **r, "verdict": verdict}
+        separated = result["lo"] > 0 or result["hi"] < 0
+    if not separated:
+        return "not separated"
+    return "held" if (mean > 0) == (direction == "max") else "reversed"
 
 
-def claim_findings(claims, per_seed: Mapping[str, Sequence[Mapping[str, np.ndarray]]], **kw) -> list[dict]:
+def holm(pvalues) -> np.ndarray:
+    """Holm's step-down adjustment of K p-values (the family: every claim of one table): the i-th
+    smallest becomes max_{j ≤ i} min(1, (K − j + 1) p_(j)). NaN stays NaN and does not count."""
+    p = np.asarray(pvalues, np.float64)
+    out = np.full(p.shape, np.nan)
+    ok = np.flatnonzero(np.isfinite(p))
+    order = ok[np.argsort(p[ok], kind="stable")]
+    k = order.size
+    adj = np.minimum(1.0, (k - np.arange(k)) * p[order])
+    out[order] = np.maximum.accumulate(adj) if k else adj
+    return out
+
+
+def finding(claim: str, a, b, *, direction: str = "max", chance: bool = False, **kw) -> dict:
+    """Judge "A is better than B" (``direction`` "max" or "min"): `compare`, or with ``chance`` `chance_test`
+    (B is A's own chance reading), plus ``claim``, ``direction`` and ``verdict`` (`verdict`)."""
+    if direction not in ("max", "min"):
+        raise ValueError(f"direction must be 'max' or 'min', got {direction!r}")
+    r = chance_test(a, b, **kw) if chance else compare(a, b, **kw)
+    return {"claim": claim, "direction": direction, **r, "verdict": verdict(r, direction)}
+
+
+def adjust(findings: Sequence[dict], *, alpha: float = 0.05) -> list[dict]:
+    """The findings of one table with ``p_holm`` (`holm` over all of them) and ``holm_verdict``: the
+    verdict when ``p_holm`` < alpha, else "not separated"."""
+    adj = holm([f["p"] for f in findings])
+    return [{**f, "p_holm": float(q), "holm_verdict": f["verdict"] if np.isfinite(q) and q < alpha
+             else "not separated"} for f, q in zip(findings, adj)]
+
+
+def claim_findings(claims, per_seed: Mapping[str, Sequence[Mapping[str, np.ndarray]]], *, clusters=None,
+                   strata=None, **kw) -> list[dict]:
     """`finding` for each claim ``(claim, a, metric_a, b, metric_b, direction)`` — "A's metric_a is better
     than B's metric_b" — over ``per_seed`` (name -> one per-example mapping per seed, `read_record`'s
-    ``"per_example_values"``). A claim whose model or metric is missing, or whose seeds scored other
-    examples, is left out. Each finding carries ``a``, ``b``, ``metric_a``, ``metric_b`` (and ``metric``
-    when the two are the same)."""
+    ``"per_example_values"``). A claim of a row against itself on another metric (its chance reading) is
+    a `chance_test`. clusters, strata: functions of the examples' dataset indices [N] -> labels [N]
+    (`compare`). A claim whose row or metric is missing, or whose seeds scored other examples, is left
+    out. Each finding carries ``a``, ``b``, ``metric_a``, ``metric_b`` (and ``metric`` when the two are
+    the same)."""
     found = []
     for claim, a, ma, b, mb, direction in claims:
         if a not in per_seed or b not in per_seed:
@@ -296,6 +465,11 @@ def claim_findings(claims, per_seed: Mapping[str, Sequence[Mapping[str, np.ndarr
             va, vb = stack_seeds(per_seed[a], ma), stack_seeds(per_seed[b], mb)
         except (KeyError, ValueError):
             continue
+        index = np.sort(np.asarray(per_seed[a][0]["index"]))
+        if a != b and not np.array_equal(index, np.sort(np.asarray(per_seed[b][0]["index"]))):
+            continue
+        extra = {"clusters": None if clusters is None else clusters(index),
+                 "strata": None if strata is None else strata(index)}
         names = {"a": a, "b": b, "metric_a": ma, "metric_b": mb} | ({"metric": ma} if ma == mb else {})
-        found.append(names | finding(claim, va, vb, direction=direction, **kw))
+        found.append(names | finding(claim, va, vb, direction=direction, chance=a == b and ma != mb, **extra, **kw))
     return found
