@@ -1,0 +1,137 @@
+"""The experiment harness (nvs_jax.experiment) on the toy model: run, resume, lanes and report in seconds."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import toy_model
+from nvs_jax import experiment as ex
+from nvs_jax import results
+
+HERE = Path(__file__).resolve().parent
+
+
+def load(split):
+    return toy_model.frames(10, seed={"train": 0, "val": 1, "test": 2}[split], split=split)
+
+
+def measure(scored, task, train_ds):
+    """Per test image: the distance between its mean colour and the predicted colour."""
+    colour = np.asarray(scored.state.params["w_ema"])
+    err = np.abs(scored.dataset.images.mean(axis=(1, 2)) - colour).sum(-1)
+    pred = np.broadcast_to(colour, scored.dataset.images[:4].shape)
+    return ex.Measured({"index": np.arange(len(err)), "colour_err": err}, {"colour_err": "min"},
+                       samples={"target": scored.dataset.images[:4], "prediction": pred})
+
+
+def grey(task, split):
+    ds = task.dataset(split)
+    err = np.abs(ds.images.mean(axis=(1, 2)) - 0.5).sum(-1)
+    return ex.Measured({"index": np.arange(len(err)), "colour_err": err}, {"colour_err": "min"})
+
+
+def toy_experiment(**kw):
+    base = dict(
+        name="toy", title="Toy", steps=2, seeds=(0, 1),
+        rows=(ex.Row("fast", "toy", "lr 0.05", {"lr": 0.05}, preset="smoke", paper={"colour_err": 0.1}, main=True),
+              ex.Row("slow", "toy", "lr 0.001", {"lr": 0.001, "warmup": 1.0}, preset="smoke")),
+        references=(ex.Reference("ref_grey", "grey", grey),),
+        claims=(ex.Claim("fast beats slow", "fast", "slow", ("colour_err",)),
+                ex.Claim("fast beats grey", "fast", "ref_grey", ("colour_err",))),
+        tasks=(ex.Task("toy", load=load),), columns=(ex.Column("colour_err", "colour error", 3),),
+        clusters=lambda index: index // 2, curve=("loss", "loss/fit"), measure=measure)
+    return ex.Experiment(**(base | kw))
+
+
+def _mtimes(out):
+    return {p: p.stat().st_mtime_ns for p in sorted(Path(out).glob("runs/**/metrics.json"))}
+
+
+def test_run_records_each_row_and_seed_resumes_and_reports(tmp_path):
+    e = toy_experiment()
+    out, work = tmp_path / "results", tmp_path / "work"
+    written = ex.run(e, out=out, workdirs=work)
+    assert len(written) == 4
+    for row in ("fast", "slow"):
+        for s in (0, 1):
+            rec = results.read_record(out / "runs" / row / f"seed{s}")
+            assert rec["step"] == 2 and rec["seed"] == s and rec["split"] == "test" and rec["registry_model"] == "toy"
+            assert (out / "runs" / row / f"seed{s}" / "curve.csv").is_file()
+        assert (out / "runs" / row / "seed0" / "samples.npz").is_file()  # the first seed's samples only
+        assert not (out / "runs" / row / "seed1" / "samples.npz").exists()
+    assert json.loads((out / "runs/slow/seed0/metrics.json").read_text())["overrides"] == {"lr": 0.001, "warmup": 1.0}
+    assert (out / "runs/ref_grey/seed0/metrics.json").is_file()
+    before = _mtimes(out)
+    assert ex.run(e, out=out, workdirs=work) == [] and _mtimes(out) == before  # nothing recorded is retrained
+    kept = (out / "runs/slow/seed1/per_example.csv").read_text()
+    for f in (out / "runs/slow/seed1").iterdir():
+        f.unlink()
+    again = ex.run(e, out=out, workdirs=work)
+    assert [r["model"] for r in again] == ["slow"] and again[0]["seed"] == 1  # only the missing one
+    assert (out / "runs/slow/seed1/per_example.csv").read_text() == kept  # resumed from its work dir: the same
+
+    rep = ex.report(e, out=out)
+    rows = {r["row"]: r for r in rep["tables"]["toy"]}
+    fast = [results.read_record(out / "runs/fast" / f"seed{s}")["metrics"]["colour_err"]["mean"] for s in (0, 1)]
+    assert rows["fast"]["metrics"]["colour_err"]["seeds"] == pytest.approx(fast)
+    assert rows["fast"]["metrics"]["colour_err"]["mean"] == pytest.approx(np.mean(fast))
+    md = (out / "results.md").read_text()
+    best = min(rows, key=lambda k: rows[k]["metrics"]["colour_err"]["mean"])
+    assert f"| {e.labels[best]} | " in md and "**" in md.split(f"| {e.labels[best]} |")[1].splitlines()[0]
+    assert "colour error 0.1" in md  # the paper's number beside ours
+    found = json.loads((out / "findings.json").read_text())
+    assert [f["claim"] for f in found] == ["fast beats slow", "fast beats grey"]
+    assert all("p_holm" in f and f["clusters"] == 5 for f in found)  # index // 2 over 10 test images
+    direct = results.compare(results.stack_seeds([results.read_record(out / "runs/fast" / f"seed{s}")["per_example_values"]
+                                                  for s in (0, 1)], "colour_err"),
+                             results.stack_seeds([results.read_record(out / "runs/slow" / f"seed{s}")["per_example_values"]
+                                                  for s in (0, 1)], "colour_err"), clusters=np.arange(10) // 2)
+    assert found[0]["lo"] == pytest.approx(direct["lo"]) and found[0]["hi"] == pytest.approx(direct["hi"])
+    assert "2 claims" in (out / "findings.md").read_text()
+    assert (out / "grid.png").is_file() and (out / "curves.png").is_file()
+
+
+def test_report_needs_the_records_alone_and_keeps_figures_it_cannot_draw(tmp_path):
+    e = toy_experiment(seeds=(0,))
+    out = tmp_path / "results"
+    ex.run(e, out=out, workdirs=tmp_path / "work", rows=["fast"])
+    for f in out.glob("runs/**/samples.npz"):
+        f.unlink()
+    (out / "grid.png").write_bytes(b"an earlier figure")
+    rep = ex.report(e, out=out)  # no work dir is read: delete them
+    assert (out / "grid.png").read_bytes() == b"an earlier figure"
+    assert [r["row"] for r in rep["tables"]["toy"]] == ["fast", "ref_grey"]
+    assert [f["claim"] for f in rep["findings"]] == ["fast beats grey"]  # the slow row has no record
+
+
+def test_experiment_rejects_bad_specs():
+    with pytest.raises(ValueError, match="names 'nothing'"):
+        toy_experiment(claims=(ex.Claim("x", "fast", "nothing", ("colour_err",)),))
+    with pytest.raises(ValueError, match="unique"):
+        toy_experiment(references=(ex.Reference("fast", "again"),))
+    with pytest.raises(ValueError, match="chance claim"):
+        toy_experiment(claims=(ex.Claim("x", "fast", "slow", ("colour_err",), chance={"colour_err": "c"}),))
+
+
+def test_two_lanes_split_the_jobs_and_pin_one_core_each(tmp_path):
+    spec = tmp_path / "experiment.py"
+    spec.write_text(f"import sys\nsys.path.insert(0, {str(HERE)!r})\n"
+                    "from test_experiment import toy_experiment\nfrom nvs_jax import experiment\n"
+                    "EXPERIMENT = toy_experiment(seeds=(0,))\n"
+                    "if __name__ == '__main__':\n    sys.exit(experiment.main(EXPERIMENT, spec_path=__file__))\n")
+    out, work = tmp_path / "results", tmp_path / "work"
+    e = ex.load(spec)
+    ex.run(e, out=out, workdirs=work, lanes=2, spec_path=str(spec))
+    logs = [(work / f"lane{i}.log").read_text() for i in range(2)]
+    assert all("== " in log for log in logs)
+    trained = [{line.split("== ")[1] for line in log.splitlines() if line.startswith("== ")} for log in logs]
+    assert trained[0].isdisjoint(trained[1]) and len(trained[0] | trained[1]) == 2
+    for rec in out.glob("runs/*/seed*/metrics.json"):
+        if "ref_" not in str(rec):
+            assert json.loads(rec.read_text())["machine"]["usable_cpus"] == 1  # pinned
+    with pytest.raises(FileNotFoundError, match="no experiment file"):
+        ex.load(tmp_path / "missing.py")
