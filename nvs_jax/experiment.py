@@ -445,8 +445,7 @@ def groups(experiment: Experiment, records: dict) -> list[tuple[str, dict, dict]
         out.append(("all", per, recs))
     for t in experiment.tasks:
         recs = {row: records[(t.name, row)] for row in experiment.labels if (t.name, row) in records}
-        out.append((t.name if len(experiment.tasks) > 1 else experiment.name,
-                    {row: [r["per_example_values"] for r in rs] for row, rs in recs.items()}, recs))
+        out.append((t.name, {row: [r["per_example_values"] for r in rs] for row, rs in recs.items()}, recs))
     return out
 
 
@@ -503,8 +502,10 @@ def table_markdown(experiment: Experiment, rows: list[dict], directions: Mapping
                 and r["metrics"][c.metric]["mean"] is not None and np.isfinite(r["metrics"][c.metric]["mean"])]
         if vals and c.metric in directions:
             best[c.metric] = round(max(vals) if directions[c.metric] == "max" else min(vals), c.digits)
-    has_paper = any(r["paper"] for r in rows)
-    head = ["row", "seeds"] + [c.header for c in cols] + ["step time", "train time"] + (["paper"] if has_paper else [])
+    on_paper = [c for c in cols if any(c.metric in r["paper"] for r in rows)]
+    has_paper = bool(on_paper)
+    head = (["row", "seeds"] + [c.header for c in cols] + ["step time", "train time"] +
+            ([f"paper: {' / '.join(c.header for c in on_paper)}"] if has_paper else []))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = []
@@ -522,8 +523,8 @@ def table_markdown(experiment: Experiment, rows: list[dict], directions: Mapping
         tt = "—" if r["train_time_s"] is None else f"{r['train_time_s'] / 60:.1f} min"
         cells += [step, tt]
         if has_paper:
-            cells.append(" / ".join(f"{c.header} {r['paper'][c.metric]:g}" for c in cols if c.metric in r["paper"])
-                         or "—")
+            cells.append(" / ".join(f"{r['paper'][c.metric]:g}" if c.metric in r["paper"] else "—" for c in on_paper)
+                         if r["paper"] else "—")
         lines.append(f"| {r['label']} | {r['seeds'] if r['learned'] else '—'} | " + " | ".join(cells) + " |")
     return lines
 

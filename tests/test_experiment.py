@@ -82,7 +82,7 @@ def test_run_records_each_row_and_seed_resumes_and_reports(tmp_path):
     md = (out / "results.md").read_text()
     best = min(rows, key=lambda k: rows[k]["metrics"]["colour_err"]["mean"])
     assert f"| {e.labels[best]} | " in md and "**" in md.split(f"| {e.labels[best]} |")[1].splitlines()[0]
-    assert "colour error 0.1" in md  # the paper's number beside ours
+    assert "paper: colour error" in md and "| 0.1 |" in md  # the paper's number beside ours
     found = json.loads((out / "findings.json").read_text())
     assert [f["claim"] for f in found] == ["fast beats slow", "fast beats grey"]
     assert all("p_holm" in f and f["clusters"] == 5 for f in found)  # index // 2 over 10 test images
