@@ -257,15 +257,14 @@ def train_row(experiment: Experiment, task: Task, row: Row, seed: int, *, out, w
     overrides = {"tensorboard": "false", **_strings(row.overrides), "steps": str(steps), "seed": str(seed),
                  "progress": str(progress).lower()}
     train_cfg, model_cfg = train.resolve_config(spec, row.preset, overrides)
-    train_ds = task.dataset("train", train_cfg.image_size)
-    if row.prepare is not None:
-        train_ds = row.prepare(train_ds)
+    clean_ds = task.dataset("train", train_cfg.image_size)
+    train_ds = row.prepare(clean_ds) if row.prepare is not None else clean_ds
     val_ds = task.dataset("val", train_cfg.image_size)
     workdir = Path(workdir)
     t0 = time.perf_counter()
     extra: dict = {}
     if row.train is not None:
-        fitted, train_ds, extra = row.train(spec, train_ds, workdir, train_cfg, model_cfg, val_ds)
+        fitted, train_ds, extra = row.train(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clean_ds)
     else:
         fitted = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset=row.preset,
                            data_path=task.path)
@@ -544,7 +543,7 @@ def findings(experiment: Experiment, per: dict, recs: dict, group: str, *, per_t
     """Every claim on every metric over one table's rows (`nvs_jax.results.claim_findings`), with the
     experiment's clusters and strata; chance claims per seed too where asked."""
     directions = _directions(recs)
-    kw = {"clusters": experiment.clusters, "strata": experiment.strata}
+    kw = {"clusters": experiment.clusters, "strata": experiment.strata, "learned": {r.name for r in experiment.rows}}
     out = []
     for c in experiment.claims:
         if per_task_only and not c.per_task:

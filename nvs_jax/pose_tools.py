@@ -29,7 +29,8 @@ from nvs_jax import camera
 from nvs_jax.render import warp
 
 __all__ = ["rotate_about_z", "warp_residual", "PoseFit", "recover_azimuth", "rotation_matrix", "turn_camera",
-           "rotation_error_deg", "RotationFit", "refine_rotation"]
+           "rotation_error_deg", "RotationFit", "refine_rotation", "euler_rotation", "rotation_noise", "view_subset",
+           "refine_training_poses"]
 
 
 def rotate_about_z(c2w, delta):
@@ -212,3 +213,71 @@ def refine_rotation(render, params, image, c2w, *, border: int = 0, max_steps: i
         y, cost = y0, start
     v = jnp.zeros(3, jnp.float32).at[jnp.asarray(axes)].set(y)
     return RotationFit(np.asarray(turn_camera(c2w, v)), np.asarray(v), start, cost, int(sol.stats["num_steps"]))
+
+
+# --- DeepVoxels' pose-noise and view ablations: the training data a row sees, and its refinement
+
+
+def euler_rotation(angles) -> np.ndarray:
+    """[N, 3, 3] rotations R_z(a) R_y(b) R_x(c) of ``angles`` [N, 3] = (a, b, c) in radians."""
+    a, b, c = np.moveaxis(np.asarray(angles, np.float64), -1, 0)
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    one, zero = np.ones_like(a), np.zeros_like(a)
+    rz = np.stack([ca, -sa, zero, sa, ca, zero, zero, zero, one], -1).reshape(-1, 3, 3)
+    ry = np.stack([cb, zero, sb, zero, one, zero, -sb, zero, cb], -1).reshape(-1, 3, 3)
+    rx = np.stack([one, zero, zero, zero, cc, -sc, zero, sc, cc], -1).reshape(-1, 3, 3)
+    return rz @ ry @ rx
+
+
+def rotation_noise(ds, degrees: float, seed: int = 0):
+    """``ds`` with each camera rotated about its own centre by Euler angles uniform in ±``degrees``
+    (c2w[:3, :3] ← c2w[:3, :3] · R_noise; positions unchanged): DeepVoxels' pose-noise ablation. The
+    draw depends on ``seed`` and the number of views only, so every training seed sees the same poses."""
+    import dataclasses
+
+    if degrees <= 0:
+        return ds
+    rng = np.random.default_rng([seed, 7])
+    noise = euler_rotation(np.deg2rad(rng.uniform(-degrees, degrees, (len(ds.c2w), 3))))
+    c2w = np.asarray(ds.c2w, np.float64).copy()
+    c2w[:, :3, :3] = c2w[:, :3, :3] @ noise
+    return dataclasses.replace(ds, c2w=c2w.astype(np.float32), meta={**ds.meta, "rotation_noise_deg": degrees})
+
+
+def view_subset(ds, fraction: float):
+    """round(fraction · V) of the V training views of ``ds``, evenly spaced in the data's (random) view
+    order: DeepVoxels' number-of-views ablation."""
+    import dataclasses
+
+    if fraction >= 1.0:
+        return ds
+    v = len(ds.images)
+    idx = np.unique(np.round(np.linspace(0, v - 1, max(1, int(round(fraction * v))))).astype(np.int64))
+    return dataclasses.replace(ds, images=ds.images[idx], depths=None if ds.depths is None else ds.depths[idx],
+                               intrinsics=ds.intrinsics[idx], c2w=ds.c2w[idx], scene=ds.scene[idx],
+                               meta={**ds.meta, "views_kept": [int(i) for i in idx]})
+
+
+def refine_training_poses(render, params, ds, path, truth_c2w, *, axes=(0, 1, 2), border: int = 0):
+    """Each training view's rotation refined against a model's own render of it (`refine_rotation`:
+    ``render(params, c2w [4, 4]) -> [H, W, C]``), saved to ``path`` (``.npz``, atomic) and read back when
+    it exists, so that a resumed run refines once. Returns (``ds`` with the refined poses, the rotation
+    errors in degrees against ``truth_c2w`` [V, 4, 4] before and after)."""
+    import dataclasses
+    import io
+    from pathlib import Path
+
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    path = Path(path)
+    if path.is_file():
+        c2w = np.load(path)["c2w"]
+    else:
+        c2w = np.stack([refine_rotation(render, params, ds.images[i], ds.c2w[i], border=border, axes=axes).c2w
+                        for i in range(len(ds.images))]).astype(np.float32)
+        buf = io.BytesIO()
+        np.savez(buf, c2w=c2w)
+        atomic_write_bytes(path, buf.getvalue())
+    before = rotation_error_deg(ds.c2w, truth_c2w)
+    after = rotation_error_deg(c2w, truth_c2w)
+    return dataclasses.replace(ds, c2w=c2w, meta={**ds.meta, "poses_refined": True}), before, after

@@ -312,7 +312,7 @@ def _prepare(a, b, clusters, strata):
     return a, b, codes, weights, cstrata
 
 
-def compare(a, b, *, clusters=None, strata=None, paired_seeds: bool | None = None,
+def compare(a, b, *, clusters=None, strata=None, paired_seeds: bool | None = None, borrow_seeds: bool = False,
             confidence: float = 0.95) -> dict:
     """The difference ``mean(a) − mean(b)`` of two rows on the same examples, with its interval.
 
@@ -322,7 +322,9 @@ def compare(a, b, *, clusters=None, strata=None, paired_seeds: bool | None = Non
     every example its own. strata: ``[N]`` labels of fixed groups (the objects of a pooled table):
     clusters are independent within a stratum and the strata are not sampled. paired_seeds: seed s of
     A and seed s of B share their data and batch order (default: when both rows have the same S > 1),
-    so the difference is taken seed by seed.
+    so the difference is taken seed by seed. borrow_seeds: both rows are learned and one has a single
+    seed: its seed variance, unknown, is taken to be the other row's (the per-seed variance of that
+    row, counted once more) instead of zero.
 
     The estimate is the mean over seeds of each seed's mean over the kept examples (an example is kept
     when every seed of both rows scored it finitely). Its variance is the sum of two terms, each from
@@ -356,6 +358,9 @@ def compare(a, b, *, clusters=None, strata=None, paired_seeds: bool | None = Non
         parts = [_seed_variance((ca - cb) @ w)]
     else:
         parts = [_seed_variance(ca @ w), _seed_variance(cb @ w)]
+        if borrow_seeds and (sa == 1) != (sb == 1):
+            v, df = parts[0] if sa > 1 else parts[1]
+            parts.append((v * max(sa, sb), df))  # one seed of a row with the other's per-seed variance
     parts.append(_cluster_variance(ca.mean(0) - cb.mean(0), w, cstrata))
     lo, hi, se, df, p = _t_interval(theta, parts, confidence)
     return {"mean": theta, "lo": float(lo), "hi": float(hi), "se": se, "df": df, "p": p, **base}
@@ -449,12 +454,13 @@ def adjust(findings: Sequence[dict], *, alpha: float = 0.05) -> list[dict]:
 
 
 def claim_findings(claims, per_seed: Mapping[str, Sequence[Mapping[str, np.ndarray]]], *, clusters=None,
-                   strata=None, **kw) -> list[dict]:
+                   strata=None, learned=None, **kw) -> list[dict]:
     """`finding` for each claim ``(claim, a, metric_a, b, metric_b, direction)`` — "A's metric_a is better
     than B's metric_b" — over ``per_seed`` (name -> one per-example mapping per seed, `read_record`'s
     ``"per_example_values"``). A claim of a row against itself on another metric (its chance reading) is
     a `chance_test`. clusters, strata: functions of the examples' dataset indices [N] -> labels [N]
-    (`compare`). A claim whose row or metric is missing, or whose seeds scored other examples, is left
+    (`compare`); learned: the names of learned rows (a claim between two of them borrows the seed
+    variance for a row with one seed: `compare`). A claim whose row or metric is missing, or whose seeds scored other examples, is left
     out. Each finding carries ``a``, ``b``, ``metric_a``, ``metric_b`` (and ``metric`` when the two are
     the same)."""
     found = []
@@ -471,5 +477,8 @@ def claim_findings(claims, per_seed: Mapping[str, Sequence[Mapping[str, np.ndarr
         extra = {"clusters": None if clusters is None else clusters(index),
                  "strata": None if strata is None else strata(index)}
         names = {"a": a, "b": b, "metric_a": ma, "metric_b": mb} | ({"metric": ma} if ma == mb else {})
-        found.append(names | finding(claim, va, vb, direction=direction, chance=a == b and ma != mb, **extra, **kw))
+        chance = a == b and ma != mb
+        if not chance and learned is not None:
+            extra["borrow_seeds"] = a in learned and b in learned
+        found.append(names | finding(claim, va, vb, direction=direction, chance=chance, **extra, **kw))
     return found

@@ -133,6 +133,11 @@ def test_compare_exact_cases_and_against_a_naive_loop():
     ref = results.compare(a, b[0])
     theta, lo, hi, _ = _naive_compare(a, b[:1], np.arange(40), np.zeros(40, int), False)
     assert ref["lo"] == pytest.approx(lo) and ref["seeds_b"] == 1
+    # a learned row with one seed against three: its unknown seed variance is the other row's, not zero
+    one = results.compare(a[:1], b, paired_seeds=False)
+    borrowed = results.compare(a[:1], b, paired_seeds=False, borrow_seeds=True)
+    extra = np.var(b.mean(1), ddof=1)
+    assert borrowed["se"] ** 2 == pytest.approx(one["se"] ** 2 + extra) and borrowed["hi"] > one["hi"]
     with pytest.raises(ValueError, match="two clusters"):
         results.compare(a, b, clusters=strata, strata=strata)
     with pytest.raises(ValueError, match="paired seeds"):
