@@ -94,11 +94,13 @@ class Claim:
 
 @dataclasses.dataclass(frozen=True)
 class Column:
-    """A column of the table: ``metric`` from the records, its ``header`` and ``digits``."""
+    """A column of the table: ``metric`` from the records, its ``header`` and ``digits``; ``best``: bold the
+    best value (not for a chance level or a statistic without a better side)."""
 
     metric: str
     header: str
     digits: int = 2
+    best: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,6 +175,7 @@ class Experiment:
     out: str = "results"
     workdirs: str = "out/runs"
     samples: int = 4
+    step_digits: int = 3
 
     def __post_init__(self):
         names = [r.name for r in self.rows] + [r.name for r in self.references]
@@ -499,12 +502,14 @@ def table_markdown(experiment: Experiment, rows: list[dict], directions: Mapping
     for c in cols:
         vals = [r["metrics"][c.metric]["mean"] for r in rows if c.metric in r["metrics"]
                 and r["metrics"][c.metric]["mean"] is not None and np.isfinite(r["metrics"][c.metric]["mean"])]
-        if vals and c.metric in directions:
+        if vals and c.metric in directions and c.best:
             best[c.metric] = round(max(vals) if directions[c.metric] == "max" else min(vals), c.digits)
-    on_paper = [c for c in cols if any(c.metric in r["paper"] for r in rows)]
+    header = {c.metric: c.header for c in cols}
+    on_paper = list(dict.fromkeys(k for c in cols for r in rows if c.metric in r["paper"] for k in [c.metric]))
+    on_paper += list(dict.fromkeys(k for r in rows for k in r["paper"] if k not in header))
     has_paper = bool(on_paper)
     head = (["row", "seeds"] + [c.header for c in cols] + ["step time", "train time"] +
-            ([f"paper: {' / '.join(c.header for c in on_paper)}"] if has_paper else []))
+            ([f"paper: {' / '.join(header.get(k, k) for k in on_paper)}"] if has_paper else []))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = []
@@ -518,11 +523,11 @@ def table_markdown(experiment: Experiment, rows: list[dict], directions: Mapping
             if c.metric in best and t["mean"] is not None and round(t["mean"], c.digits) == best[c.metric]:
                 cell = f"**{cell}**"
             cells.append(cell + (f" ({k})" if r["learned"] and k < r["seeds"] else ""))
-        step = "—" if r["step_time_s"] is None else f"{r['step_time_s']:.3f} s"
+        step = "—" if r["step_time_s"] is None else f"{r['step_time_s']:.{experiment.step_digits}f} s"
         tt = "—" if r["train_time_s"] is None else f"{r['train_time_s'] / 60:.1f} min"
         cells += [step, tt]
         if has_paper:
-            cells.append(" / ".join(f"{r['paper'][c.metric]:g}" if c.metric in r["paper"] else "—" for c in on_paper)
+            cells.append(" / ".join(f"{r['paper'][k]:g}" if k in r["paper"] else "—" for k in on_paper)
                          if r["paper"] else "—")
         lines.append(f"| {r['label']} | {r['seeds'] if r['learned'] else '—'} | " + " | ".join(cells) + " |")
     return lines
@@ -551,14 +556,19 @@ def findings(experiment: Experiment, per: dict, recs: dict, group: str, *, per_t
         for m in c.metrics:
             mb = c.chance[m] if c.chance else m
             d = directions.get(m, "max")
-            found = results.claim_findings([(c.text, c.a, m, c.b, mb, d)], per, **kw)
+            rows, seeds = per, {name: [r.get("seed", i) for i, r in enumerate(recs[name])] for name in recs}
+            if c.chance and c.a in per:  # a run's two readings: over the seeds whose records carry both
+                keep = [i for i, x in enumerate(per[c.a]) if m in x and mb in x]
+                rows = {c.a: [per[c.a][i] for i in keep]}
+                seeds = {c.a: [seeds[c.a][i] for i in keep] if len(seeds[c.a]) == len(per[c.a]) else keep}
+            found = results.claim_findings([(c.text, c.a, m, c.b, mb, d)], rows, **kw)
             out += [f | {"group": group} for f in found]
-            if c.per_seed and c.a in per:
-                for s, (pa, rec) in enumerate(zip(per[c.a], recs[c.a])):
-                    one = {c.a: [pa]} if c.a == c.b else {c.a: [pa], c.b: [per[c.b][s]]}
-                    found = results.claim_findings([(f"{c.text}, seed {rec.get('seed', s)}", c.a, m, c.b, mb, d)],
-                                                   one, **kw)
-                    out += [f | {"group": group, "seed": rec.get("seed", s)} for f in found]
+            if c.per_seed and c.a in rows:
+                for i, pa in enumerate(rows[c.a]):
+                    one = {c.a: [pa]} if c.a == c.b else {c.a: [pa], c.b: [rows[c.b][i]]}
+                    label = seeds[c.a][i] if len(seeds.get(c.a, [])) == len(rows[c.a]) else i
+                    found = results.claim_findings([(f"{c.text}, seed {label}", c.a, m, c.b, mb, d)], one, **kw)
+                    out += [f | {"group": group, "seed": label} for f in found]
     return out
 
 

@@ -58,7 +58,8 @@ from nvs_jax.render import warp
 
 __all__ = ["PoseRegressor", "fit_pose_regressor", "predict_pose", "pose_accuracy", "shuffled_pose_accuracy",
            "consistency_at_delta", "consistency_forward_reversed", "generator_consistency", "foreground_mask",
-           "depth_percentiles", "background_nearer_rate", "FOREGROUND_THRESHOLD", "PERCENTILES"]
+           "depth_percentiles", "background_nearer_rate", "FOREGROUND_THRESHOLD", "PERCENTILES", "cached_pose_regressor",
+           "commanded_cameras", "pose_columns", "run_measures", "real_measures", "sweep", "DIRECTIONS", "ANGLES"]
 
 # Colour distance from the background above which a pixel is foreground (`foreground_mask`). The
 # ``category`` data renders on black (pyrender ``bg_color`` 0, depth 0): on its train split at 32²,
@@ -701,3 +702,133 @@ def background_nearer_rate(depth, fg_mask=None, *, rgb=None, background: float =
     return {"nearer": nearer, "defined": defined, "median_foreground": med_fg, "median_background": med_bg,
             "rate": float(nearer[defined].mean()) if defined.any() else float("nan"),
             "defined_count": int(defined.sum())}
+
+
+# --------------------------------------------------------------------------------------------------
+# The measures of one trained run, per generated object (what an experiment records)
+
+DELTA = 0.5  # rad: the azimuth change of the consistency pairs
+NUM_OBJECTS = 48
+ANGLES = ("pred_az", "pred_el", "cmd_az", "cmd_el")  # per-example data for later fits, not measures
+DIRECTIONS = {"az_err_mod180": "min", "az_err": "min", "flipped": "min", "el_err": "min",
+              "az_err_mod180_shuffled": "min", "az_err_mod180_aligned": "min",
+              "az_err_mod180_aligned_shuffled": "min", "cons_rgb_fwd": "min", "cons_rgb_rev": "min",
+              "cons_gap": "max", "valid_fwd": "max", "pose_rec_err": "min", "fg_depth_median": "min",
+              "bg_nearer": "min"}
+
+
+def cached_pose_regressor(images, azimuth, elevation, cache, *, steps: int = 1500):
+    """The pose regressor of real ``images`` and their cameras (radians), trained once with key 0 and
+    saved to ``cache`` (msgpack), read back when it exists; and its identity, the first 16 hex digits of
+    the SHA-256 of the saved weights (the same code, data and key retrained on another machine reads
+    other per-image angles, so two runs' pose measures pair only when one regressor read both)."""
+    import hashlib
+    from pathlib import Path
+
+    from flax import serialization
+
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    cache = Path(cache)
+    if not cache.is_file():
+        params = jax.device_get(fit_pose_regressor(images, azimuth, elevation, key=jax.random.key(0), steps=steps))
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(cache, serialization.msgpack_serialize(params))
+    raw = cache.read_bytes()
+    return serialization.msgpack_restore(raw), hashlib.sha256(raw).hexdigest()[:16]
+
+
+def commanded_cameras(azimuth_range, elevation_range, n: int):
+    """The N commanded cameras (azimuth, elevation) every run is measured at: uniform over the prior, rng 0."""
+    rng = np.random.default_rng(0)
+    az = rng.uniform(azimuth_range[0], azimuth_range[1], n)
+    el = rng.uniform(elevation_range[0], elevation_range[1], n)
+    return az.astype(np.float32), el.astype(np.float32)
+
+
+def _chance(shuf, n, key):
+    """Each example's error against the permuted commands, averaged over the permutations: [N]."""
+    return np.asarray(shuf[key], np.float64).reshape(-1, n).mean(0)
+
+
+def pose_columns(regressor, rgb, az, el, *, align: bool = True) -> dict:
+    """The per-example pose measures of images ``rgb`` at commanded (or true) cameras ``az``, ``el``: the
+    folded and full-circle azimuth errors, the flip, the elevation error, the mod-180° error under its
+    own front/back-blind fit, each with its chance level (8 permutations of the commands, rng 1), and
+    the read and commanded angles in degrees; plus the fitted signs and offsets."""
+    pa, pe = predict_pose(regressor, rgb)
+    acc = pose_accuracy(pa, pe, az, el, align=align)
+    shuf = shuffled_pose_accuracy(pa, pe, az, el, rng=np.random.default_rng(1), permutations=8, align=align)
+    n = len(rgb)
+    deg = lambda a: np.rad2deg(np.asarray(a, np.float64))  # noqa: E731
+    per = {"az_err_mod180": acc["azimuth_error_mod180_deg"], "az_err": acc["azimuth_error_deg"],
+           "flipped": acc["flipped"].astype(np.float64), "el_err": acc["elevation_error_deg"],
+           "az_err_mod180_shuffled": _chance(shuf, n, "azimuth_error_mod180_deg"),
+           "az_err_mod180_aligned": acc["azimuth_error_mod180_aligned_deg"],
+           "az_err_mod180_aligned_shuffled": _chance(shuf, n, "azimuth_error_mod180_aligned_deg"),
+           "pred_az": deg(pa), "pred_el": deg(pe), "cmd_az": deg(az), "cmd_el": deg(el)}
+    fit = {"pose_sign": int(acc["sign"]), "pose_offset_deg": float(acc["offset_deg"]),
+           "pose_sign_mod180": int(acc["sign_mod180"]), "pose_offset_mod180_deg": float(acc["offset_mod180_deg"])} \
+        if align else {}
+    return per, fit
+
+
+def run_measures(render, regressor, intrinsics, azimuth_range, elevation_range, radius: float, *,
+                 n: int = NUM_OBJECTS, delta: float = DELTA) -> tuple[dict, dict]:
+    """Per-object measures of one camera-conditioned generator, ``render(az [N], el [N], latent seeds [N])
+    -> (RGB [N, H, W, 3], depth [N, H, W])``, on the same N objects for every run (object i = latent seed
+    10,000 + i at the commanded camera i of `commanded_cameras`), so that two runs pair by object:
+    `pose_columns`; the consistency of views a and a + Δ under +Δ and −Δ (``cons_rgb_fwd`` /
+    ``cons_rgb_rev``, their difference ``cons_gap``, the valid share ``valid_fwd``); ``pose_rec_err``,
+    |Δ recovered from the RGBD pair − Δ| in degrees (`pose_tools.recover_azimuth`); the object's median
+    depth and whether the background is nearer. Returns (per-example columns with ``index``, extras)."""
+    seeds = np.arange(10_000, 10_000 + n)
+    az, el = commanded_cameras(azimuth_range, elevation_range, n)
+    rgb1, d1 = render(az, el, seeds)
+    rgb2, d2 = render(az + delta, el, seeds)
+    pose, fit = pose_columns(regressor, rgb1, az, el)
+    c2w1 = np.asarray(camera.spherical_pose_jax(jnp.asarray(az), jnp.asarray(el), radius))
+    m1, m2 = foreground_mask(rgb1), foreground_mask(rgb2)
+    cons = consistency_forward_reversed(rgb1, d1, rgb2, d2, intrinsics, c2w1, delta, mask1=m1, mask2=m2)
+    rec = np.array([abs(pose_tools.recover_azimuth(rgb1[i], d1[i], rgb2[i], d2[i], intrinsics, c2w1[i]).delta - delta)
+                    for i in range(n)])
+    bg = background_nearer_rate(d1, m1)
+    per = {"index": np.arange(n), **pose,
+           "cons_rgb_fwd": cons["forward"]["rgb_error"], "cons_rgb_rev": cons["reversed"]["rgb_error"],
+           "cons_gap": cons["rgb_difference"], "valid_fwd": cons["forward"]["valid_fraction"],
+           "pose_rec_err": np.rad2deg(rec), "fg_depth_median": depth_percentiles(d1, m1, q=(50.0,))[:, 0],
+           "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)}
+    return per, {**fit, "forward_better_rate": float(cons["forward_better_rate"]), "delta": delta}
+
+
+def real_measures(regressor, images, depths, azimuth, elevation) -> dict:
+    """The same pose and depth columns for real images at their true cameras (the regressor's floor; no
+    alignment fit), with ``index``."""
+    pose, _ = pose_columns(regressor, images, azimuth, elevation, align=False)
+    fg = depths > 0
+    bg = background_nearer_rate(depths, fg)
+    return {"index": np.arange(len(images)), **pose, "fg_depth_median": depth_percentiles(depths, fg, q=(50.0,))[:, 0],
+            "bg_nearer": np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)}
+
+
+def sweep(render, elevation_range, *, seeds=(0, 1, 2, 3), num_az: int = 8, num_el: int = 5) -> dict:
+    """Fixed latents swept over azimuth (elevation 0) and over the prior's elevation range (azimuth 0):
+    ``{row name: [num_az, H, W, 3]}`` of RGB and depth rows (depth shaded on [0.5, 1.5], near bright;
+    the shorter elevation rows padded with white), for a sample grid."""
+    from nvs_jax import visual
+
+    def shade(d):
+        return np.stack([visual.colorize_depth(x, 0.5, 1.5) for x in d])
+
+    az = np.linspace(-np.pi, np.pi, num_az, endpoint=False)
+    el = np.linspace(elevation_range[0], elevation_range[1], num_el)
+    rows = {}
+    for s in seeds:
+        rgb, d = render(az, np.zeros(num_az), np.full(num_az, s))
+        rows[f"azimuth rgb {s}"], rows[f"azimuth depth {s}"] = rgb, shade(d)
+    for s in seeds:
+        rgb, d = render(np.zeros(num_el), el, np.full(num_el, s))
+        white = np.ones((num_az - num_el,) + rgb.shape[1:], np.float32)
+        rows[f"elevation rgb {s}"] = np.concatenate([rgb, white])
+        rows[f"elevation depth {s}"] = np.concatenate([shade(d), white])
+    return rows

@@ -1,0 +1,148 @@
+"""RGBD-GAN on the procedural car category at the cpu preset (32², batch 16): does each generator obey its
+camera, with and without the 3D loss? One evaluation record per variant and seed.
+
+    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/rgbdgan/experiment.py run --main --lanes 2
+    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/rgbdgan/experiment.py run --lanes 2   # every variant
+    .venv/bin/python experiments/rgbdgan/experiment.py report                                # from the records
+
+Cost (measured, 2-core machine): 3,000 steps take 20–25 min per 2D-generator run (0.4 s a step) and
+85 min per DeepVoxels-generator run (1.7 s a step); the measures a minute per run.
+
+Data: `nvs_jax.data.generate("category", size=32, seed=0)`, 200 train cars, one random view each; the
+GAN never sees a pose. Measures (`nvs_jax.rgbdgan_measures.run_measures`) on the same 48 generated
+objects at the same commanded cameras for every run, so runs pair by object, and seed s of every
+variant shares its batch order, so variants pair by seed: the azimuth a pose regressor reads
+(trained once on the real train cars, its weights committed: `results/pose_regressor.msgpack`) against
+the commanded one, mod 180° under its own front/back-blind fit, and its chance level (the same
+readings against shuffled commands); the warp consistency of the pair (a, a + Δ) at +Δ and −Δ; the
+camera change recovered from the RGBD pair; the object's depth. "Beats its own chance level" is a
+sign-flip permutation test over the objects on the run's own two readings.
+
+What it shows: camera-conditioned generators read closer to their commands than chance, with the 3D
+loss or without it; the 3D loss's own effect on camera control is not separated (README.md).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from nvs_jax import experiment as ex
+
+HERE = Path(__file__).resolve().parent
+REGRESSOR = HERE / "results" / "pose_regressor.msgpack"
+REGRESSOR_ID = "3b3607c1f9619abb"  # the committed weights: every recorded run was read by them
+AZ, AZ_CHANCE = "az_err_mod180_aligned", "az_err_mod180_aligned_shuffled"
+
+
+def _regressor(task):
+    import numpy as np
+
+    from nvs_jax import rgbdgan, rgbdgan_measures as rm
+
+    tr = task.dataset("train")
+    az, el = (np.asarray(a) for a in rgbdgan.angles_from_c2w(tr.c2w))
+    params, rid = rm.cached_pose_regressor(tr.images, az, el, REGRESSOR)
+    if rid != REGRESSOR_ID:
+        raise SystemExit(f"{REGRESSOR}: pose regressor {rid}, not the {REGRESSOR_ID} that read every record; its "
+                         "readings would not pair with theirs (restore the committed file)")
+    return params, rid
+
+
+def measure(scored, task, train_ds):
+    """The camera-control measures of one trained run, its split-level SWD, and its sample row."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from nvs_jax import camera, rgbdgan_measures as rm
+
+    spec, cfg, state = scored.spec, scored.model_cfg, scored.state
+    predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
+
+    def render(az, el, seeds):
+        c2w = camera.spherical_pose_jax(jnp.asarray(az, jnp.float32), jnp.asarray(el, jnp.float32), cfg.camera_radius)
+        pred = predict(state, {"tgt_c2w": c2w, "seed": jnp.asarray(seeds, jnp.int32)})
+        return np.asarray(pred["image"]), np.asarray(pred["depth"])
+
+    regressor, rid = _regressor(task)
+    k = np.asarray(scored.dataset.intrinsics[0])
+    per, extra = rm.run_measures(render, regressor, k, cfg.azimuth_range, cfg.elevation_range, cfg.camera_radius)
+    rgb, _ = render(np.linspace(-np.pi, np.pi, 8, endpoint=False), np.zeros(8), np.zeros(8))
+    return ex.Measured(per, {k2: v for k2, v in rm.DIRECTIONS.items() if k2 in per},
+                       summary=dict(scored.evaluation.summary), unsummarised=rm.ANGLES,
+                       meta={**extra, "pose_regressor": rid}, samples={"prediction": rgb})
+
+
+def real_reference(task, split):
+    """The regressor on the real test cars at their true cameras (the floor), their depth, and the SWD
+    of the real train cars against them."""
+    import jax
+    import numpy as np
+
+    from nvs_jax import metrics, rgbdgan, rgbdgan_measures as rm
+
+    te, tr = task.dataset(split), task.dataset("train")
+    regressor, rid = _regressor(task)
+    az, el = (np.asarray(a) for a in rgbdgan.angles_from_c2w(te.c2w))
+    per = rm.real_measures(regressor, te.images, te.depths, az, el)
+    swd = np.asarray(metrics.sliced_wasserstein_distance(tr.images[:len(te.images)], te.images, key=jax.random.key(0)))
+    return ex.Measured(per, {k: v for k, v in rm.DIRECTIONS.items() if k in per}, summary={"swd": float(swd.mean() * 1e3)},
+                       unsummarised=rm.ANGLES, meta={"pose_regressor": rid})
+
+
+def variant(name, label, fid=None, main=False):
+    return ex.Row(name, name, label, {"tensorboard": False}, paper={"fid": fid} if fid else {}, main=main)
+
+
+ROWS = (
+    variant("rgbdgan_pggan", "PGGAN + 3D loss", 14.5, main=True),
+    variant("rgbdgan_pggan_no3d", "PGGAN, camera, no 3D loss", main=True),
+    variant("rgbdgan_stylegan", "StyleGAN + 3D loss", 13.5, main=True),
+    variant("rgbdgan_stylegan_no3d", "StyleGAN, camera, no 3D loss", main=True),
+    variant("rgbdgan_pggan_uncond", "PGGAN, unconditional", 16.7),
+    variant("rgbdgan_stylegan_uncond", "StyleGAN, unconditional", 15.5),
+    variant("rgbdgan_stylegan_no_floor", "StyleGAN + 3D loss, no depth floor"),
+    variant("rgbdgan_stylegan_no_occlusion", "StyleGAN + 3D loss, no occlusion masking"),
+    variant("rgbdgan_hologan", "HoloGAN-like", 33.5),
+    variant("rgbdgan_deepvoxels_no3d", "DeepVoxels (opacity)", 28.6),
+    variant("rgbdgan_deepvoxels", "DeepVoxels (opacity) + 3D loss", 31.2),
+    variant("rgbdgan_deepvoxels_softmax", "DeepVoxels (softmax) + 3D loss"),
+)
+CLAIMS = tuple(
+    ex.Claim(f"the 3D loss improves camera control ({g})", f"rgbdgan_{g}", f"rgbdgan_{g}_no3d",
+             (AZ, "cons_gap", "pose_rec_err")) for g in ("pggan", "stylegan", "deepvoxels")
+) + tuple(
+    ex.Claim(f"{v[8:]} obeys its camera (beats its own chance level)", v, v, (AZ,), chance={AZ: AZ_CHANCE},
+             per_seed=True)
+    for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
+              "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
+              "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
+) + (
+    ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
+    ex.Claim("the depth floor keeps the background behind", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor",
+             ("bg_nearer",)),
+    ex.Claim("occlusion-aware masking matters", "rgbdgan_stylegan", "rgbdgan_stylegan_no_occlusion", (AZ, "cons_gap")),
+)
+
+EXPERIMENT = ex.Experiment(
+    name="rgbdgan", title="RGBD-GAN on the procedural car category, cpu preset",
+    rows=ROWS, references=(ex.Reference("ref_real", "real images (the regressor's floor)", real_reference),),
+    claims=CLAIMS, steps=3000, seeds=(0, 1, 2), split="test",
+    tasks=(ex.Task("category cars (32², 48 generated objects)", path=str(HERE / "data"),
+                   generate=dict(family="category", size=32, seed=0)),),
+    columns=(ex.Column("swd", "SWD×10³", 1), ex.Column(AZ, "azimuth err mod 180°", 1),
+             ex.Column(AZ_CHANCE, "chance", 1, best=False), ex.Column("az_err_mod180", "folded (full-circle fit)", 1),
+             ex.Column("flipped", "flip rate"), ex.Column("el_err", "elevation err", 1),
+             ex.Column("cons_gap", "consistency gap (rev − fwd)", 4), ex.Column("valid_fwd", "valid share"),
+             ex.Column("pose_rec_err", "recovered-Δ err °", 1), ex.Column("fg_depth_median", "fg depth median", best=False),
+             ex.Column("bg_nearer", "bg nearer")),
+    curve=("val/swd", "loss/g_3d", "val/depth_std_per_image"),
+    note="32², 3,000 steps per run (cpu preset, batch 16); measures on 48 generated objects at commanded cameras "
+         "(Δ = 0.5 rad). A count in brackets: the seeds whose records carry the column (the unconditional seed 0 "
+         "runs were read only by an earlier regressor, with the folded error). The paper's FID (ShapeNet car, "
+         "128², Table 1) is another metric, data and scale.",
+    out=str(HERE / "results"), workdirs="out/rgbdgan_runs", samples=8, step_digits=2)
+
+if __name__ == "__main__":
+    sys.exit(ex.main(EXPERIMENT, spec_path=__file__))
