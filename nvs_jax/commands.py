@@ -439,8 +439,10 @@ def report_command(args) -> int:
     columns = list(dict.fromkeys(columns))
     rows = []
     for d, folder in results:
+        # the task a row answers: its dataset and split; rows are ranked only against rows of the same task
+        task = f"{Path(str(d.get('data') or 'unknown data')).name}, {d.get('split') or 'unknown split'}"
         row = {"model": d["model"], "preset": d.get("preset"), "step": d.get("step"), "split": d.get("split"),
-               "examples": d.get("num_examples"), "result": str(folder)}
+               "examples": d.get("num_examples"), "result": str(folder), "task": task}
         for c in columns:
             m = d["metrics"].get(c)
             row[c] = None if m is None else m.get("mean")
@@ -449,27 +451,35 @@ def report_command(args) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     higher = {c for c in columns if directions.get(c) == "max"}
     lower = {c for c in columns if directions.get(c) == "min"}
-    best = {}
-    for c in columns:
-        vals = [r[c] for r in rows if r[c] is not None]
-        if vals and (c in higher or c in lower):
-            best[c] = max(vals) if c in higher else min(vals)
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
     lines = ["# nvs-jax results", "",
              "Mean ± standard deviation over the examples of each split (a metric of the whole split, such as "
-             "SWD, has no ±); best value of each column in bold (↑ higher is better, ↓ lower is better).", "",
-             "| model | preset | step | split | n | " + " | ".join(c + (" ↑" if c in higher else " ↓" if c in lower else "")
-                                                          for c in columns) + " |",
-             "|" + "---|" * (5 + len(columns))]
-    for r in rows:
-        cells = []
+             "SWD, has no ±). Rows are grouped by task (dataset and split); the best value of each column is "
+             "bold within its task (↑ higher is better, ↓ lower is better).", ""]
+    for task in tasks:
+        group = [r for r in rows if r["task"] == task]
+        best = {}
         for c in columns:
-            if r[c] is None:
-                cells.append("–")
-                continue
-            cell = f"{r[c]:.4g}" if r[c + "_std"] is None else f"{r[c]:.4g} ± {r[c + '_std']:.2g}"
-            cells.append(f"**{cell}**" if c in best and math.isclose(r[c], best[c]) else cell)
-        lines.append(f"| {r['model']} | {r['preset']} | {r['step']} | {r['split']} | {r['examples']} | "
-                     + " | ".join(cells) + " |")
+            vals = [r[c] for r in group if r[c] is not None]
+            if vals and (c in higher or c in lower):
+                best[c] = max(vals) if c in higher else min(vals)
+        shown = [c for c in columns if any(r[c] is not None for r in group)]
+        lines += [f"## {task}", "",
+                  "| model | preset | step | split | n | " + " | ".join(
+                      c + (" ↑" if c in higher else " ↓" if c in lower else "") for c in shown) + " |",
+                  "|" + "---|" * (5 + len(shown))]
+        for r in group:
+            cells = []
+            for c in shown:
+                if r[c] is None:
+                    cells.append("–")
+                    continue
+                cell = f"{r[c]:.4g}" if r[c + "_std"] is None else f"{r[c]:.4g} ± {r[c + '_std']:.2g}"
+                cells.append(f"**{cell}**" if c in best and math.isclose(r[c], best[c]) else cell)
+            lines.append(f"| {r['model']} | {r['preset']} | {r['step']} | {r['split']} | {r['examples']} | "
+                         + " | ".join(cells) + " |")
+        lines.append("")
+    lines.pop()
     plot = out.with_name(out.stem + "_metrics.png")
     _plot(rows, [c for c in ("psnr", "ssim") if c in columns], plot)
     lines += ["", f"![metrics]({plot.name})", "", "## Samples", ""]
@@ -480,7 +490,7 @@ def report_command(args) -> int:
             lines += [f"### {r['model']} ({r['preset']}, step {r['step']}, {r['split']})", "",
                       "Rows: input / prediction / target (/ depth).", "", f"![{r['model']}]({rel})", ""]
     out.write_text("\n".join(lines) + "\n")
-    table = {"columns": columns, "rows": rows, "higher_is_better": sorted(higher & set(columns))}
+    table = {"columns": columns, "rows": rows, "tasks": tasks, "higher_is_better": sorted(higher & set(columns))}
     out.with_suffix(".json").write_text(json.dumps(table, indent=1) + "\n")
     print(f"wrote {out}, {out.with_suffix('.json')} and {plot}")
     return 0
