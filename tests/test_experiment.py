@@ -1,8 +1,6 @@
 """The experiment harness (nvs_jax.experiment) on the toy model: run, resume, lanes and report in seconds."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np

@@ -30,7 +30,7 @@ is the best one for its own images. Every ``--every`` steps the record
 takes L_3D and, on the car's pixels (where the render hit it), the depth's AbsRel against the truth, the
 ratio of the depth's spread to the truth's and the mean per-view correlation with the true depth; the
 flat start's values are step 0. Writes ``descent.json`` and ``descent.md`` into ``--out`` (default
-``results/explore/depth_descent/SIZE_tolT_PARAM[_RGB]``) and, with ``--plot``, ``descent.png`` comparing
+``out/rgbdgan_depth_descent/SIZE_tolT_PARAM[_RGB]``) and, with ``--plot``, ``descent.png`` comparing
 every run under the parent folder. Measured: `experiments/rgbdgan/README.md`.
 """
 
@@ -43,8 +43,6 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 
 def depth_net(x, params):
     """h [B, H, W] from rgb [B, H, W, 3]: five 3×3 convs (dilations 1, 2, 4, 8, 1), leaky ReLU between."""
@@ -120,7 +118,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=600)
     p.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (the generator's 1e-3)")
     p.add_argument("--every", type=int, default=50, help="steps between records")
-    p.add_argument("--out", default=None, help="default results/explore/depth_descent/SIZE_tolT_PARAM[_RGB]")
+    p.add_argument("--out", default=None, help="default out/rgbdgan_depth_descent/SIZE_tolT_PARAM[_RGB]")
     p.add_argument("--plot", action="store_true", help="also plot every run under the output's parent folder")
     args = p.parse_args(argv)
     for name in ("pairs", "steps", "every"):
@@ -134,7 +132,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"--lr must be positive, got {args.lr}")
     if (args.rgb == "generator") != (args.workdir is not None):
         raise SystemExit("--workdir goes with --rgb generator, and --rgb generator needs --workdir")
-    out = Path(args.out or HERE / "results" / "explore" / "depth_descent" /
+    out = Path(args.out or Path("out/rgbdgan_depth_descent") /
                (f"{args.size}_tol{args.tolerance:g}_{args.param}" + ("" if args.rgb == "truth" else "_" + args.rgb)))
 
     import jax
@@ -142,14 +140,14 @@ def main(argv=None) -> int:
     import optax
     from tqdm import tqdm
 
-    from loss_landscape import render_pairs
+    from nvs_jax.data.car_pairs import render_car_pairs
     from nvs_jax import rgbdgan
     from nvs_jax.data.dataset import atomic_write_bytes
 
     if args.rgb == "generator":
         k, v, daz = generated_pairs(args.workdir, args.pairs, args.seed, args.size)
     else:
-        k, v, daz = render_pairs(args.pairs, args.seed, args.size)
+        k, v, daz = render_car_pairs(args.pairs, args.seed, args.size)
     second = v["rgb1"] if args.rgb == "ignores" else v["rgb2"]
     rgb = jnp.asarray(np.concatenate([v["rgb1"], second]))   # [2N, H, W, 3]: views 1 then views 2
     true = np.concatenate([v["d1"], v["d1"] if args.rgb == "ignores" else v["d2"]])

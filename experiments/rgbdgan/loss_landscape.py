@@ -22,8 +22,7 @@ depth parts separately and the share of pixels the loss counts:
 * ``ignores the camera, sphere depth``: the same image at both cameras, its depth a sphere's.
 
 Writes ``landscape.json`` (every value) and ``landscape.md`` into ``--out`` (default
-``results/explore/loss_landscape``; the committed runs are ``loss_landscape_SIZE`` and
-``loss_landscape_SIZE_tol0.01`` for SIZE 32, 64, 128).
+``out/rgbdgan_loss_landscape``; a work folder, out of git: its conclusions are in the README).
 """
 
 from __future__ import annotations
@@ -53,30 +52,6 @@ def sphere_depth(k: np.ndarray, size: int, radius: float) -> np.ndarray:
     return s.reshape(size, size).astype(np.float32)
 
 
-def render_pairs(n: int, seed: int, size: int):
-    import jax
-
-    from nvs_jax import camera
-    from nvs_jax.data import scenes
-    from nvs_jax.data.render import Renderer
-
-    cams = camera.sample_camera_pair(jax.random.key(seed), n)
-    az1, el1, az2, el2 = (np.asarray(x, np.float64) for x in (cams.azimuth1, cams.elevation1,
-                                                               cams.azimuth2, cams.elevation2))
-    k = camera.intrinsics_from_fov(FOV, (size, size)).astype(np.float32)
-    out = {"rgb1": [], "d1": [], "rgb2": [], "d2": [], "c2w1": [], "c2w2": []}
-    with Renderer((size, size)) as r:
-        for i in range(n):
-            spec = scenes.car_scene(np.random.default_rng(50_000 + seed * 1000 + i))
-            for tag, a, e in (("1", az1[i], el1[i]), ("2", az2[i], el2[i])):
-                c2w = camera.spherical_pose(a, e, 1.0)
-                rgb, d = r.render(spec, c2w, k, znear=0.05, zfar=100.0)
-                out["rgb" + tag].append(rgb * 2.0 - 1.0)
-                out["d" + tag].append(d)
-                out["c2w" + tag].append(c2w)
-    return k, {name: np.stack(v).astype(np.float32) for name, v in out.items()}, np.abs(az2 - az1)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pairs", type=int, default=64, help="camera pairs, one car each")
@@ -86,7 +61,7 @@ def main(argv=None) -> int:
                    help="occlusion tolerance: a pixel counts when its projected depth <= the warped depth × (1 + "
                         "tolerance); 0 is the official strict test")
     p.add_argument("--background", default="1.0,1.25,1.5,2.0,3.0", help="comma-separated depths for background pixels")
-    p.add_argument("--out", default=str(HERE / "results" / "explore" / "loss_landscape"))
+    p.add_argument("--out", default="out/rgbdgan_loss_landscape")
     args = p.parse_args(argv)
     if args.size < 8:
         raise SystemExit(f"--size must be >= 8, got {args.size}")
@@ -105,10 +80,11 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from nvs_jax import rgbdgan
+    from nvs_jax.data.car_pairs import render_car_pairs
     from nvs_jax.data.dataset import atomic_write_bytes
     from nvs_jax.render import warp
 
-    k, v, daz = render_pairs(args.pairs, args.seed, args.size)
+    k, v, daz = render_car_pairs(args.pairs, args.seed, args.size, fov=FOV)
     hit1, hit2 = v["d1"] > 0, v["d2"] > 0
 
     @jax.jit
