@@ -121,7 +121,7 @@ class Task:
             return ds
         from nvs_jax.data import load_dataset
 
-        return load_dataset(self.path, split, image_size=image_size)
+        return load_dataset(self.path, split, image_size=image_size or None)
 
     def ensure(self, progress: bool = True) -> None:
         if self.load is not None or self.path is None or (Path(self.path) / "meta.json").is_file():
