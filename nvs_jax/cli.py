@@ -1,6 +1,7 @@
 """The ``nvs-jax`` command.
 
     nvs-jax generate FAMILY OUT [--size N] [--seed N] [--scenes N] [--views N] [--object NAME] [--val-views N]
+                                [--pair-azimuth DEG] [--orbit N] [--orbit-azimuths N] [--orbit-elevations N]
     nvs-jax inspect DATASET [--split S] [--out SHEET.png] [--object NAME]
 
 and, from `nvs_jax.commands` when present, train / evaluate / render / report. Errors a user can act on
@@ -26,7 +27,8 @@ def _generate(args) -> int:
     try:
         out = generate(args.family, args.out, size=args.size, seed=args.seed, scenes=args.scenes,
                        views=args.views, object_name=args.object, val_views=args.val_views,
-                       progress=not args.quiet)
+                       pair_azimuth=args.pair_azimuth, orbit=args.orbit, orbit_azimuths=args.orbit_azimuths,
+                       orbit_elevations=args.orbit_elevations, progress=not args.quiet)
     except ArgumentError as e:  # name the flag the user typed, not the Python parameter
         flag = _GENERATE_FLAGS.get(e.argument, "--" + e.argument.replace("_", "-"))
         raise ValueError(f"argument {flag}: {e.reason}") from None
@@ -69,11 +71,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rooms (room, at least 3) or train + test instances (category, at least 2; val holds "
                    "out 10 %% more)")
     g.add_argument("--views", type=int, default=None,
-                   help="object: training views; room: image pairs per room")
+                   help="object: training views; room: image pairs per room; category: views per train, val "
+                   "and test instance (default 1; more write same-instance pairs.json)")
     g.add_argument("--object", default=None, help="object family: which object (cube, sphere, vase, chair, "
                    "pedestal, mug)")
     g.add_argument("--val-views", type=int, default=None,
                    help="object family: held-out val views (default: as many as test, at most 8)")
+    g.add_argument("--pair-azimuth", type=float, default=None, metavar="DEG",
+                   help="category with --views > 1: largest relative azimuth of a pair, in (0, 180] (default 45)")
+    g.add_argument("--orbit", type=int, default=None, metavar="N",
+                   help="category: N unseen instances in a held-out multi-view split 'orbit' (default none)")
+    g.add_argument("--orbit-azimuths", type=int, default=None, metavar="N",
+                   help="category orbit: equally spaced azimuths per elevation (default 12)")
+    g.add_argument("--orbit-elevations", type=int, default=None, metavar="N",
+                   help="category orbit: elevations inside the training prior's ±17.5 degrees (default 2)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.set_defaults(func=_generate)
 

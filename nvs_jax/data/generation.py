@@ -7,10 +7,26 @@ Layout (nerfstudio / NeRF ``transforms.json`` convention, see docs/architecture.
                                       transform_matrix = OpenGL camera-to-world, scene)
     OUT/<split>/images/00000.png      RGB, 8 bit
     OUT/<split>/depth/00000.npy       float32 z-depth in scene units, 0 = background
-    OUT/<split>/pairs.json            room only: [[src, tgt], ...] frame indices within the split
+    OUT/<split>/pairs.json            room, and category with views > 1: {"pairs": [[src, tgt], ...]},
+                                      frame indices within the split
 
 Splits: ``object`` has train / val / test / spiral, ``room`` train / val / test (split by room),
-``category`` train / val / test (split by instance).
+``category`` train / val / test (split by instance) and, when asked for (``orbit``), the held-out
+multi-view split ``orbit``.
+
+``category`` with ``views`` K > 1 renders K views of every train, val and test instance. The frames of
+a split are ordered view-major, frame ``v * N + i`` being view v of the split's i-th instance (N
+instances), and view 0 of every instance is the camera it has with K = 1: the split's first N files
+are byte for byte those of the single-view dataset. Views 1 .. K-1 lie within ``pair_azimuth`` degrees
+of view 0 in azimuth (elevation from the training prior), and ``pairs.json`` lists every ordered pair
+of two views of one instance whose relative azimuth is within that range, so SynSin can train on pairs
+of the same car. ``orbit`` holds further instances, numbered from `ORBIT_FIRST_INSTANCE` so that they
+are never a train, val or test car and are the same cars whatever ``scenes`` is; each has
+``orbit_azimuths`` equally spaced azimuths (from a random phase per instance) at each of
+``orbit_elevations`` elevations inside the training prior's range, the camera at the category's
+distance looking at the origin. Its frames are ordered (instance, elevation, azimuth) and each records
+its instance (``scene``), ``azimuth``, ``elevation`` (radians) and ``view`` (elevation index x
+azimuths + azimuth index).
 
 Every camera and every scene is drawn up front from generators seeded by (seed, family, scene), so
 the plan — and with it every file — depends only on the command's arguments. Arguments are checked
@@ -36,7 +52,9 @@ import numpy as np
 from nvs_jax import __version__, camera
 from nvs_jax.data.dataset import FORMAT_VERSION, DatasetError, atomic_write_bytes, read_json
 
-__all__ = ["generate", "plan", "FrameSpec", "DEFAULTS", "ArgumentError", "MIN_SIZE", "MAX_SIZE"]
+__all__ = ["generate", "plan", "FrameSpec", "DEFAULTS", "ArgumentError", "MIN_SIZE", "MAX_SIZE",
+           "CATEGORY_ELEVATION_DEG", "PAIR_AZIMUTH_DEG", "ORBIT_DEFAULTS", "ORBIT_FIRST_INSTANCE",
+           "orbit_elevations_deg"]
 
 _FAMILY_ID = {"object": 1, "room": 2, "category": 3}
 
@@ -50,14 +68,22 @@ DEFAULTS = {
 }
 
 
+# category: the training prior's elevation range (±, degrees; RGBD-GAN's ±17.5°), the default range of
+# a pair's relative azimuth (degrees), the orbit split's default layout, and its first instance id
+CATEGORY_ELEVATION_DEG = 17.5
+PAIR_AZIMUTH_DEG = 45.0
+ORBIT_DEFAULTS = dict(orbit_azimuths=12, orbit_elevations=2)
+ORBIT_FIRST_INSTANCE = 1_000_000
+
 MIN_SIZE = 8
 # The renderer draws every view 3x3 supersampled, so a 4096-pixel image needs 12288-pixel GL buffers:
 # within the 16384 of Mesa's llvmpipe (GPU drivers allow as much or more; the driver's own limit is
 # checked too, when the renderer starts), and a few GB of host memory while a view is read back.
 MAX_SIZE = 4096
 
-# request keys that an older nvs_jax did not record: a dataset it wrote matches a request without them
-_ADDED_KEYS = ("val_views",)
+# request keys that an older nvs_jax did not record, or that add a split to a finished dataset (orbit): a
+# dataset written without them matches a request with them, and gains what they ask for
+_ADDED_KEYS = ("val_views", "orbit", "orbit_azimuths", "orbit_elevations")
 
 
 class ArgumentError(ValueError):
@@ -103,9 +129,53 @@ def _val_views(views: int, val_views: int | None) -> int:
     return min(8, max(4, views // 4)) if val_views is None else int(val_views)
 
 
+def _wrap(angle: float) -> float:
+    """``angle`` (radians) wrapped into [-pi, pi)."""
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
+def orbit_elevations_deg(n: int) -> list[float]:
+    """The orbit's ``n`` elevations (degrees): the centres of ``n`` equal bins of the training prior's
+    range ±`CATEGORY_ELEVATION_DEG` (2: ±8.75°)."""
+    e = CATEGORY_ELEVATION_DEG
+    return [-e + 2 * e * (j + 0.5) / n for j in range(n)]
+
+
+def _category_views(seed: int, k: int, views: int, radius: float, pair_azimuth_deg: float | None):
+    """The ``views`` cameras of instance ``k``: [(c2w, azimuth, elevation)], radians.
+
+    View 0 comes from the instance's stream (seed, family, k, 1), as the single view did before there
+    were more; views 1.. from a stream of their own (seed, family, k, 2), drawn one view at a time, so
+    that the first views of K are those of any K' > K: azimuth uniform within ±pair_azimuth_deg of
+    view 0, elevation uniform in the prior's ±`CATEGORY_ELEVATION_DEG`.
+    """
+    poses, angles = camera.sample_azimuth_circle(1, radius=radius, rng=_rng(seed, "category", k, 1),
+                                                 max_elevation_deg=CATEGORY_ELEVATION_DEG)
+    out = [(poses[0], float(angles[0, 0]), float(angles[0, 1]))]
+    if views > 1:
+        rng = _rng(seed, "category", k, 2)
+        half, e = np.deg2rad(pair_azimuth_deg), np.deg2rad(CATEGORY_ELEVATION_DEG)
+        for _ in range(views - 1):
+            az = _wrap(out[0][1] + rng.uniform(-half, half))
+            el = float(rng.uniform(-e, e))
+            out.append((camera.spherical_pose(az, el, radius), az, el))
+    return out
+
+
+def _same_instance_pairs(frames: list[FrameSpec], pair_azimuth_deg: float) -> list[list[int]]:
+    """Every ordered [src, tgt] of two frames of one instance whose relative azimuth (wrapped to
+    [-180°, 180°)) is within ±pair_azimuth_deg, sorted."""
+    az = {f.index: dict(f.extra)["azimuth"] for f in frames}
+    limit = np.deg2rad(pair_azimuth_deg) + 1e-9  # a drawn offset of exactly ±limit stays in after wrapping
+    return [[a.index, b.index] for a in frames for b in frames
+            if a.index != b.index and a.scene == b.scene and abs(_wrap(az[b.index] - az[a.index])) <= limit]
+
+
 def plan(family: str, *, seed: int, scenes: int, views: int, radius: float | None = None,
-         val_views: int | None = None, **_) -> dict:
-    """Every frame of the dataset, as {split: [FrameSpec]}, plus room pairs {split: [[src, tgt]]}."""
+         val_views: int | None = None, pair_azimuth_deg: float | None = None, orbit: int = 0,
+         orbit_azimuths: int | None = None, orbit_elevations: int | None = None, **_) -> dict:
+    """Every frame of the dataset, as {split: [FrameSpec]}, plus pairs {split: [[src, tgt]]} (room;
+    category with views > 1)."""
     frames: dict[str, list[FrameSpec]] = {}
     pairs: dict[str, list[list[int]]] = {}
     if family == "object":
@@ -145,12 +215,27 @@ def plan(family: str, *, seed: int, scenes: int, views: int, radius: float | Non
         ids = {"train": range(scenes - n_test), "val": range(scenes, scenes + n_val),
                "test": range(scenes - n_test, scenes)}
         for split, inst in ids.items():
+            cams = [_category_views(seed, k, views, radius, pair_azimuth_deg) for k in inst]
             frames[split] = []
-            for i, k in enumerate(inst):
-                poses, angles = camera.sample_azimuth_circle(1, radius=radius, rng=_rng(seed, family, k, 1),
-                                                             max_elevation_deg=17.5)
-                frames[split].append(FrameSpec(split, i, k, poses[0],
-                                               (("azimuth", float(angles[0, 0])), ("elevation", float(angles[0, 1])))))
+            for v in range(views):  # view-major: the first len(inst) frames are the single-view split
+                for k, c in zip(inst, cams):
+                    c2w, az, el = c[v]
+                    extra = (("azimuth", az), ("elevation", el)) + ((("view", v),) if views > 1 else ())
+                    frames[split].append(FrameSpec(split, len(frames[split]), k, c2w, extra))
+            if views > 1:
+                pairs[split] = _same_instance_pairs(frames[split], pair_azimuth_deg)
+        if orbit:
+            frames["orbit"] = []
+            els = np.deg2rad(orbit_elevations_deg(orbit_elevations))
+            for j in range(orbit):
+                k = ORBIT_FIRST_INSTANCE + j
+                phase = _rng(seed, family, k, 1).uniform(-np.pi, np.pi)
+                for ei, el in enumerate(els):
+                    for a in range(orbit_azimuths):
+                        az = _wrap(phase + 2 * np.pi * a / orbit_azimuths)
+                        frames["orbit"].append(FrameSpec(
+                            "orbit", len(frames["orbit"]), k, camera.spherical_pose(az, float(el), radius),
+                            (("azimuth", az), ("elevation", float(el)), ("view", ei * orbit_azimuths + a))))
     else:
         raise ValueError(f"unknown family {family!r}; choose from {sorted(_FAMILY_ID)}")
     return {"frames": frames, "pairs": pairs}
@@ -202,7 +287,43 @@ def _integer(argument: str, value, low: int, high: int | None = None, unit: str 
     return v
 
 
-def _check_arguments(family: str, out: Path, *, size, seed, scenes, views, val_views, object_name) -> dict:
+def _degrees(argument: str, value, low: float, high: float) -> float:
+    """``value`` as a float in (low, high] degrees; `ArgumentError` naming ``argument`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ArgumentError(argument, f"must be a number of degrees, got {value!r}")
+    v = float(value)
+    if not (np.isfinite(v) and low < v <= high):
+        raise ArgumentError(argument, f"must be more than {low:g} and at most {high:g} degrees, got {v:g}")
+    return v
+
+
+def _check_category(cfg: dict, *, views, pair_azimuth, orbit, orbit_azimuths, orbit_elevations) -> None:
+    """category's views, pair range and orbit split, into ``cfg``. A key that keeps its default stays out
+    of ``cfg`` (and so of the recorded request): a default dataset is written as it was before them."""
+    if views is not None:
+        cfg["views"] = _integer("views", views, 1)
+    if pair_azimuth is not None and cfg["views"] < 2:
+        raise ArgumentError("pair_azimuth", f"only applies with views of 2 or more (pairs of views of one "
+                            f"instance), got views {cfg['views']}")
+    if cfg["views"] > 1:
+        cfg["pair_azimuth_deg"] = (PAIR_AZIMUTH_DEG if pair_azimuth is None
+                                   else _degrees("pair_azimuth", pair_azimuth, 0.0, 180.0))
+    n = 0 if orbit is None else _integer("orbit", orbit, 0)
+    for name, value in (("orbit_azimuths", orbit_azimuths), ("orbit_elevations", orbit_elevations)):
+        if value is not None and n == 0:
+            raise ArgumentError(name, "only applies with an orbit split (orbit of 1 or more instances)")
+    if n:
+        cfg["orbit"] = n
+        for name, value in (("orbit_azimuths", orbit_azimuths), ("orbit_elevations", orbit_elevations)):
+            cfg[name] = ORBIT_DEFAULTS[name] if value is None else _integer(name, value, 1, 360)
+        held = cfg["scenes"] + max(1, cfg["scenes"] // 10)
+        if held > ORBIT_FIRST_INSTANCE:
+            raise ArgumentError("scenes", f"must leave the orbit's instance ids (from {ORBIT_FIRST_INSTANCE}) "
+                                f"free: train, test and val use {held}")
+
+
+def _check_arguments(family: str, out: Path, *, size, seed, scenes, views, val_views, object_name,
+                     pair_azimuth=None, orbit=None, orbit_azimuths=None, orbit_elevations=None) -> dict:
     """The resolved per-family config; every check that does not need the disk's state, done first."""
     if family not in DEFAULTS:
         raise ArgumentError("family", f"must be one of {sorted(DEFAULTS)}, got {family!r}")
@@ -211,8 +332,13 @@ def _check_arguments(family: str, out: Path, *, size, seed, scenes, views, val_v
     cfg = dict(DEFAULTS[family])
     if scenes is not None:
         cfg["scenes"] = _integer("scenes", scenes, 1)
-    if views is not None:
+    if views is not None and family != "category":
         cfg["views"] = _integer("views", views, 1)
+    if family != "category":
+        for name, value in (("pair_azimuth", pair_azimuth), ("orbit", orbit), ("orbit_azimuths", orbit_azimuths),
+                            ("orbit_elevations", orbit_elevations)):
+            if value is not None:
+                raise ArgumentError(name, f"only applies to the category family, not {family}")
     if family == "object":
         from nvs_jax.data.scenes import OBJECTS
 
@@ -233,10 +359,11 @@ def _check_arguments(family: str, out: Path, *, size, seed, scenes, views, val_v
         raise ArgumentError("scenes", f"must be at least 3 for room (train, val and test are split by room), "
                             f"got {cfg['scenes']}")
     if family == "category":
-        cfg["views"] = 1
         if cfg["scenes"] < 2:
             raise ArgumentError("scenes", f"must be at least 2 for category (train and test instances), "
                                 f"got {cfg['scenes']}")
+        _check_category(cfg, views=views, pair_azimuth=pair_azimuth, orbit=orbit, orbit_azimuths=orbit_azimuths,
+                        orbit_elevations=orbit_elevations)
     if out.exists() and not out.is_dir():
         raise ArgumentError("out", f"is an existing file, not a directory: {out}")
     for parent in out.parents:
@@ -267,7 +394,8 @@ def _write_if_changed(path: Path, data: bytes) -> None:
 
 def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | None = None,
              views: int | None = None, object_name: str | None = None, val_views: int | None = None,
-             progress: bool = True, _on_frame=None) -> Path:
+             pair_azimuth: float | None = None, orbit: int | None = None, orbit_azimuths: int | None = None,
+             orbit_elevations: int | None = None, progress: bool = True, _on_frame=None) -> Path:
     """Render ``family`` into directory ``out`` and return its path.
 
     Args:
@@ -278,11 +406,17 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
         train and test (category; at least 2, the last max(1, scenes // 10) are test). category's val
         split holds max(1, scenes // 10) further instances. object always has one scene.
       views: object: training views (plus max(4, views // 4) held-out test views and a spiral path);
-        room: image pairs per room; category: ignored (one image per instance).
+        room: image pairs per room; category: views of every train, val and test instance (default 1,
+        the dataset of one image per instance that RGBD-GAN trains on; more add ``pairs.json``).
       object_name: the object of the ``object`` family (see `nvs_jax.data.scenes.OBJECTS`).
       val_views: object only: held-out views of the val split, on the training hemisphere (default:
         as many as test, at most 8). They are drawn from a random stream of their own, so train, test
         and spiral are the same with any number of them.
+      pair_azimuth: category with views > 1: the largest relative azimuth (degrees, in (0, 180]) of a
+        pair, and the range around view 0 the other views are drawn in (default `PAIR_AZIMUTH_DEG`).
+      orbit: category: instances of the held-out multi-view split ``orbit`` (default 0: none). A
+        finished dataset without one gains it when the command is run again with ``orbit``.
+      orbit_azimuths, orbit_elevations: the orbit of each of those instances (default 12 x 2).
       progress: show a progress bar.
 
     Bad arguments raise `ArgumentError` (a ``ValueError``) before anything is written. Re-running an
@@ -292,12 +426,13 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
     """
     out = Path(out)
     cfg = _check_arguments(family, out, size=size, seed=seed, scenes=scenes, views=views, val_views=val_views,
-                           object_name=object_name)
+                           object_name=object_name, pair_azimuth=pair_azimuth, orbit=orbit,
+                           orbit_azimuths=orbit_azimuths, orbit_elevations=orbit_elevations)
     size, seed = int(size), int(seed)
     request = {"family": family, "size": size, "seed": seed, **cfg, "generator_version": __version__}
     p = plan(family, seed=seed, **cfg)
     meta_path, job_path = out / "meta.json", out / ".generate.json"
-    adding = []  # splits a finished dataset lacks because an older nvs_jax wrote it
+    adding = []  # splits a finished dataset lacks: an older nvs_jax wrote it, or it had no orbit
     if meta_path.exists():
         meta = read_json(meta_path)
         if not (meta.get("complete") and _same_request(meta.get("request"), request)):
@@ -330,7 +465,7 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
             if not _frame_done(out / f.split, f"{f.index:05d}")]
     total = sum(len(v) for v in p["frames"].values())
     if adding and progress:
-        print(f"{out} has no split {', '.join(adding)} (written by an older nvs_jax): rendering it")
+        print(f"{out} has no split {', '.join(adding)}: rendering it")
 
     from nvs_jax.data.render import ImageTooLarge, Renderer
 
@@ -399,6 +534,14 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
     if family == "category":
         meta["category"] = "car"
         meta["camera_distance"] = cfg["radius"]
+        if cfg["views"] > 1:
+            meta["views_per_instance"] = cfg["views"]
+            meta["pair_azimuth_deg"] = cfg["pair_azimuth_deg"]
+        if cfg.get("orbit"):
+            meta["orbit"] = {"instances": cfg["orbit"], "first_instance": ORBIT_FIRST_INSTANCE,
+                             "azimuths": cfg["orbit_azimuths"],
+                             "elevations_deg": orbit_elevations_deg(cfg["orbit_elevations"]),
+                             "frame_order": "instance, elevation, azimuth"}
     atomic_write_bytes(meta_path, json.dumps(meta, indent=1).encode())
     job_path.unlink(missing_ok=True)
     if progress and todo:
