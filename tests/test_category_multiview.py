@@ -204,6 +204,11 @@ def test_planned_pairs_follow_the_stated_range(limit):
         offsets = np.rad2deg(np.abs(_wrapped(az[n:] - np.tile(az[:n], 3))))
         assert offsets.max() <= limit + 1e-6 and offsets.max() > 0.5 * limit
         np.testing.assert_array_equal(az, [dict(f.extra)["azimuth"] for f in p6["frames"][split][:4 * n]])
+    # the other views' offsets are drawn independently of view 0's azimuth
+    train = p["frames"]["train"]
+    n = len(train) // 4
+    az = np.array([dict(f.extra)["azimuth"] for f in train])
+    assert abs(np.corrcoef(az[:n], _wrapped(az[n:2 * n] - az[:n]))[0, 1]) < 0.6
 
 
 # --------------------------------------------------------------------------------------------------
