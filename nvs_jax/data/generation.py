@@ -165,10 +165,12 @@ def _category_views(seed: int, k: int, views: int, radius: float, pair_azimuth_d
 def _same_instance_pairs(frames: list[FrameSpec], pair_azimuth_deg: float) -> list[list[int]]:
     """Every ordered [src, tgt] of two frames of one instance whose relative azimuth (wrapped to
     [-180°, 180°)) is within ±pair_azimuth_deg, sorted."""
-    az = {f.index: dict(f.extra)["azimuth"] for f in frames}
     limit = np.deg2rad(pair_azimuth_deg) + 1e-9  # a drawn offset of exactly ±limit stays in after wrapping
-    return [[a.index, b.index] for a in frames for b in frames
-            if a.index != b.index and a.scene == b.scene and abs(_wrap(az[b.index] - az[a.index])) <= limit]
+    by_scene: dict[int, list[tuple[int, float]]] = {}
+    for f in frames:
+        by_scene.setdefault(f.scene, []).append((f.index, dict(f.extra)["azimuth"]))
+    return sorted([a, b] for views in by_scene.values() for a, az_a in views for b, az_b in views
+                  if a != b and abs(_wrap(az_b - az_a)) <= limit)
 
 
 def plan(family: str, *, seed: int, scenes: int, views: int, radius: float | None = None,
