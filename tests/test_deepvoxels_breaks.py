@@ -77,7 +77,7 @@ def test_one_occupied_voxel_renders_at_its_planes_depth(i):
     assert abs(depth[v, u] - z) <= 0.5 * grid.voxel_size + 1e-4, (depth[v, u], z, mirrored)
 
 
-def _batch(cfg, rng):
+def _batch(rng):
     """A DeepVoxels training batch of random images on three distinct cameras (the second target unused here)."""
     poses = camera.sample_hemisphere(3, radius=3.0, rng=rng, min_elevation_deg=10.0, max_elevation_deg=70.0)
     k = camera.intrinsics_from_fov(40.0, (S, S))
@@ -98,7 +98,7 @@ def test_one_step_grid_is_the_integration_of_the_source_view():
     spec = models.get("deepvoxels")
     tc, cfg = train.resolve_config(spec, "smoke", {"num_devices": "1", "gru_dropout": "0.0"})
     assert cfg.image_size == S
-    b = _batch(cfg, np.random.default_rng(0))
+    b = _batch(np.random.default_rng(0))
     state = train.init_state(spec, cfg, b, jax.random.key(0, impl="rbg"))
     new, _ = jax.jit(train.step_function(spec, cfg))(state, b, jax.random.key(1, impl="rbg"))
     got = np.asarray(new.collections["grid"]["volume"])
