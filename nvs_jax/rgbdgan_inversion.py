@@ -114,7 +114,7 @@ class Inversion(NamedTuple):
     best:          index of the start with the highest mean PSNR over the sources.
     seconds:       wall time of the fit (all starts together, compilation excluded).
     compile_seconds: wall time of tracing and compiling the fit (about 0 when an earlier call with the
-                   same config, options and shapes compiled it).
+                   same config, options and shapes compiled it: jax keeps it).
     space:         ``"z"`` or ``"w"``.
     noise_key:     the noise key the latents were fitted with (pass it to `render_targets`).
     """
@@ -268,15 +268,6 @@ def fit_latents(cfg, opts: InversionConfig, g_params, images, c2w, latents0, noi
 _fit_jit = jax.jit(fit_latents, static_argnums=(0, 1))
 
 
-@functools.lru_cache(maxsize=16)
-def _compiled_fit(cfg, options, treedef, signature):
-    """The compiled `fit_latents` for one (config, options, argument shapes): compiled once (ahead of
-    time, so that its cost is measured apart from the fit's), reused by every later object."""
-    abstract = jax.tree.unflatten(treedef, [jax.ShapeDtypeStruct(s, d) for s, d in signature])
-    with train.dtype_policy():
-        return _fit_jit.lower(cfg, options, *abstract).compile()
-
-
 @functools.partial(jax.jit, static_argnums=(0,), static_argnames=("space",))
 def _render_jit(cfg, g_params, latent, c2w, noise_key, *, space):
     rgb, depth = render(cfg, g_params, latent, c2w, noise_key, space=space)
@@ -373,9 +364,10 @@ def invert(cfg, g_params, images, c2w, *, key, options: InversionConfig = Invers
         latents0 = jax.jit(start_latents, static_argnums=(0, 2), static_argnames=("space",))(
             cfg, g_params, options.starts, key=jax.random.fold_in(key, 0), space=options.space)
         args = (g_params, jnp.asarray(images), jnp.asarray(c2w), latents0, noise_key)
-        leaves, treedef = jax.tree.flatten(args)
         t0 = time.perf_counter()
-        compiled = _compiled_fit(cfg, options, treedef, tuple((x.shape, x.dtype) for x in leaves))
+        # Ahead of time, so that the fit is timed apart from its compilation; jax keeps the compiled
+        # fit, and a later call with the same config, options and shapes reuses it.
+        compiled = _fit_jit.lower(cfg, options, *args).compile()
         t1 = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         t2 = time.perf_counter()
