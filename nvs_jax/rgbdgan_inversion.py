@@ -9,38 +9,40 @@ parameters are frozen; only the latent moves.
 
 What is optimised (``InversionConfig.space``):
 
-* ``"z"`` -- the generator's input z [Z], for every generator (PGGAN-like, StyleGAN-like,
-  DeepVoxels-based). z enters through a pixel normalisation (`nvs_jax.nets.style.pixel_norm`), so
-  only its direction matters: the fit is scale-free and two z on one ray render the same object.
+* ``"z"`` -- the generator's input z [Z], for the PGGAN-like and the StyleGAN-like generator (the
+  DeepVoxels-based one is not supported here). z enters through a pixel normalisation
+  (`nvs_jax.nets.style.pixel_norm`), so only its direction matters: two z on one ray render the same
+  object, and the residual is flat along the ray (Levenberg-Marquardt's damping handles that).
 * ``"w"`` -- the StyleGAN-like generator's mapped latent w [W] (the output of its mapping network),
   camera-free. The camera still enters as in the model: the camera MLP of `rgbdgan.StyleMapping`
   turns [w, 16 θ] into the style of the 4² and 8² blocks, so a fitted w renders every camera.
-  W has the mapping network's width and is not confined to the network's range, so it fits more
-  closely than z (and may leave the training distribution). Starts are mapped z draws.
+  W has the mapping network's width and is not confined to the mapping's range, so it can fit more
+  closely than z (and leave the training distribution): on the cpu preset's untrained StyleGAN,
+  refitting its own render of a z, the best of 4 Adam starts (200 steps) reached 63-84 dB in w and
+  26-30 dB in z. Starts are mapped z draws.
 
 Noise: the StyleGAN-like generator adds per-pixel Gaussian noise maps (one per layer, scaled by a
 learned per-channel weight that starts at 0; the official generator adds none) drawn from one noise
 key per object. The inversion holds them fixed at ``noise_key`` -- the same draw at every camera and
-in every start -- and does not fit them. The PGGAN-like generator and the DeepVoxels-based one (at
-its presets) have no noise.
+in every start -- and does not fit them. The PGGAN-like generator has no noise.
 
 The camera: as `rgbdgan.predict`, G reads only the azimuth and elevation of each camera centre
 (`rgbdgan.angles_from_c2w`; OpenCV c2w looking at the origin of the z-up world); the distance and
 the roll are ignored, and so are the intrinsics (the images are assumed to share the training
-data's intrinsics; the DeepVoxels-based generator renders with its own static ones).
+data's intrinsics).
 
 The objective is the squared pixel residual between the source images (RGB in [0, 1]) and
 clip(0.5 (G_rgb + 1), 0, 1) -- the model's [-1, 1] mapped back and clipped, as `rgbdgan.predict`
 renders it (a pixel G pushes past white against a white source costs nothing; a saturated pixel
 passes no gradient) -- summed over the source views: with several source views one latent explains
-them all. Two
-optimisers (``InversionConfig.method``): ``"adam"`` (optax, a fixed number of steps on the mean
-squared residual) and ``"lm"`` (optimistix Levenberg-Marquardt on the residual vector, at most
-``steps`` steps; each step linearises G, i.e. L Jacobian columns). Several random starts are fitted at once (vmapped),
-each reported; the best by its fit to the sources is the answer. The fit is reported as PSNR of
-the clipped render (what `rgbdgan.predict` outputs) against each source image.
+them all. Two optimisers (``InversionConfig.method``): ``"adam"`` (optax, a fixed number of steps on
+the mean squared residual) and ``"lm"`` (optimistix Levenberg-Marquardt on the residual vector, at
+most ``steps`` steps; each step linearises G, L Jacobian columns). Several random starts are fitted
+in one jitted call (vmapped, or mapped where that is faster: ``InversionConfig.starts_in``), each
+reported; the best by its fit to the sources is the answer. The fit is reported as PSNR of the
+clipped render against each source image.
 
-Pure functions: `start_latents`, `render`, `fit_latents` (the jitted core, vmapped over starts) and
+Pure functions: `start_latents`, `render`, `fit_latents` (the jitted core, batched over starts) and
 `render_targets`; `invert` is the host-side entry point that checks the arguments, draws the starts
 from an explicit PRNG key, compiles, and times the fit.
 """
@@ -73,11 +75,15 @@ METHODS = ("adam", "lm")
 class InversionConfig:
     """How the latent is fitted.
 
-    space: ``"z"`` (every generator) or ``"w"`` (the StyleGAN-like generator's mapped latent).
+    space: ``"z"`` (PGGAN-like and StyleGAN-like) or ``"w"`` (the StyleGAN-like generator's mapped latent).
     method: ``"adam"`` (optax) or ``"lm"`` (optimistix Levenberg-Marquardt).
-    starts: random starts fitted at once (vmapped). steps: Adam's steps, or the optimistix solver's
+    starts: random starts fitted in one call. steps: Adam's steps, or the optimistix solver's
     most steps. learning_rate: Adam's. rtol, atol: Levenberg-Marquardt's tolerances (optimistix's
-    convergence test on the step and the cost).
+    convergence test on the step and the cost). starts_in: how the starts are batched, ``"vmap"``
+    (one vectorised fit) or ``"map"`` (`jax.lax.map`, one start after another inside the one jitted
+    fit); ``"auto"`` vmaps Adam and maps Levenberg-Marquardt: on XLA CPU (cpu preset, 32², PGGAN,
+    4 starts x 30 steps) the vmapped Levenberg-Marquardt took 103-116 s against 23-30 s mapped, while
+    Adam's vmapped starts cost about their sum.
     """
 
     space: str = "z"
@@ -87,10 +93,13 @@ class InversionConfig:
     learning_rate: float = 0.05
     rtol: float = 1e-5
     atol: float = 1e-7
+    starts_in: str = "auto"
 
     def __post_init__(self):
         if self.space not in SPACES:
             raise ValueError(f"space must be one of {SPACES}, got {self.space!r}")
+        if self.starts_in not in ("auto", "vmap", "map"):
+            raise ValueError(f"starts_in must be 'auto', 'vmap' or 'map', got {self.starts_in!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("starts", "steps"):
@@ -163,6 +172,9 @@ def latent_dim(cfg: rgbdgan.RGBDGANConfig, space: str) -> int:
 
 
 def _check_space(cfg, space):
+    if cfg.generator not in ("pggan", "stylegan"):
+        raise ValueError(f"the inversion fits the PGGAN-like and StyleGAN-like generators; generator="
+                         f"{cfg.generator!r} is not supported")
     if space not in SPACES:
         raise ValueError(f"space must be one of {SPACES}, got {space!r}")
     if space == "w" and cfg.generator != "stylegan":
@@ -213,27 +225,24 @@ def render(cfg, g_params, latent, c2w, noise_key, *, space: str = "z"):
 # The fit
 
 
-def _residual(latent, args):
-    cfg, space, g_params, images, c2w, noise_key = args
+def _residual(cfg, space, latent, arrays):
+    """[V H W 3] pixel residual of the clipped render against the sources; ``arrays`` = (g_params,
+    images, c2w, noise_key), the pytree optimistix differentiates around (cfg and space are static)."""
+    g_params, images, c2w, noise_key = arrays
     rgb, _ = render(cfg, g_params, latent, c2w, noise_key, space=space)
     return (jnp.clip(rgb, 0.0, 1.0) - images).reshape(-1)
 
 
 def _fit_one(cfg, opts: InversionConfig, g_params, images, c2w, noise_key, latent0):
     """One start: latent0 [L] -> (latent [L], num_steps [])."""
-    args = (cfg, opts.space, g_params, images, c2w, noise_key)
-    # optimistix needs a hashable static part: close over cfg / space, pass the arrays as args.
-    residual = functools.partial(_residual_arrays, cfg, opts.space)
+    residual = functools.partial(_residual, cfg, opts.space)
     arrays = (g_params, images, c2w, noise_key)
     if opts.method == "adam":
         opt = optax.adam(opts.learning_rate)
 
-        def loss(lat):
-            return jnp.mean(jnp.square(_residual(lat, args)))
-
         def step(carry, _):
             lat, state = carry
-            grad = jax.grad(loss)(lat)
+            grad = jax.grad(lambda y: jnp.mean(jnp.square(residual(y, arrays))))(lat)
             updates, state = opt.update(grad, state, lat)
             return (optax.apply_updates(lat, updates), state), None
 
@@ -244,10 +253,6 @@ def _fit_one(cfg, opts: InversionConfig, g_params, images, c2w, noise_key, laten
     return sol.value, sol.stats["num_steps"].astype(jnp.int32)
 
 
-def _residual_arrays(cfg, space, latent, arrays):
-    return _residual(latent, (cfg, space) + tuple(arrays))
-
-
 def _fit_psnr(cfg, space, g_params, images, c2w, noise_key, latent):
     rgb, _ = render(cfg, g_params, latent, c2w, noise_key, space=space)
     return metrics.psnr(jnp.clip(rgb, 0.0, 1.0), images)
@@ -255,12 +260,14 @@ def _fit_psnr(cfg, space, g_params, images, c2w, noise_key, latent):
 
 def fit_latents(cfg, opts: InversionConfig, g_params, images, c2w, latents0, noise_key):
     """The jitted core: fit every start of ``latents0`` [S, L] to source ``images`` [V, H, W, 3] in
-    [0, 1] at cameras ``c2w`` [V, 4, 4] (vmapped over S; ``cfg`` and ``opts`` static).
+    [0, 1] at cameras ``c2w`` [V, 4, 4] (batched over S as ``opts.starts_in`` says; ``cfg`` and
+    ``opts`` static).
 
     Returns ``{"latent": [S, L], "psnr": [S, V], "start_psnr": [S, V], "num_steps": [S]}``.
     """
-    fit = jax.vmap(functools.partial(_fit_one, cfg, opts, g_params, images, c2w, noise_key))
-    latent, num_steps = fit(latents0)
+    one = functools.partial(_fit_one, cfg, opts, g_params, images, c2w, noise_key)
+    vectorised = opts.starts_in == "vmap" or (opts.starts_in == "auto" and opts.method == "adam")
+    latent, num_steps = jax.vmap(one)(latents0) if vectorised else jax.lax.map(one, latents0)
     score = jax.vmap(functools.partial(_fit_psnr, cfg, opts.space, g_params, images, c2w, noise_key))
     return {"latent": latent, "psnr": score(latent), "start_psnr": score(latents0), "num_steps": num_steps}
 

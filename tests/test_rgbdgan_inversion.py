@@ -59,10 +59,11 @@ def _model_render(cfg, g, z, c2w, noise_key):
     return np.clip(0.5 * (np.asarray(rgb) + 1.0), 0.0, 1.0), np.asarray(depth)
 
 
-# (generator, space, method, steps, source azimuths). Measured at these settings (4 starts): PGGAN z by
-# Levenberg-Marquardt, starts 25-28 dB, refits 143-145 dB (float precision) in 20 steps, the targets
-# 142-145 dB, depth error < 1e-6; StyleGAN w by Adam, 300 steps, starts 9-16 dB, best refit ~127 dB,
-# its targets ~127 dB, depth error ~1e-5.
+# (generator, space, method, steps, source azimuths); the starts are mapped for Levenberg-Marquardt and
+# vmapped for Adam (InversionConfig.starts_in="auto"), so both paths run. Measured at these settings
+# (4 starts): PGGAN z by Levenberg-Marquardt, starts 25-28 dB, refits 143-145 dB (float precision) in
+# 20 steps, the targets 142-145 dB, depth error < 1e-6; StyleGAN w by Adam, 300 steps, starts 9-16 dB,
+# best refit ~127 dB, its targets ~127 dB, depth error ~1e-5.
 CASES = [("pggan", "z", "lm", 20, (0.7,)), ("stylegan", "w", "adam", 300, (0.7, 1.1))]
 
 
@@ -139,10 +140,17 @@ def test_invert_refuses_bad_arguments_naming_them(pggan, kw, message):
     (dict(starts=0), r"starts must be an integer >= 1, got 0"),
     (dict(steps=2.5), r"steps must be an integer >= 1"),
     (dict(learning_rate=-1.0), r"learning_rate must be a finite number > 0"),
+    (dict(starts_in="pmap"), r"starts_in must be 'auto', 'vmap' or 'map', got 'pmap'"),
 ])
 def test_inversion_config_is_validated(kw, message):
     with pytest.raises(ValueError, match=message):
         inv.InversionConfig(**kw)
+
+
+def test_the_deepvoxels_generator_is_refused():
+    cfg = rgbdgan.variant_config("deepvoxels", "smoke")
+    with pytest.raises(ValueError, match=r"generator='deepvoxels' is not supported"):
+        inv.invert(cfg, {}, np.zeros((S, S, 3), np.float32), _cams([0.7], [0.1]), key=jax.random.key(0))
 
 
 def test_render_targets_and_generator_params_refuse_bad_arguments(pggan):
