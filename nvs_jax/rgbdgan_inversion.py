@@ -273,6 +273,7 @@ def fit_latents(cfg, opts: InversionConfig, g_params, images, c2w, latents0, noi
 
 
 _fit_jit = jax.jit(fit_latents, static_argnums=(0, 1))
+_starts_jit = jax.jit(start_latents, static_argnums=(0, 2), static_argnames=("space",))
 
 
 @functools.partial(jax.jit, static_argnums=(0,), static_argnames=("space",))
@@ -368,8 +369,7 @@ def invert(cfg, g_params, images, c2w, *, key, options: InversionConfig = Invers
     key = _as_key(key, "key")
     noise_key = jax.random.fold_in(key, 1) if noise_key is None else _as_key(noise_key, "noise_key")
     with train.dtype_policy():
-        latents0 = jax.jit(start_latents, static_argnums=(0, 2), static_argnames=("space",))(
-            cfg, g_params, options.starts, key=jax.random.fold_in(key, 0), space=options.space)
+        latents0 = _starts_jit(cfg, g_params, options.starts, key=jax.random.fold_in(key, 0), space=options.space)
         args = (g_params, jnp.asarray(images), jnp.asarray(c2w), latents0, noise_key)
         t0 = time.perf_counter()
         # Ahead of time, so that the fit is timed apart from its compilation; jax keeps the compiled
