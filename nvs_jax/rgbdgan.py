@@ -85,7 +85,8 @@ from nvs_jax.nets import style
 from nvs_jax.render import warp
 
 __all__ = ["RGBDGANConfig", "PGGANGenerator", "StyleMapping", "StyleSynthesis", "RGBDHead", "camera_code",
-           "angles_from_c2w", "generate", "sample_cameras", "consistency_loss", "depth_floor", "batch", "init",
+           "angles_from_c2w", "generate", "sample_cameras", "fake_pairs", "consistency_loss", "depth_floor",
+           "camera_contrast", "batch", "init",
            "optimizers", "train_step", "predict", "evaluator", "variant_config", "VARIANTS", "INPUTS"]
 
 DEPTH_BIAS = math.log(math.e - 1.0)  # softplus⁻¹(1): with a zero weight the depth head starts at 1 / (1 + 1e-4)
@@ -109,6 +110,10 @@ class RGBDGANConfig:
     masks every pixel of an inward-curved depth and so lets a camera-ignoring generator reach L_3D = 0
     (``experiments/rgbdgan/README.md``, the loss landscape); 0.01 closes that hole. The default stays
     the official 0: at the cpu schedule the 1 % run ended as flat as the strict ones.
+    lambda_contrast: weight (inside λ_3D) of the camera-contrast term `camera_contrast` -- beyond the paper,
+    0 (off) in every paper variant; contrast_ratio: how much better than "nothing moved" the warp must
+    explain a pair's colours before the term is satisfied. rgb_grad_3d: False stops L_3D's gradient to
+    the RGB channels (the depth keeps it) -- beyond the paper; the contrast term keeps its RGB gradient.
     """
 
     generator: str = "stylegan"
@@ -132,6 +137,9 @@ class RGBDGANConfig:
     depth_min: float = 0.6
     warmup: float = 2000 / 300000
     occlusion_tolerance: float = 0.0
+    lambda_contrast: float = 0.0
+    contrast_ratio: float = 0.5
+    rgb_grad_3d: bool = True
     azimuth_range: tuple = (-math.pi, math.pi)
     elevation_range: tuple = camera.RGBD_GAN_ELEVATION_RANGE
     camera_radius: float = 1.0
@@ -181,9 +189,14 @@ class RGBDGANConfig:
         for name in ("lr_g", "lr_d", "lr_mapping", "clip_norm", "camera_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("r1_weight", "lambda_3d", "lambda_geo", "lambda_depth", "depth_min", "occlusion_tolerance"):
+        for name in ("r1_weight", "lambda_3d", "lambda_geo", "lambda_depth", "depth_min", "occlusion_tolerance",
+                     "lambda_contrast"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.lambda_contrast and not self.use_3d:
+            raise ValueError("lambda_contrast > 0 is a term of the 3D loss: it needs use_3d=True")
+        if not 0.0 < self.contrast_ratio < 1.0:
+            raise ValueError(f"contrast_ratio must be in (0, 1), got {self.contrast_ratio}")
         for name in ("beta1", "beta2", "ema_decay", "warmup"):
             if not 0.0 <= getattr(self, name) < 1.0 + (name == "warmup"):
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
@@ -407,6 +420,31 @@ def depth_floor(depth, d_min):
     return jnp.mean(jnp.square(jax.nn.relu(d_min - depth)))
 
 
+def camera_contrast(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, ratio, occlusion_aware,
+                    occlusion_tolerance: float = 0.0):
+    """The camera-contrast term (beyond the paper): per pair, relu(L_warp - ratio · L_still), averaged over
+    the pairs. rgb [B, H, W, C], depth [B, H, W], c2w [B, 4, 4], intrinsics [3, 3] -> scalar.
+
+    L_warp is the colour part of L_3D (`consistency_loss` with no depth term: both directions, the
+    official all-pixel mean) and L_still the same two directions under the explanation "nothing moved",
+    2 · mean |rgb1 - rgb2|. Why: at a flat initial depth Eq. 5 is lowest for a pair that ignores the camera
+    (rgb1 = rgb2 makes L_warp small and nothing pushes back, `experiments/rgbdgan/README.md`); this
+    term is zero only once the generated depth's warp explains the pair at least 1 / ratio times better
+    than no motion at all, which a camera-ignoring pair (L_still = 0) never does. Nothing is asked of the
+    images beyond that, so the GAN decides what the views look like.
+    """
+    h, w = depth1.shape[1:3]
+
+    def warp_colour(r1, d1, r2, d2, a, b):
+        t = warp.rgbd_consistency_terms(r1, d1, r2, d2, intrinsics, a, b, occlusion_aware=occlusion_aware,
+                                        occlusion_tolerance=occlusion_tolerance)
+        return jnp.sum(t.rgb * t.count / (h * w))
+
+    l_warp = jax.vmap(warp_colour)(rgb1, depth1, rgb2, depth2, c2w1, c2w2)
+    l_still = 2.0 * jnp.mean(jnp.abs(rgb1 - rgb2), axis=(1, 2, 3))
+    return jnp.mean(jax.nn.relu(l_warp - ratio * l_still))
+
+
 # --------------------------------------------------------------------------------------------------
 # The trainer's interface
 
@@ -417,6 +455,19 @@ def sample_cameras(cfg, key, pairs: int) -> camera.CameraPair:
     half-width, towards the centre (official ``CameraParamPrior``; `camera.sample_camera_pair`)."""
     return camera.sample_camera_pair(key, pairs, azimuth_range=cfg.azimuth_range,
                                      elevation_range=cfg.elevation_range)
+
+
+def fake_pairs(cfg, key, half: int):
+    """What one step's generator renders: (cameras, azimuth [2 half], elevation [2 half], z [2 half, Z],
+    noise keys [2 half]) from the step key -- ``half`` pairs, the first views then the second views, both
+    views of a pair sharing z and noise."""
+    k_cam, k_z, k_noise = jax.random.split(key, 3)
+    cams = sample_cameras(cfg, k_cam, half)
+    az = jnp.concatenate([cams.azimuth1, cams.azimuth2])
+    el = jnp.concatenate([cams.elevation1, cams.elevation2])
+    z = jax.random.normal(k_z, (half, cfg.z_dim))
+    nk = jax.random.split(k_noise, half)
+    return cams, az, el, jnp.concatenate([z, z]), jnp.concatenate([nk, nk])
 
 
 def batch(cfg, ds, indices, *, rng):
@@ -509,15 +560,8 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
     if b % 2:
         raise ValueError(f"RGBD-GAN needs an even batch (pairs share z), got {b}")
     half = b // 2
-    k_cam, k_z, k_noise = jax.random.split(key, 3)
-    cams = sample_cameras(cfg, k_cam, half)
-    az = jnp.concatenate([cams.azimuth1, cams.azimuth2])
-    el = jnp.concatenate([cams.elevation1, cams.elevation2])
+    cams, az, el, z, nk = fake_pairs(cfg, key, half)
     c2w1, c2w2 = cams.poses(cfg.camera_radius)
-    z = jax.random.normal(k_z, (half, cfg.z_dim))
-    z = jnp.concatenate([z, z])  # the two views of a pair render the same object
-    nk = jax.random.split(k_noise, half)
-    nk = jnp.concatenate([nk, nk])
     k = batch["intrinsics"][0]
     on = (fraction >= cfg.warmup)
     g_names = [n for n in ("gen", "map") if n in state.params]
@@ -530,12 +574,21 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
         terms = {"adv": adv}
         loss = adv
         if cfg.use_3d:
-            l3d = consistency_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2,
+            rgb3d = rgb if cfg.rgb_grad_3d else jax.lax.stop_gradient(rgb)
+            l3d = consistency_loss(rgb3d[:half], depth[:half], rgb3d[half:], depth[half:], k, c2w1, c2w2,
                                    occlusion_aware=on if cfg.occlusion_aware else False, depth_weight=cfg.geo_weight,
                                    occlusion_tolerance=cfg.occlusion_tolerance)
             floor = depth_floor(depth, cfg.depth_min)
-            loss = loss + on.astype(jnp.float32) * cfg.lambda_3d * (l3d + cfg.lambda_depth * floor)
+            l3d_total = l3d + cfg.lambda_depth * floor
             terms.update({"3d": l3d, "depth_floor": floor})
+            if cfg.lambda_contrast:
+                contrast = camera_contrast(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2,
+                                           ratio=cfg.contrast_ratio,
+                                           occlusion_aware=on if cfg.occlusion_aware else False,
+                                           occlusion_tolerance=cfg.occlusion_tolerance)
+                l3d_total = l3d_total + cfg.lambda_contrast * contrast
+                terms["contrast"] = contrast
+            loss = loss + on.astype(jnp.float32) * cfg.lambda_3d * l3d_total
         return loss, (terms, rgb, depth)
 
     (lg, (terms, fake_rgb, fake_depth)), g_grads = jax.value_and_grad(g_loss, has_aux=True)(g_params)
@@ -619,6 +672,10 @@ VARIANTS = {
     # ablations of the 3D loss on StyleGAN
     "stylegan_no_floor": dict(generator="stylegan", use_3d=True, lambda_depth=0.0),
     "stylegan_no_occlusion": dict(generator="stylegan", use_3d=True, occlusion_aware=False),
+    # beyond the paper: the camera-contrast term (`camera_contrast`) on top of the 3D loss
+    # (images shaped by the GAN and the contrast term, depth by L_3D: L_3D's RGB gradient stopped)
+    "stylegan_contrast": dict(generator="stylegan", use_3d=True, lambda_contrast=5.0, rgb_grad_3d=False),
+    "pggan_contrast": dict(generator="pggan", use_3d=True, lambda_contrast=5.0, rgb_grad_3d=False),
     # the DeepVoxels-based generator (Table 1's "DeepVoxels" rows, "HoloGAN-like"): λ_3D 0.3, λ_geo 3
     "deepvoxels": dict(generator="deepvoxels", use_3d=True, occlusion="opacity", lambda_3d=0.3),
     "deepvoxels_no3d": dict(generator="deepvoxels", use_3d=False, occlusion="opacity"),

@@ -67,6 +67,8 @@ VARIANTS = [
     ("rgbdgan_stylegan", "StyleGAN + 3D loss", 13.5),
     ("rgbdgan_stylegan_no_floor", "StyleGAN + 3D loss, no depth floor", None),
     ("rgbdgan_stylegan_no_occlusion", "StyleGAN + 3D loss, no occlusion masking", None),
+    ("rgbdgan_stylegan_contrast", "StyleGAN + 3D loss (depth only) + camera contrast (beyond the paper)", None),
+    ("rgbdgan_pggan_contrast", "PGGAN + 3D loss (depth only) + camera contrast (beyond the paper)", None),
     ("rgbdgan_hologan", "HoloGAN-like", 33.5),
     ("rgbdgan_deepvoxels_no3d", "DeepVoxels (opacity)", 28.6),
     ("rgbdgan_deepvoxels", "DeepVoxels (opacity) + 3D loss", 31.2),
