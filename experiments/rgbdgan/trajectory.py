@@ -1,0 +1,105 @@
+"""When does geometry appear in an RGBD-GAN run? Every kept checkpoint of one work dir measured on the same
+generated objects: the azimuth change recovered from a generated RGB-D pair, the background-nearer rate,
+the object's depth relief against the real cars', and camera following by the pose regressor against
+its own chance level (commands permuted).
+
+    PYOPENGL_PLATFORM=egl python experiments/rgbdgan/trajectory.py WORKDIR --data DATA --out OUT.json
+        [--objects 100] [--every 2000]
+
+Objects: latent seeds 10,000 + i at the commanded cameras of `run.py` (uniform over the prior, rng 0),
+each rendered at azimuth a and a + 0.5 rad. The split scored for the model's own evaluator is val
+(nothing here is chosen on it). Writes OUT.json atomically after each checkpoint, so a stopped run keeps
+what it measured; a rerun measures only the missing steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def _run_module():
+    spec = importlib.util.spec_from_file_location("rgbdgan_run", HERE / "run.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def relief(depth, mask) -> np.ndarray:
+    """Per image: the 90th minus the 10th percentile of depth over ``mask`` (NaN where the mask is empty)."""
+    out = np.full(len(depth), np.nan)
+    for i, (d, m) in enumerate(zip(depth, mask)):
+        if m.sum() >= 4:
+            lo, hi = np.percentile(d[m], [10, 90])
+            out[i] = hi - lo
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("workdir")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--objects", type=int, default=100)
+    p.add_argument("--every", type=int, default=2000, help="measure checkpoints whose step is a multiple of this")
+    p.add_argument("--regressor", default=str(HERE / "results" / "pose_regressor.msgpack"))
+    args = p.parse_args(argv)
+
+    from nvs_jax import rgbdgan_measures as rm, train
+    from nvs_jax.data import load_dataset
+    from nvs_jax.data.dataset import atomic_write_bytes
+
+    run = _run_module()
+    wd, out = Path(args.workdir), Path(args.out)
+    steps = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())
+    steps = [s for s in steps if s % args.every == 0]
+    rec = json.loads(out.read_text()) if out.is_file() else {"workdir": str(wd), "objects": args.objects, "steps": {}}
+    val = load_dataset(args.data, "val")
+    real_mask = val.depths > 0
+    rec["real_relief_median"] = float(np.nanmedian(relief(val.depths, real_mask)))
+    regressor = run.pose_regressor(Path(args.data), Path(args.regressor))
+    for s in steps:
+        if str(s) in rec["steps"]:
+            continue
+        t0 = time.perf_counter()
+        scored = train.score_run(wd, args.data, "val", checkpoint=s, keep_predictions=0)
+        spec, cfg = scored.spec, scored.model_cfg
+        k = np.asarray(scored.dataset.intrinsics[0])
+        per, _ = run.measure(spec, cfg, scored.state, regressor, k, n=args.objects)
+        render = run._renderer(spec, cfg, scored.state)
+        az, el = run.commanded_cameras(cfg, args.objects)
+        rgb, d = render(az, el, np.arange(10_000, 10_000 + args.objects))
+        m = rm.foreground_mask(rgb)
+        rel = relief(d, m)
+        err, chance = per["az_err_mod180_aligned"], per["az_err_mod180_aligned_shuffled"]
+        rec["steps"][str(s)] = {
+            "pose_rec_err_deg": float(np.mean(per["pose_rec_err"])),
+            "pose_rec_err_deg_median": float(np.median(per["pose_rec_err"])),
+            "bg_nearer": float(np.nanmean(per["bg_nearer"])),
+            "relief_median": float(np.nanmedian(rel)),
+            "fg_depth_median": float(np.nanmedian(per["fg_depth_median"])),
+            "az_err_mod180_aligned": float(np.mean(err)), "az_err_chance": float(np.mean(chance)),
+            "swd": float(scored.evaluation.summary.get("swd", np.nan)),
+            "per_example": {"pose_rec_err": per["pose_rec_err"].tolist(), "bg_nearer": per["bg_nearer"].tolist(),
+                            "relief": rel.tolist(), "az_err": np.asarray(err).tolist(),
+                            "az_err_chance": np.asarray(chance).tolist()},
+            "measure_s": time.perf_counter() - t0}
+        r = rec["steps"][str(s)]
+        print(f"step {s}: Δ err {r['pose_rec_err_deg']:.1f}° bg nearer {r['bg_nearer']:.2f} relief "
+              f"{r['relief_median']:.4f} (real {rec['real_relief_median']:.4f}) az err {r['az_err_mod180_aligned']:.1f}° "
+              f"(chance {r['az_err_chance']:.1f}°) swd {r['swd']:.1f}", flush=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out, json.dumps(rec, indent=1).encode())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
