@@ -108,6 +108,8 @@ ROWS = (
     variant("rgbdgan_deepvoxels_no3d", "DeepVoxels (opacity)", 28.6),
     variant("rgbdgan_deepvoxels", "DeepVoxels (opacity) + 3D loss", 31.2),
     variant("rgbdgan_deepvoxels_softmax", "DeepVoxels (softmax) + 3D loss"),
+    # beyond the paper (issue of the geometry study): L_3D shapes the depth only, the camera-contrast term the images
+    variant("rgbdgan_stylegan_contrast", "StyleGAN + 3D loss on depth + camera contrast (beyond the paper)"),
 )
 CLAIMS = tuple(
     ex.Claim(f"the 3D loss improves camera control ({g})", f"rgbdgan_{g}", f"rgbdgan_{g}_no3d",
@@ -123,6 +125,8 @@ CLAIMS = tuple(
     ex.Claim("the depth floor keeps the background behind", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor",
              ("bg_nearer",)),
     ex.Claim("occlusion-aware masking matters", "rgbdgan_stylegan", "rgbdgan_stylegan_no_occlusion", (AZ, "cons_gap")),
+    ex.Claim("the camera contrast improves geometry over the 3D loss alone", "rgbdgan_stylegan_contrast",
+             "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
 )
 
 EXPERIMENT = ex.Experiment(

@@ -8,7 +8,7 @@ Pairs of cameras come from the training's own sampler (`camera.sample_camera_pai
 azimuth full circle, elevation ±17.5°, the second camera within 0.5 rad in azimuth), one procedural car
 per pair (`scenes.car_scene`), rendered at ``--size``² (32² default) as `generate("category")` renders
 them. RGB is in the GAN's [−1, 1]; the depth of the background (where the render hits nothing) is set
-to the ``--background`` values, or put on a sphere around the orbit's centre (`sphere_depth`: the same
+to the ``--background`` values, or put on a sphere around the orbit's centre (`nvs_jax.rgbdgan_probe.sphere_depth`: the same
 depth map from every camera, so a background there is consistent between views). Each configuration is
 scored with the PGGAN settings (λ_geo = 1, occlusion-aware masking on, as after the warm-up; the
 official strict occlusion test unless ``--tolerance`` is given), mean over the pairs, with the RGB and
@@ -40,18 +40,6 @@ FLAT = (0.6, 0.8, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0, 3.0)
 SPHERES = (1.25, 1.5, 2.0, 3.0)
 
 
-def sphere_depth(k: np.ndarray, size: int, radius: float) -> np.ndarray:
-    """z-depth [size, size] of a sphere of ``radius`` (> 1) around the orbit centre, seen from inside by a
-    camera at distance 1 looking at the centre: the same map from every camera of the orbit, so a
-    background there is consistent between any two views. Solves |s r - (0, 0, 1)|² = radius² for the
-    ray r = K⁻¹ (u, v, 1) (pixel (i, j) centred at u = j, v = i, the project's convention)."""
-    u, v = np.meshgrid(np.arange(size, dtype=np.float64), np.arange(size, dtype=np.float64))
-    r = np.linalg.inv(k.astype(np.float64)) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-    n2 = np.sum(r * r, axis=0)
-    s = (1.0 + np.sqrt(1.0 - n2 * (1.0 - radius ** 2))) / n2
-    return s.reshape(size, size).astype(np.float32)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pairs", type=int, default=64, help="camera pairs, one car each")
@@ -79,7 +67,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from nvs_jax import rgbdgan
+    from nvs_jax import rgbdgan, rgbdgan_probe as probe
     from nvs_jax.data.car_pairs import render_car_pairs
     from nvs_jax.data.dataset import atomic_write_bytes
     from nvs_jax.render import warp
@@ -109,7 +97,7 @@ def main(argv=None) -> int:
         rows.append({"case": "ignores the camera, view 1's depth", "background": bg,
                      **score(v["rgb1"], d1, v["rgb1"], d1)})
     for radius in SPHERES:
-        sph = np.broadcast_to(sphere_depth(k, args.size, radius), v["d1"].shape)
+        sph = np.broadcast_to(probe.sphere_depth(k, args.size, radius), v["d1"].shape)
         d1 = np.where(hit1, v["d1"], sph).astype(np.float32)
         d2 = np.where(hit2, v["d2"], sph).astype(np.float32)
         rows.append({"case": "truth", "sphere": radius, **score(v["rgb1"], d1, v["rgb2"], d2)})
