@@ -61,9 +61,9 @@ enters only through the frustum. Its z is read as two halves: the volume's style
 renderer's from the second (the official code draws a second z for the renderer); both views of a pair
 share both. Its intrinsics are static (``fov_deg``, checked against the data at init).
 
-Other choices: the StyleGAN-like generator's per-pixel noise is drawn per example from a key that
-both views of a pair share (the official code draws it independently), so the 3D loss compares the
-same object; predict draws z and noise from ``fold_in(key(0), seed)``, so one seed is one object at
+Other choices: the StyleGAN-like generator injects per-pixel noise, drawn per example from a key that
+both views of a pair share, so the 3D loss compares the same object -- a departure: the official car
+generator injects none (``add_noise = False``); predict draws z and noise from ``fold_in(key(0), seed)``, so one seed is one object at
 every camera. Images are in [-1, 1] inside the model (the data's [0, 1] is mapped on entry), and
 predict maps back to [0, 1].
 """
@@ -284,6 +284,9 @@ class PGGANGenerator(nn.Module):
     convolutions; each layer a leaky ReLU (0.2) and unit-L2 normalisation of the feature vectors
     (official ``DCGANBlock``). The camera enters only at the input. No progressive growing: the
     networks are trained at their final resolution (the cpu preset's 32² needs no fade-in).
+    Departure: the 3x3 conv at 4² (``conv4``) after the dense layer is not in the official generator,
+    which goes from the dense 4x4 map straight to the first up-sampling; it is kept so that the
+    committed records stay the model's (removing it changes every PGGAN result).
     """
 
     widths: Sequence[int]
