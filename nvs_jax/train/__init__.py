@@ -17,14 +17,15 @@ and resumption. One module per concern:
 
 from nvs_jax.data.dataset import batch_indices, get_batch  # noqa: F401  (re-exported for callers)
 from nvs_jax.train.checkpoints import (  # noqa: F401
-    BATCH_SPEC_FILE, CONFIG_FILE, DATA_FILE, Checkpoints, WorkdirError, check_workdir, example_batch, prepare_workdir,
-    read_workdir_config, write_batch_spec, write_data_record)
+    BATCH_SPEC_FILE, CONFIG_FILE, DATA_FILE, Checkpoints, CorruptCheckpointError, WorkdirError, check_workdir, example_batch, prepare_workdir,
+    read_workdir_config, scene_of, write_batch_spec, write_data_record)
 from nvs_jax.train.config import (  # noqa: F401
     RESUMABLE_KEYS, SCHEDULES, ConfigError, TrainConfig, apply_overrides, config_from_dict, config_keys,
     config_to_dict, parse_overrides, resolve_config, schedule)
 from nvs_jax.train.logging import Logger, image_grid, save_png, visual_rows  # noqa: F401
 from nvs_jax.train.loop import (  # noqa: F401
-    GUARD_LAG, DataFamilyError, Evaluation, FitResult, NonFiniteError, Scored, best_metric, check_data, compiled_memory,
+    GUARD_LAG, DataFamilyError, Evaluation, FitResult, NonFiniteError, Scored, best_metric, check_data, check_finite_config,
+    check_scene, check_unlocked, compiled_memory, lock_workdir,
     eval_batch, eval_batch_size, evaluate_dataset, fit, load_run, make_eval_step, make_init, make_predict,
     make_train_step, model_optimizers, init_state, step_function, padded_batches, restore_state, score_run, strip_inputs, train_batch)
 from nvs_jax.train.sharding import (  # noqa: F401
@@ -33,7 +34,8 @@ from nvs_jax.train.state import (  # noqa: F401
     DTYPE_PROMOTION, KEY_IMPL, TrainState, apply_gradients, create_state, dtype_policy, root_keys, step_key)
 
 __all__ = [
-    "TrainConfig", "TrainState", "ConfigError", "WorkdirError", "DataFamilyError", "NonFiniteError",
+    "TrainConfig", "TrainState", "ConfigError", "WorkdirError", "CorruptCheckpointError", "check_finite_config",
+    "check_scene", "check_unlocked", "lock_workdir", "scene_of", "DataFamilyError", "NonFiniteError",
     "create_state", "apply_gradients", "resolve_config", "apply_overrides", "parse_overrides", "config_to_dict",
     "config_from_dict", "config_keys", "schedule", "SCHEDULES", "check_data", "make_mesh", "put_batch",
     "make_train_step", "make_eval_step", "make_predict", "make_init", "Checkpoints", "fit", "FitResult", "load_run",

@@ -23,7 +23,7 @@ from nvs_jax.data.dataset import Dataset, atomic_write_bytes
 from nvs_jax.train.config import RESUMABLE_KEYS, TrainConfig, config_to_dict
 from nvs_jax.train.state import TrainState
 
-__all__ = ["Checkpoints", "WorkdirError", "CONFIG_FILE", "DATA_FILE", "BATCH_SPEC_FILE", "read_workdir_config",
+__all__ = ["Checkpoints", "WorkdirError", "CorruptCheckpointError", "CONFIG_FILE", "DATA_FILE", "BATCH_SPEC_FILE", "read_workdir_config",
            "check_workdir", "prepare_workdir", "write_data_record", "write_batch_spec", "example_batch"]
 
 CONFIG_FILE = "config.json"
@@ -35,6 +35,14 @@ BATCH_SPEC_FILE = "batch_spec.json"
 
 class WorkdirError(ValueError):
     """The work dir is not a directory, holds another model's run, or a checkpoint of a different config."""
+
+
+class CorruptCheckpointError(WorkdirError):
+    """A checkpoint whose files cannot be read back (cut short by a kill or a full disk); ``step`` names it."""
+
+    def __init__(self, message: str, step: int):
+        super().__init__(message)
+        self.step = step
 
 
 class _DropReadOnlyNotices(logging.Filter):
@@ -57,9 +65,16 @@ def read_workdir_config(workdir) -> dict | None:
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
+        d = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise WorkdirError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(d, dict) or not isinstance(d.get("model"), str):
+        raise WorkdirError(f"{path}: not an nvs-jax run config (expected a JSON object naming its 'model'); "
+                           "restore it or use another --workdir")
+    for section in ("train", "model_config"):
+        if not isinstance(d.get(section, {}), dict):
+            raise WorkdirError(f"{path}: {section!r} must be a JSON object, got {json.dumps(d[section])[:40]}")
+    return d
 
 
 def _field_default(cls, name: str):
@@ -113,9 +128,25 @@ def prepare_workdir(workdir: Path, spec, preset, train_cfg: TrainConfig, model_c
         atomic_write_bytes(workdir / CONFIG_FILE, (json.dumps(new, indent=1) + "\n").encode())
 
 
+def scene_of(ds: Dataset) -> dict | None:
+    """What identifies the scene(s) of a dataset across its splits, from its ``meta``: for a dataset
+    `nvs_jax.data.generate` wrote, its family, object or category and seed (a copy elsewhere is the same
+    scene); for a foreign dataset, its root directory (and the DeepVoxels object). None when unknown
+    (an in-memory dataset)."""
+    m = ds.meta
+    if m.get("generator") == "nvs_jax.data.generate":
+        return {"family": m.get("family"), "object": m.get("object"), "category": m.get("category"),
+                "seed": m.get("seed")}
+    if m.get("dataset_root"):
+        return {"root": m["dataset_root"], "object": m.get("object")}
+    return None
+
+
 def write_data_record(workdir: Path, ds: Dataset, data_path) -> None:
-    """``data.json``: where the training data came from, its size, intrinsics and median depth."""
-    rec = {"path": None if data_path is None else str(Path(data_path).absolute()), "family": ds.family,
+    """``data.json``: where the training data came from, which scene it shows (`scene_of`), its size,
+    intrinsics and median depth."""
+    rec = {"path": None if data_path is None else str(Path(data_path).absolute()), "scene": scene_of(ds),
+           "family": ds.family,
            "split": ds.meta.get("split"), "items": len(ds), "image_size": list(ds.image_size),
            "intrinsics": np.asarray(ds.intrinsics[0], np.float64).tolist(),
            "median_depth": (float(np.median(ds.depths[ds.depths > 0]))
@@ -137,9 +168,13 @@ def example_batch(workdir: Path, batch_size: int) -> dict[str, np.ndarray]:
     """Zeros shaped like the run's training batch (``batch_spec.json``), with ``batch_size`` rows."""
     path = Path(workdir) / BATCH_SPEC_FILE
     if not path.is_file():
-        raise WorkdirError(f"{path} is missing (a run trained before it was recorded); pass data to restore from")
-    spec = json.loads(path.read_text())
-    return {k: np.zeros([batch_size] + v["shape"][1:], v["dtype"]) for k, v in spec.items()}
+        raise WorkdirError(f"{path} is missing (the run's batch shapes, recorded since); run its training command "
+                           "once more (nvs-jax train ... --workdir with the same data: it trains nothing and writes it)")
+    try:
+        spec = json.loads(path.read_text())
+        return {k: np.zeros([batch_size] + list(v["shape"][1:]), v["dtype"]) for k, v in spec.items()}
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise WorkdirError(f"{path}: not a batch record ({type(e).__name__}: {e})") from None
 
 
 class Checkpoints:
@@ -154,6 +189,7 @@ class Checkpoints:
 
         self._ocp = ocp
         root = Path(workdir).absolute()
+        self.workdir, self.keep = Path(workdir), keep
         common = dict(enable_async_checkpointing=False, read_only=read_only, create=not read_only,
                       cleanup_tmp_directories=not read_only)
         self.last = ocp.CheckpointManager(root / "checkpoints",
@@ -192,7 +228,17 @@ class Checkpoints:
                 raise WorkdirError(f"no checkpoint at step {step}; saved steps: {mgr.all_steps()}")
         if step is None:
             raise WorkdirError(f"no {which} checkpoint in {mgr.directory}")
-        return mgr.restore(step, args=self._ocp.args.StandardRestore(abstract))
+        absl = logging.getLogger("absl")
+        level = absl.level
+        absl.setLevel(logging.CRITICAL)  # orbax logs each unreadable file; the error below names the checkpoint
+        try:
+            return mgr.restore(step, args=self._ocp.args.StandardRestore(abstract))
+        except Exception as e:  # orbax and tensorstore raise many types for files cut short
+            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            raise CorruptCheckpointError(f"checkpoint {step} in {mgr.directory} is corrupt or unreadable "
+                                         f"({type(e).__name__}: {why})", step) from None
+        finally:
+            absl.setLevel(level)
 
     def close(self):
         self.last.close()

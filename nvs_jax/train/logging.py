@@ -1,9 +1,15 @@
 """Logging of a run: a tqdm bar (step rate, ETA), ``metrics.jsonl``, TensorBoard event files
-(tensorboardX) and PNG image grids (input / prediction / target / depth) in ``workdir/images``."""
+(tensorboardX) and PNG image grids (input / prediction / target / depth) in ``workdir/images``.
+
+A value that is not finite (a validation metric with no defined value, such as PSNR on an empty mask)
+is logged as ``null`` in ``metrics.jsonl`` and left out of TensorBoard; the first time a metric has no
+value the run says so once."""
 
 from __future__ import annotations
 
 import json
+import math
+import sys
 import time
 from pathlib import Path
 from typing import Mapping
@@ -44,10 +50,20 @@ class Logger:
             return
         from tqdm.auto import tqdm
 
+        from nvs_jax.records_io import read_jsonl
+        from nvs_jax.train.checkpoints import WorkdirError
+
         path = workdir / "metrics.jsonl"
+        self.unset: set[str] = set()
         if path.exists():  # drop what a killed run logged after its last checkpoint: it will be redone
-            kept = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start]
-            atomic_write_bytes(path, ("".join(ln + "\n" for ln in kept)).encode())
+            try:
+                records, note = read_jsonl(path)
+            except ValueError as e:
+                raise WorkdirError(str(e)) from None
+            if note:
+                print(note, file=sys.stderr)
+            kept = [r for r in records if isinstance(r.get("step"), int) and r["step"] <= start]
+            atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in kept).encode())
         self.jsonl = open(path, "a")
         self.tb = None
         if tensorboard:
@@ -60,12 +76,19 @@ class Logger:
     def scalars(self, step: int, values: Mapping[str, float]):
         if not self.active:
             return
-        rec = {"step": step, "time": time.time(), **{k: float(v) for k, v in values.items()}}
-        self.jsonl.write(json.dumps(rec) + "\n")
+        values = {k: float(v) for k, v in values.items()}
+        finite = {k: v for k, v in values.items() if math.isfinite(v)}
+        for k in values:
+            if k not in finite and k not in self.unset:
+                self.unset.add(k)
+                print(f"{self.workdir / 'metrics.jsonl'}: {k} has no finite value at step {step} ({values[k]}); "
+                      "logged as null (said once per metric)", file=sys.stderr)
+        rec = {"step": step, "time": time.time(), **{k: finite.get(k) for k in values}}
+        self.jsonl.write(json.dumps(rec, allow_nan=False) + "\n")
         self.jsonl.flush()
-        for k, v in values.items() if self.tb is not None else ():
-            self.tb.add_scalar(k, float(v), step)
-        if "loss" in values:
+        for k, v in finite.items() if self.tb is not None else ():
+            self.tb.add_scalar(k, v, step)
+        if "loss" in finite:
             self.bar.set_postfix(loss=f"{float(values['loss']):.4g}", refresh=False)
 
     def images(self, step: int, grid: np.ndarray):

@@ -33,14 +33,16 @@ import numpy as np
 
 from nvs_jax import models as models_lib
 from nvs_jax.data.dataset import Dataset, batch_indices, resize_dataset
-from nvs_jax.train.checkpoints import (CONFIG_FILE, Checkpoints, WorkdirError, check_workdir, example_batch,
-                                       prepare_workdir, read_workdir_config, write_batch_spec, write_data_record)
+from nvs_jax.train.checkpoints import (BATCH_SPEC_FILE, CONFIG_FILE, Checkpoints, CorruptCheckpointError, WorkdirError,
+                                       check_workdir, example_batch, prepare_workdir, read_workdir_config,
+                                       write_batch_spec, write_data_record)
 from nvs_jax.train.config import ConfigError, TrainConfig, config_from_dict
 from nvs_jax.train.logging import Logger, image_grid, visual_rows
 from nvs_jax.train.sharding import check_batch_size, make_mesh, put_batch, shardings
 from nvs_jax.train.state import TrainState, create_state, dtype_policy, root_keys, step_key
 
 __all__ = ["DataFamilyError", "NonFiniteError", "FitResult", "Evaluation", "Scored", "check_data", "fit",
+           "check_finite_config", "check_unlocked", "lock_workdir", "check_scene",
            "model_optimizers", "init_state", "step_function", "train_batch", "eval_batch", "strip_inputs", "make_init", "make_train_step",
            "make_eval_step", "make_predict", "padded_batches", "evaluate_dataset", "load_run", "restore_state",
            "score_run", "best_metric", "eval_batch_size", "GUARD_LAG"]
@@ -74,6 +76,58 @@ def check_data(spec: models_lib.ModelSpec, ds: Dataset, where: str = "data") -> 
     if spec.needs_pairs and ds.pairs is None:
         raise DataFamilyError(f"{where} has no image pairs; model {spec.name!r} trains on (source, target) pairs "
                               f"of a {spec.family!r} dataset")
+
+
+def check_finite_config(train_cfg: TrainConfig, model_cfg) -> None:
+    """`ConfigError` naming the first field of either config that holds a NaN or ±inf number (a range
+    check such as ``lr > 0`` lets NaN through: every comparison with NaN is False)."""
+
+    def bad(v) -> bool:
+        if isinstance(v, bool):
+            return False
+        if isinstance(v, float):
+            return not np.isfinite(v)
+        if isinstance(v, (tuple, list)):
+            return any(bad(x) for x in v)
+        if isinstance(v, dict):
+            return any(bad(x) for x in v.values())
+        return False
+
+    for cfg in (train_cfg, model_cfg):
+        if not dataclasses.is_dataclass(cfg):
+            continue
+        for f in dataclasses.fields(cfg):
+            value = getattr(cfg, f.name)
+            if bad(value):
+                raise ConfigError(f"{f.name}={value}: must be a finite number")
+
+
+def _describe_scene(scene: dict) -> str:
+    if "root" in scene:
+        return f"{scene['root']}" + (f" (object {scene['object']!r})" if scene.get("object") else "")
+    what = scene.get("object") or scene.get("category")
+    return f"the generated {scene.get('family')} scene" + (f" {what!r}" if what else "") + f" of seed {scene.get('seed')}"
+
+
+def check_scene(spec, workdir, ds: Dataset, where: str) -> None:
+    """`DataFamilyError` when a per-scene model (family ``object``: its weights or grid belong to the one
+    scene it was trained on) is asked to score another scene than ``data.json`` records. Runs that
+    recorded no scene, and datasets whose scene is unknown, pass."""
+    from nvs_jax.train.checkpoints import DATA_FILE, scene_of
+
+    spec = _spec(spec)
+    if spec.family != "object":
+        return
+    path = Path(workdir) / DATA_FILE
+    try:
+        trained = json.loads(path.read_text()).get("scene") if path.is_file() else None
+    except (ValueError, AttributeError):
+        raise WorkdirError(f"{path}: not valid JSON") from None
+    now = scene_of(ds)
+    if not trained or now is None or trained == now:
+        return
+    raise DataFamilyError(f"{where} holds {_describe_scene(now)}, but the {spec.name!r} run in {workdir} was trained on "
+                          f"{_describe_scene(trained)}: a per-scene model scores only the scene it was trained on")
 
 
 def _sized(ds: Dataset | None, image_size: int) -> Dataset | None:
@@ -326,20 +380,27 @@ class FitResult:
 
 
 def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *, val_ds: Dataset | None = None,
-        preset: str | None = None, data_path=None, mesh=None) -> FitResult:
+        preset: str | None = None, data_path=None, mesh=None, resume_from: int | None = None) -> FitResult:
     """Train ``model`` (a name or `ModelSpec`) on ``train_ds`` into ``workdir``, resuming from its latest
-    checkpoint. Validation on ``val_ds`` (when given) picks the best checkpoint by the model's
-    evaluator. Both datasets are resized to ``train_cfg.image_size`` when it is set.
+    checkpoint (or from checkpoint ``resume_from``, when the later ones are corrupt: they are moved to
+    ``workdir/corrupt/``). Validation on ``val_ds`` (when given) picks the best checkpoint by the
+    model's evaluator. Both datasets are resized to ``train_cfg.image_size`` when it is set.
 
-    Everything is validated before the work dir is touched: the data's family, the batch size against
-    the mesh and the data, the best metric, the work dir itself and the model's config against the
-    data (the model's ``init`` is traced abstractly). Raises `WorkdirError`, `DataFamilyError`,
-    `ConfigError` for those, and `NonFiniteError` (after saving ``workdir/debug/step_<s>``) when a
-    loss term or gradient becomes non-finite.
+    Everything is validated before the work dir is touched: every number of both configs is finite,
+    the data's family, the batch size against the mesh and the data, the best metric, the work dir
+    itself and the model's config against the data (the model's ``init`` is traced abstractly).
+    Raises `WorkdirError`, `DataFamilyError`, `ConfigError` for those, and `NonFiniteError` (after
+    saving ``workdir/debug/step_<s>``) when a loss term or gradient becomes non-finite.
+
+    One training at a time per work dir: a second `fit` into a work dir whose lock a live process holds
+    raises `WorkdirError` before writing anything. A run already at ``train_cfg.steps`` or beyond is
+    returned as it is, its ``config.json`` unchanged (``FitResult.start_step >= steps``).
     """
     spec = _spec(model)
     workdir = Path(workdir)
     cfg = train_cfg
+    check_finite_config(cfg, model_cfg)
+    check_unlocked(workdir)
     check_data(spec, train_ds, "training data")
     if val_ds is not None:
         check_data(spec, val_ds, "validation data")
@@ -364,18 +425,137 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
         abstract = _abstract_state(spec, model_cfg, first, init_key, mesh)
     except ValueError as e:
         raise ConfigError(f"model {spec.name!r}: {e}") from None
-    prepare_workdir(workdir, spec, preset, cfg, model_cfg)
-    write_data_record(workdir, train_ds, data_path)
-    write_batch_spec(workdir, first_host)
-    del first_host
-    ckpt = Checkpoints(workdir, cfg.keep)
+    lock = lock_workdir(workdir)  # one training per work dir, from here to the end of the run
+    try:
+        saved = _saved_steps(workdir)
+        if saved and max(saved) >= cfg.steps and resume_from is None:
+            # Nothing to train: the run is left exactly as it is (config.json included).
+            ckpt = Checkpoints(workdir, cfg.keep)
+            try:
+                state = _restore_for_resume(ckpt, abstract, workdir, None)
+            finally:
+                ckpt.close()
+            if not (workdir / BATCH_SPEC_FILE).is_file() and jax.process_index() == 0:
+                write_batch_spec(workdir, first_host)  # a run from before it was recorded
+            return FitResult(state, workdir, int(jax.device_get(state.step)), 0.0)
+        prepare_workdir(workdir, spec, preset, cfg, model_cfg)
+        write_data_record(workdir, train_ds, data_path)
+        write_batch_spec(workdir, first_host)
+        del first_host
+        ckpt = Checkpoints(workdir, cfg.keep)
+        if ckpt.latest_step() is not None:
+            ckpt, state = _restore_for_resume(ckpt, abstract, workdir, resume_from, reopen=True)
+        elif resume_from is not None:
+            ckpt.close()
+            raise WorkdirError(f"resume_from={resume_from}: {workdir} has no checkpoint to resume from")
+        else:
+            state = make_init(spec, model_cfg, mesh)(first, init_key, loop_key)
+            ckpt.save(state)
+        del first
+        return _loop(spec, model_cfg, cfg, state, ckpt, workdir, mesh, train_ds, val_ds, host_batch, metric,
+                     direction)
+    finally:
+        lock.release()
+
+
+def lock_workdir(workdir: Path):
+    """The work dir's lock (`nvs_jax.records_io.WorkdirLock`), taken on process 0; `WorkdirError` when
+    another live training holds it. Taking over the lock of a process that died is said on stderr."""
+    import sys
+
+    from nvs_jax.records_io import LockedError, WorkdirLock
+
+    lock = WorkdirLock(workdir)
+    if jax.process_index() != 0:
+        return lock  # unlocked: release() is a no-op
+    try:
+        lock.acquire()
+    except LockedError as e:
+        raise WorkdirError(str(e)) from None
+    if lock.taken_over is not None:
+        print(f"{workdir}: took over the lock of process {lock.taken_over.get('pid', '?')}, which is no longer "
+              "running (a training that was killed)", file=sys.stderr)
+    return lock
+
+
+def check_unlocked(workdir) -> None:
+    """`WorkdirError` when a live training holds the work dir's lock (nothing is created or taken)."""
+    from nvs_jax.records_io import LockedError, WorkdirLock
+
+    if jax.process_index() != 0 or not Path(workdir).is_dir():
+        return
+    try:
+        WorkdirLock(workdir).check()
+    except LockedError as e:
+        raise WorkdirError(str(e)) from None
+
+
+def _saved_steps(workdir: Path) -> list[int]:
+    """The steps of the finished checkpoints in ``workdir/checkpoints`` (orbax renames each when complete)."""
+    d = workdir / "checkpoints"
+    return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit() and p.is_dir()) if d.is_dir() else []
+
+
+CORRUPT_DIR = "corrupt"
+
+
+def _restore_for_resume(ckpt: Checkpoints, abstract, workdir: Path, resume_from: int | None, *, reopen=False):
+    """The state to resume from: the latest checkpoint, or ``resume_from``.
+
+    A latest checkpoint that cannot be read (files a kill or a full disk cut short) raises `WorkdirError`
+    naming it and the newest intact one. ``resume_from=S`` restores checkpoint S and moves the later
+    ones to ``workdir/corrupt/`` (kept, out of the run's way), so the run saves its steps anew. With
+    ``reopen``, returns ``(ckpt, state)``: the manager reopened when checkpoints were moved.
+    """
+    steps = sorted(ckpt.last.all_steps())
+    where = workdir / "checkpoints"
+    if resume_from is not None:
+        if resume_from not in steps:
+            ckpt.close()
+            raise WorkdirError(f"resume_from={resume_from}: no checkpoint at that step in {where}; saved: {steps}")
+        try:
+            state = ckpt.restore(abstract, resume_from)
+        except CorruptCheckpointError:
+            ckpt.close()
+            raise
+        later = [s for s in steps if s > resume_from]
+        if later:
+            ckpt.close()
+            aside = workdir / CORRUPT_DIR
+            aside.mkdir(exist_ok=True)
+            for s in later:
+                dst, n = aside / f"checkpoint_{s}", 1
+                while dst.exists():
+                    dst, n = aside / f"checkpoint_{s}-{n}", n + 1
+                (where / str(s)).rename(dst)
+            import sys
+
+            print(f"resuming from checkpoint {resume_from}; moved checkpoint(s) {later} to {aside}", file=sys.stderr)
+            ckpt = Checkpoints(workdir, ckpt.keep)
+        return (ckpt, state) if reopen else state
+    try:
+        state = ckpt.restore(abstract, "latest")
+    except CorruptCheckpointError as e:
+        intact = None
+        for s in reversed(steps[:-1]):
+            try:
+                ckpt.restore(abstract, s)
+            except CorruptCheckpointError:
+                continue
+            intact = s
+            break
+        ckpt.close()
+        hint = (f"checkpoint {intact} is intact: resume from it with --resume-from {intact} (resume_from={intact}; "
+                f"the later checkpoints are then moved to {workdir / CORRUPT_DIR})") if intact is not None else \
+            "no earlier checkpoint is intact"
+        raise WorkdirError(f"{e}; {hint}") from None
+    return (ckpt, state) if reopen else state
+
+
+def _loop(spec, model_cfg, cfg: TrainConfig, state, ckpt: Checkpoints, workdir: Path, mesh, train_ds, val_ds,
+          host_batch, metric: str, direction: str) -> FitResult:
+    """The training loop of `fit` from ``state`` to ``cfg.steps`` (the work dir locked and prepared)."""
     repl, _ = shardings(mesh)
-    if ckpt.latest_step() is not None:
-        state = ckpt.restore(abstract)
-    else:
-        state = make_init(spec, model_cfg, mesh)(first, init_key, loop_key)
-        ckpt.save(state)
-    del first
     start = int(jax.device_get(state.step))
     if start >= cfg.steps:
         ckpt.close()
@@ -384,7 +564,11 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
     step_fn = make_train_step(spec, model_cfg, mesh, nan_guard=cfg.nan_guard)
     steps = jax.device_put(jnp.asarray(cfg.steps, jnp.int32), repl)
     vis_ds = val_ds if val_ds is not None else train_ds
-    log = Logger(workdir, start, cfg.steps, cfg.progress, cfg.tensorboard)
+    try:
+        log = Logger(workdir, start, cfg.steps, cfg.progress, cfg.tensorboard)
+    except BaseException:
+        ckpt.close()
+        raise
     halted = jax.device_put(jnp.asarray(False), repl)
     pending = []  # (step, halted, metrics) of the steps dispatched since the last look at the latch
     t0, done = time.perf_counter(), 0
@@ -549,6 +733,7 @@ def score_run(workdir, data, split: str = "test", *, model: str | None = None, c
         ds = load_dataset(data, split, image_size=train_cfg.image_size or None)
         where = str(data)
     check_data(spec, ds, where)
+    check_scene(spec, workdir, ds, where)
     if limit is not None and limit < 1:
         raise ConfigError(f"limit must be >= 1, got {limit}")
     if spec.eval_sources:
