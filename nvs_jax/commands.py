@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nvs_jax.data.dataset import atomic_write_bytes
-from nvs_jax.visual import image_grid, save_png, to_uint8
+from nvs_jax.records_io import DISK_FULL_ERRNOS, write_bytes_atomically
+from nvs_jax.visual import image_grid, to_uint8
 
 __all__ = ["register", "train_command", "evaluate_command", "render_command", "report_command",
            "trajectory", "UsageError"]
@@ -56,6 +56,13 @@ def _guarded(fn):
         except train.NonFiniteError as e:
             print(f"nvs-jax {args.command}: {e}", file=sys.stderr)
             return 1
+        except OSError as e:
+            if e.errno not in DISK_FULL_ERRNOS:
+                raise
+            where = f" writing {e.filename}" if e.filename else ""
+            print(f"nvs-jax {args.command}: error: {os.strerror(e.errno).lower()}{where}; what was written before "
+                  "is kept: free space and run the same command again", file=sys.stderr)
+            return 2
 
     run.__name__ = fn.__name__
     return run
@@ -89,6 +96,7 @@ def _resolve_train_config(spec, args, workdir: Path):
     else:
         preset = args.preset or "cpu"
         train_cfg, model_cfg = train.resolve_config(spec, preset, overrides)
+    train.check_finite_config(train_cfg, model_cfg)
     return preset, train_cfg, model_cfg
 
 
@@ -107,20 +115,33 @@ def train_command(args) -> int:
         raise UsageError("train needs --data DIR and --workdir W (or --show-config)")
     workdir = Path(args.workdir)
     preset, train_cfg, model_cfg = _resolve_train_config(spec, args, workdir)
+    train.check_unlocked(workdir)  # another training in this work dir: refused before any work
     size = train_cfg.image_size or None
     data = Path(args.data)
+    if args.resume_from is not None and args.resume_from < 0:
+        raise UsageError(f"--resume-from must be a step >= 0, got {args.resume_from}")
+    splits = _splits(data)
+    if args.val_split is not None and args.val_split not in splits:
+        raise UsageError(f"--val-split {args.val_split!r}: {data} has no such split; it has {splits}")
     train_ds = load_dataset(data, "train", image_size=size)
     train.check_data(spec, train_ds, str(data))
-    val_ds = load_dataset(data, args.val_split, image_size=size) if args.val_split in _splits(data) else None
+    val_split = args.val_split or "val"
+    val_ds = load_dataset(data, val_split, image_size=size) if val_split in splits else None
     if train_cfg.batch_size > len(train_ds):
         raise train.ConfigError(f"batch_size={train_cfg.batch_size} is larger than the {len(train_ds)} items of the "
                                 "training data; lower batch_size or generate more data")
     if jax_process_index() == 0:
         print(f"training {spec.name} ({preset}) on {data} ({len(train_ds)} items"
-              f"{', validation on ' + args.val_split if val_ds is not None else ', no validation split'}) "
+              f"{', validation on ' + val_split if val_ds is not None else ', no validation split'}) "
               f"into {workdir}", file=sys.stderr)
-    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset=preset, data_path=data)
+    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset=preset, data_path=data,
+                       resume_from=args.resume_from)
     step = int(result.state.step)
+    if result.start_step >= train_cfg.steps:
+        if jax_process_index() == 0:
+            print(f"nothing to do: {workdir} is at step {step} and steps={train_cfg.steps}; the run and its "
+                  f"{train.CONFIG_FILE} are left as they were (give steps > {step} to train on)", file=sys.stderr)
+        return 0
     if jax_process_index() == 0:
         verb = "resumed at step %d, " % result.start_step if result.start_step else ""
         print(f"{verb}finished at step {step} ({result.steps_per_second:.2f} steps/s); checkpoints in "
@@ -151,15 +172,20 @@ def evaluate_command(args) -> int:
     ev, spec, ds, stored = scored.evaluation, scored.spec, scored.dataset, scored.stored
     from nvs_jax import results
 
+    import imageio.v3 as iio
+
     per = ev.per_example
     summary_only = {k: v for k, v in ev.summary.items() if k not in per}
+    samples = iio.imwrite("<bytes>", to_uint8(image_grid(train.visual_rows(ev.batch, ev.predictions))), extension=".png")
+    # metrics.json, per_example.csv and samples.png replace the old record together (a kill or a full
+    # disk leaves the old one whole)
     summary = results.write_record(
         out, model=spec.name, per_example=per, directions=ev.directions, summary=summary_only, pairs=ds.pairs,
         preset=stored.get("preset"), step=scored.step, checkpoint=str(which), split=args.split,
         data=str(Path(args.data).absolute()), family=ds.family, workdir=str(Path(args.workdir).absolute()),
-        samples="samples.png", model_config=stored.get("model_config"), train=stored.get("train"))
+        samples="samples.png", model_config=stored.get("model_config"), train=stored.get("train"),
+        files={"samples.png": samples})
     order = list(summary["metrics"])
-    save_png(out / "samples.png", image_grid(train.visual_rows(ev.batch, ev.predictions)))
     means = ", ".join(f"{k} {summary['metrics'][k]['mean']:.4g}" for k in order[:6]
                       if summary["metrics"][k]["mean"] is not None)
     print(f"{spec.name} step {summary['step']} on {args.split} ({summary['num_examples']} examples): {means}")
@@ -211,18 +237,28 @@ def trajectory(kind: str, frames: int, *, radius: float, focus: float, max_angle
     return np.stack(poses).astype(np.float32)
 
 
-def _read_path_file(path: Path) -> np.ndarray:
+def _read_path_file(path: Path, key: str = "tgt_from_src") -> np.ndarray:
+    """``--path FILE``: ``[N, 4, 4]`` rigid transforms, ``key`` naming what they are (``tgt_from_src`` for
+    view-conditioned models, ``c2w`` for models that render a camera alone; also the .json key read)."""
+    from nvs_jax import camera
+
+    what = {"tgt_from_src": "tgt_from_src transforms", "c2w": "camera-to-world poses (OpenCV, world frame)"}[key]
     try:
         if path.suffix == ".npy":
             arr = np.load(path, allow_pickle=False)
         else:
             raw = json.loads(path.read_text())
-            arr = np.asarray(raw["tgt_from_src"] if isinstance(raw, dict) else raw, dtype=np.float64)
+            arr = np.asarray(raw[key] if isinstance(raw, dict) else raw, dtype=np.float64)
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise UsageError(f"{path}: expected [N, 4, 4] tgt_from_src transforms (.npy, or .json with a list or "
-                         f"a 'tgt_from_src' key): {e}") from None
-    if arr.ndim != 3 or arr.shape[1:] != (4, 4) or not np.all(np.isfinite(arr)):
-        raise UsageError(f"{path}: expected finite [N, 4, 4] transforms, got shape {arr.shape}")
+        raise UsageError(f"--path {path}: expected [N, 4, 4] {what} (.npy, or .json with a list or "
+                         f"a {key!r} key): {type(e).__name__}: {e}") from None
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4) or arr.shape[0] < 1 or not np.issubdtype(arr.dtype, np.number):
+        raise UsageError(f"--path {path}: expected [N, 4, 4] {what}, got shape {arr.shape}")
+    for i, m in enumerate(arr):
+        try:
+            camera.check_pose(m, f"--path {path}: matrix {i}")
+        except ValueError as e:  # the rigid-pose check the data loader applies
+            raise UsageError(f"{e} (expected rigid {what})") from None
     return arr.astype(np.float32)
 
 
@@ -300,6 +336,13 @@ def render_command(args) -> int:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
             raise UsageError("writing .mp4 needs the imageio-ffmpeg package; write a .gif instead") from None
+    for name, value in (("--focus", args.focus), ("--distance", args.distance)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{name} must be a positive distance, got {value} (leave it out for the default)")
+    if not math.isfinite(args.radius) or args.radius < 0:
+        raise UsageError(f"--radius must be >= 0, got {args.radius}")
+    if not 0 <= args.seed < 2 ** 31:
+        raise UsageError(f"--seed must be an integer in [0, 2^31), got {args.seed}")
     spec, train_cfg, model_cfg, stored = train.load_run(args.workdir, args.model)
     data = read_json(Path(args.workdir) / train.DATA_FILE)
     size = tuple(data["image_size"])
@@ -308,7 +351,7 @@ def render_command(args) -> int:
     if args.input is None:
         raise UsageError(f"{spec.name!r} renders from one input view: give --input IMAGE or SPLIT:INDEX")
     image, k, c2w_src, med = _input_view(args, data, size)
-    focus = args.focus or med or data.get("median_depth") or 2.0
+    focus = args.focus if args.focus is not None else (med or data.get("median_depth") or 2.0)
     if Path(args.path).suffix in (".npy", ".json"):
         tgt_from_src = _read_path_file(Path(args.path))
     else:
@@ -357,9 +400,9 @@ def _render_from_poses(args, spec, train_cfg, model_cfg, data: dict, out: Path) 
     if args.input is not None:
         raise UsageError(f"{spec.name!r} renders from a camera path alone; drop --input")
     if Path(args.path).suffix in (".npy", ".json"):
-        c2w = _read_path_file(Path(args.path))  # here: world camera-to-world poses
+        c2w = _read_path_file(Path(args.path), "c2w")  # here: world camera-to-world poses
     else:
-        distance = args.distance or data.get("camera_distance") or 1.0
+        distance = args.distance if args.distance is not None else (data.get("camera_distance") or 1.0)
         c2w = world_path(args.path, args.frames, distance=distance, elevation_deg=args.elevation)
     n = c2w.shape[0]
     k = np.asarray(data["intrinsics"], np.float32)
@@ -401,9 +444,16 @@ def _write_video(args, out: Path, video: np.ndarray) -> None:
 
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".gif":
-        atomic_write_bytes(out, iio.imwrite("<bytes>", video, extension=".gif", duration=1000.0 / args.fps, loop=0))
-    else:
-        iio.imwrite(out, video, fps=args.fps)
+        write_bytes_atomically(out, iio.imwrite("<bytes>", video, extension=".gif", duration=1000.0 / args.fps,
+                                                loop=0))
+    else:  # ffmpeg writes a file: into a temporary one beside OUT, renamed when whole, removed on failure
+        tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}{out.suffix}")
+        try:
+            iio.imwrite(tmp, video, fps=args.fps)
+            os.replace(tmp, out)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
     print(f"wrote {video.shape[0]} frames to {out}")
 
 
@@ -419,8 +469,20 @@ def _load_result(path: Path) -> tuple[dict, Path]:
         d = json.loads(f.read_text())
     except json.JSONDecodeError as e:
         raise UsageError(f"{f}: not valid JSON ({e})") from None
-    if "metrics" not in d or "model" not in d:
+    if not isinstance(d, dict) or "metrics" not in d or "model" not in d:
         raise UsageError(f"{f}: not an nvs-jax evaluate result (needs 'model' and 'metrics')")
+    if not isinstance(d["metrics"], dict):
+        raise UsageError(f"{f}: 'metrics' must be an object {{name: {{mean, std, ...}}}}, got a "
+                         f"{type(d['metrics']).__name__}")
+    for name, m in d["metrics"].items():
+        if not isinstance(m, dict):
+            raise UsageError(f"{f}: metric {name!r} must be an object {{mean, std, ...}}, got {json.dumps(m)[:40]}")
+        for key in ("mean", "std"):
+            v = m.get(key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise UsageError(f"{f}: metric {name!r}: {key} must be a number or null, got {json.dumps(v)[:40]}")
+    if not isinstance(d.get("directions", {}), dict):
+        raise UsageError(f"{f}: 'directions' must be an object {{metric: max|min}}")
     return d, f.parent
 
 
@@ -550,7 +612,11 @@ def register(subparsers) -> None:
     t.add_argument("--data", default=None, help="dataset directory (required unless --show-config)")
     t.add_argument("--workdir", default=None, help="checkpoints, logs and the resolved config go here")
     t.add_argument("--preset", default=None, help="smoke, cpu, paper, or another the model names (SynSin: released, gpu; --show-config lists a preset's values; default: the work dir's, else cpu)")
-    t.add_argument("--val-split", default="val", help="split used for validation (default val, if present)")
+    t.add_argument("--val-split", default=None, help="split used for validation (default: val, if present; a "
+                   "split named here must exist)")
+    t.add_argument("--resume-from", type=int, default=None, metavar="STEP",
+                   help="resume from checkpoint STEP rather than the latest (when a later one is corrupt: the later "
+                   "ones are moved to WORKDIR/corrupt/)")
     t.add_argument("--show-config", action="store_true",
                    help="print MODEL's resolved config (preset + overrides: every key and value) and exit")
     t.add_argument("overrides", nargs="*", metavar="key=value")
@@ -586,7 +652,8 @@ def register(subparsers) -> None:
     r.add_argument("--distance", type=float, default=None,
                    help="camera-alone models: distance of the path from the origin (default: the training cameras')")
     r.add_argument("--elevation", type=float, default=0.0, help="camera-alone models: orbit elevation in degrees")
-    r.add_argument("--seed", type=int, default=0, help="camera-alone generative models: which latent to render")
+    r.add_argument("--seed", type=int, default=0, help="camera-alone generative models: which latent to render "
+                   "(0 to 2^31 - 1)")
     r.add_argument("--checkpoint", default="best")
     r.set_defaults(func=_guarded(render_command))
 

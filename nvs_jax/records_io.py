@@ -59,6 +59,9 @@ def write_bytes_atomically(path, data: bytes) -> Path:
     try:
         _write_synced(tmp, data)
         os.replace(tmp, path)
+    except OSError as e:
+        _remove(tmp)
+        raise OSError(e.errno, e.strerror, str(path)) from None  # the file asked for, not the temporary one
     except BaseException:
         _remove(tmp)
         raise
@@ -147,6 +150,10 @@ def write_unit(out, files: Mapping[str, bytes]) -> Path:
             os.rename(out, old)
             os.rename(tmp, out)
             _remove(old)
+    except OSError as e:
+        _remove(tmp)
+        name = Path(e.filename).name if e.filename else None
+        raise OSError(e.errno, e.strerror, str(out / name) if name in files else str(out)) from None
     except BaseException:
         _remove(tmp)
         raise

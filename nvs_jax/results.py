@@ -28,7 +28,6 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from nvs_jax.data.dataset import atomic_write_bytes
 
 __all__ = ["parse_names", "parse_seeds", "metric_stats", "machine_info", "write_record", "read_record", "read_per_example", "seed_table",
            "bootstrap_difference", "finding", "stack_seeds"]
@@ -100,15 +99,18 @@ def machine_info() -> dict:
 
 def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], directions: Mapping[str, str],
                  summary: Mapping[str, float] | None = None, pairs: np.ndarray | None = None,
-                 unsummarised: Sequence[str] = (), **meta) -> dict:
-    """Write an evaluation record into directory ``out`` (created; files replaced atomically).
+                 unsummarised: Sequence[str] = (), files: Mapping[str, bytes] | None = None, **meta) -> dict:
+    """Write an evaluation record into directory ``out`` (created), as a unit: ``metrics.json``,
+    ``per_example.csv`` and ``files`` replace the old record together (`nvs_jax.records_io.write_unit`),
+    so a reader never finds the new metrics beside the old examples.
 
     per_example: ``{"index": [N] int, metric: [N] float, ...}``; summary: metrics of the whole split
     (no per-example values, e.g. SWD) as floats; pairs: the dataset's ``[num_pairs, 2]`` (src, tgt)
     view table, so each row names its views; unsummarised: per-example columns that are data, not
     metrics (e.g. the angles a measure read), kept in ``per_example.csv`` without a summary in
     ``metrics.json``; meta: anything else for ``metrics.json`` (preset, step,
-    split, data, seed, ...); ``machine`` defaults to `machine_info`. Returns the record written to
+    split, data, seed, ...); ``machine`` defaults to `machine_info`; files: other files of the record
+    ({name: bytes}, e.g. its sample grid). Returns the record written to
     ``metrics.json``.
     """
     out = Path(out)
@@ -141,8 +143,6 @@ def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], dire
     record = {"model": model, **meta, "num_examples": int(index.size), "metrics": metrics,
               "directions": {k: directions[k] for k in order if k in directions and k in metrics},
               "per_example": "per_example.csv"}
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "metrics.json", (json.dumps(record, indent=1, default=str) + "\n").encode())
     rows = io.StringIO()
     w = csv.writer(rows)
     cols = [k for k in order if k in per_example]
@@ -151,7 +151,11 @@ def write_record(out, *, model: str, per_example: Mapping[str, np.ndarray], dire
     for r, idx in enumerate(index):
         pair = [int(x) for x in pairs[int(idx)]] if pairs is not None else []
         w.writerow([int(idx)] + pair + [_fmt(per_example[k][r]) for k in cols])
-    atomic_write_bytes(out / "per_example.csv", rows.getvalue().encode())
+    from nvs_jax.records_io import write_unit
+
+    write_unit(out, {**dict(files or {}),
+                     "metrics.json": (json.dumps(record, indent=1, default=str) + "\n").encode(),
+                     "per_example.csv": rows.getvalue().encode()})
     return record
 
 

@@ -178,16 +178,55 @@ def _read_depth(path: Path, shape: tuple[int, int]) -> np.ndarray:
     return d.astype(np.float32)
 
 
+def _field(d: dict, key: str, where: str, kind=float, default=None):
+    """``d[key]`` as a ``kind`` (float or int); `DatasetError` naming the file and the field when it is
+    null, text or not finite. ``default`` when the key is absent."""
+    if key not in d:
+        return default
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise DatasetError(f"{where}: field {key!r} must be a number, got {json.dumps(v)}")
+    if not np.isfinite(v):
+        raise DatasetError(f"{where}: field {key!r} must be finite, got {v}")
+    if kind is int:
+        if float(v) != int(v):
+            raise DatasetError(f"{where}: field {key!r} must be an integer, got {v}")
+        return int(v)
+    return float(v)
+
+
+# nerfstudio's camera models that are a pinhole camera; the distortion coefficients of its others
+_PINHOLE_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
+_DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+
+
+def _check_pinhole(merged: dict, where: str) -> None:
+    """`DatasetError` for a camera nvs_jax would read wrongly: its models and ops assume a pinhole camera,
+    so a fisheye / equirectangular model or non-zero distortion would silently misplace every pixel."""
+    model = merged.get("camera_model")
+    if model is not None and str(model).upper() not in _PINHOLE_MODELS:
+        raise DatasetError(f"{where}: camera_model {model!r} is not a pinhole camera; nvs_jax reads pinhole cameras "
+                           f"only ({', '.join(_PINHOLE_MODELS)}): undistort the images first")
+    dist = {k: merged[k] for k in _DISTORTION_KEYS if k in merged}
+    for k in dist:
+        _field(merged, k, where)
+    dist = {k: v for k, v in dist.items() if v != 0}
+    if dist:
+        raise DatasetError(f"{where}: lens distortion ({', '.join(f'{k}={v}' for k, v in dist.items())}) is not "
+                           "supported; nvs_jax reads pinhole cameras only: undistort the images first")
+
+
 def _frame_intrinsics(spec: dict, frame: dict, width: int, height: int, where: str) -> np.ndarray:
     """nerfstudio intrinsics (frame overrides the top level) or NeRF-synthetic's camera_angle_x."""
     merged = {**spec, **frame}
+    _check_pinhole(merged, where)
     if "fl_x" in merged:
-        fl_x = float(merged["fl_x"])
-        fl_y = float(merged.get("fl_y", fl_x))
-        cx = float(merged.get("cx", width / 2.0))
-        cy = float(merged.get("cy", height / 2.0))
+        fl_x = _field(merged, "fl_x", where)
+        fl_y = _field(merged, "fl_y", where, default=fl_x)
+        cx = _field(merged, "cx", where, default=width / 2.0)
+        cy = _field(merged, "cy", where, default=height / 2.0)
     elif "camera_angle_x" in merged:
-        fl_x = fl_y = 0.5 * width / np.tan(0.5 * float(merged["camera_angle_x"]))
+        fl_x = fl_y = 0.5 * width / np.tan(0.5 * _field(merged, "camera_angle_x", where))
         cx, cy = width / 2.0, height / 2.0
     else:
         raise DatasetError(f"{where}: no intrinsics (need fl_x/fl_y/cx/cy or camera_angle_x)")
@@ -206,14 +245,20 @@ def load_transforms(path, *, background: float | None = None) -> Dataset:
     """
     path = Path(path)
     spec = read_json(path)
+    if not isinstance(spec, dict):
+        raise DatasetError(f"{path}: expected a JSON object with 'frames', got a {type(spec).__name__}")
     frames = spec.get("frames")
     if not isinstance(frames, list) or not frames:
         raise DatasetError(f"{path}: 'frames' must be a non-empty list")
     root = path.parent
     images, depths, ks, poses, scenes = [], [], [], [], []
     has_depth = all("depth_file_path" in f for f in frames)
+    for key in ("h", "w"):
+        _field(spec, key, str(path), int)
     for n, fr in enumerate(frames):
         where = f"{path} (frame {n})"
+        if not isinstance(fr, dict):
+            raise DatasetError(f"{where}: a frame must be a JSON object, got {json.dumps(fr)[:40]}")
         if "file_path" not in fr or "transform_matrix" not in fr:
             raise DatasetError(f"{where}: needs 'file_path' and 'transform_matrix'")
         img_path = root / fr["file_path"]
@@ -227,12 +272,12 @@ def load_transforms(path, *, background: float | None = None) -> Dataset:
         try:
             c2w_gl = np.asarray(fr["transform_matrix"], dtype=np.float64)
             poses.append(camera.opengl_to_opencv(c2w_gl))
-        except ValueError as e:
+        except (ValueError, TypeError) as e:
             raise DatasetError(f"{where}: bad transform_matrix: {e}") from None
         images.append(img)
         if has_depth:
             depths.append(_read_depth(root / fr["depth_file_path"], (h, w)))
-        scenes.append(int(fr.get("scene", 0)))
+        scenes.append(_field(fr, "scene", where, int, default=0))
     shapes = {im.shape for im in images}
     if len(shapes) > 1:
         raise DatasetError(f"{path}: frames have different image sizes {sorted(shapes)}")
@@ -270,7 +315,8 @@ def load_dataset(path, split: str = "train", *, image_size=None, background: flo
         raise DatasetError(f"{path}: dataset directory not found")
     if not path.is_dir():
         raise DatasetError(f"{path}: is a file; a dataset is a directory")
-    nerf = (path / f"transforms_{split}.json").exists() or (path / "transforms.json").exists()
+    _check_generation_finished(path)
+    nerf = _nerf_splits(path)
     dv = None if (path / "meta.json").exists() or nerf else _deepvoxels_scenes(path, object_name)
     if object_name is not None and dv is None:
         raise DatasetError(f"{path}: an object name ({object_name!r}) applies only to a DeepVoxels "
@@ -295,13 +341,17 @@ def load_dataset(path, split: str = "train", *, image_size=None, background: flo
             except (TypeError, ValueError):
                 raise DatasetError(f"{path / split / 'pairs.json'}: 'pairs' must be a list of [src, tgt]") from None
         try:
-            ds = dataclasses.replace(ds, pairs=pairs, meta={**meta, "split": split})
+            ds = dataclasses.replace(ds, pairs=pairs, meta={**meta, "split": split, "dataset_root": str(path.resolve())})
         except ValueError as e:
             raise DatasetError(f"{path / split / 'pairs.json'}: {e}") from None
     elif nerf:
-        f = path / f"transforms_{split}.json"
-        ds = load_transforms(f if f.exists() else path / "transforms.json", background=background)
-        ds = dataclasses.replace(ds, meta={**ds.meta, "split": split})
+        if split not in nerf:
+            lone = list(nerf.values()) == [path / "transforms.json"]
+            hint = (" (a lone transforms.json is the split 'train'; add transforms_<split>.json files for others)"
+                    if lone else "")
+            raise DatasetError(f"{path}: no split {split!r}; it has {list(nerf)}{hint}")
+        ds = load_transforms(nerf[split], background=background)
+        ds = dataclasses.replace(ds, meta={**ds.meta, "split": split, "dataset_root": str(path.resolve())})
     elif dv is not None:
         scenes, obj = dv
         if split not in scenes:
@@ -310,7 +360,10 @@ def load_dataset(path, split: str = "train", *, image_size=None, background: flo
                     "<root>/{train,validation,test}/<object>/ for more)") if lone else ""
             raise DatasetError(f"{path}: no split {split!r}; this DeepVoxels data has {list(scenes)}{hint}")
         ds = load_deepvoxels(scenes[split], background=background)
-        ds = dataclasses.replace(ds, meta={**ds.meta, "split": split, "splits": list(scenes), "object": obj})
+        sc = Path(scenes[split]).resolve()
+        root = sc.parent.parent if obj is not None else (sc.parent if sc.name in _DV_DIR_SPLIT else sc)
+        ds = dataclasses.replace(ds, meta={**ds.meta, "split": split, "splits": list(scenes), "object": obj,
+                                           "dataset_root": str(root)})
     else:
         raise DatasetError(f"{path}: not a dataset (no meta.json, transforms*.json or intrinsics.txt)")
     if image_size is not None:
@@ -329,17 +382,35 @@ def list_splits(path, *, object_name: str | None = None) -> list[str]:
     if not path.is_dir():
         raise DatasetError(f"{path}: dataset directory not found" if not path.exists()
                            else f"{path}: is a file; a dataset is a directory")
+    _check_generation_finished(path)
     if (path / "meta.json").exists():
         return list(read_json(path / "meta.json").get("splits", []))
-    nerf = [s for s in ("train", "val", "test") if (path / f"transforms_{s}.json").exists()]
+    nerf = _nerf_splits(path)
     if nerf:
-        return nerf
-    if (path / "transforms.json").exists():
-        return ["train"]
+        return list(nerf)
     dv = _deepvoxels_scenes(path, object_name)
     if dv is None:
         raise DatasetError(f"{path}: not a dataset (no meta.json, transforms*.json or intrinsics.txt)")
     return list(dv[0])
+
+
+def _check_generation_finished(path: Path) -> None:
+    """`DatasetError` for a directory `nvs_jax.data.generate` began and did not finish (its job file is
+    there, its ``meta.json``, written last, is not)."""
+    if (path / ".generate.json").exists() and not (path / "meta.json").exists():
+        raise DatasetError(f"{path}: dataset is incomplete (generation was interrupted before meta.json was written; "
+                           "run the same generate command again to resume)")
+
+
+def _nerf_splits(path: Path) -> dict[str, Path]:
+    """{split: file} of a nerfstudio / NeRF-synthetic directory: its ``transforms_<split>.json`` files, or a
+    lone ``transforms.json`` as the split ``train``; empty when it has neither."""
+    found = {p.name[len("transforms_"):-len(".json")]: p for p in sorted(path.glob("transforms_*.json"))}
+    found = {s: p for s, p in found.items() if s}
+    if not found and (path / "transforms.json").is_file():
+        found = {"train": path / "transforms.json"}
+    order = ["train", "val", "test"]
+    return dict(sorted(found.items(), key=lambda kv: (order.index(kv[0]) if kv[0] in order else 3, kv[0])))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -409,6 +480,10 @@ def _deepvoxels_scenes(path: Path, object_name: str | None) -> tuple[dict[str, P
         scene = d if obj is None else d / obj
         if _is_dv_scene(scene):
             scenes[split] = scene
+        elif scene.is_dir() and ((scene / "rgb").is_dir() or (scene / "pose").is_dir()):
+            # the split's views are there but not its camera: refuse rather than leave the split out
+            raise DatasetError(f"{scene / 'intrinsics.txt'}: file not found (the {split!r} split"
+                               + (f" of object {obj!r}" if obj else "") + ")")
     return scenes, obj
 
 
@@ -433,6 +508,10 @@ def _read_intrinsics_txt(kfile: Path) -> dict:
         raise DatasetError(f"{kfile}: the grid barycenter needs three numbers and every value must be finite")
     if f <= 0 or h0 <= 0 or w0 <= 0:
         raise DatasetError(f"{kfile}: focal length and image size must be positive, got f={f}, H W = {h0} {w0}")
+    if scale <= 0:
+        raise DatasetError(f"{kfile}: the grid scale (line 4) must be positive, got {scale}")
+    if near < 0:
+        raise DatasetError(f"{kfile}: the near plane (line 3) must be >= 0, got {near}")
     try:  # like the official parser: a sixth line that is no integer means camera-to-world poses
         world2cam = bool(int(lines[5][0])) if len(lines) > 5 else False
     except ValueError:
