@@ -109,6 +109,13 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), str(b))
 
 
+def _link_or_copy(src, dst) -> None:
+    try:
+        os.link(src, dst, follow_symlinks=False)
+    except OSError:
+        shutil.copy2(src, dst, follow_symlinks=False)
+
+
 def write_unit(out, files: Mapping[str, bytes]) -> Path:
     """Write ``files`` ({name: bytes}) as directory ``out``, all of them or none.
 
@@ -118,7 +125,7 @@ def write_unit(out, files: Mapping[str, bytes]) -> Path:
     the atomic exchange is missing, the old directory is renamed aside and the new one renamed into
     place (a reader may then briefly find no ``out``, never a mix).
     """
-    out = Path(out)
+    out = Path(os.path.abspath(out))  # "." and ".." name their directory
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"{out} is a file, not a directory")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -133,12 +140,9 @@ def write_unit(out, files: Mapping[str, bytes]) -> Path:
                     continue
                 dst = tmp / entry.name
                 if entry.is_dir() and not entry.is_symlink():
-                    shutil.copytree(entry, dst, symlinks=True)
+                    shutil.copytree(entry, dst, symlinks=True, copy_function=_link_or_copy)
                 else:
-                    try:
-                        os.link(entry, dst, follow_symlinks=False)
-                    except OSError:
-                        shutil.copy2(entry, dst, follow_symlinks=False)
+                    _link_or_copy(entry, dst)
         for name, data in files.items():
             _write_synced(tmp / name, data)
         if not out.exists():

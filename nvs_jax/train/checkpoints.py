@@ -2,8 +2,11 @@
 
 A work dir holds ``config.json`` (the resolved config), ``data.json`` (what the training data was),
 ``checkpoints/`` (the last ``keep``), ``best/`` (the best by validation), ``metrics.jsonl``, ``tb/``,
-``images/`` and, after a non-finite step, ``debug/step_<s>/``. Orbax writes each checkpoint to a
-temporary directory and renames it when complete, so a run killed while saving keeps the earlier ones.
+``images/``, after a non-finite step ``debug/step_<s>/``, while a training runs ``.lock`` (whose
+process holds it, `nvs_jax.records_io.WorkdirLock`), and after a resume past corrupt checkpoints
+``corrupt/checkpoint_<s>/``. Orbax writes each checkpoint to a temporary directory and renames it when
+complete, so a run killed while saving keeps the earlier ones; files cut short after that (a full disk,
+a copy) are reported as `CorruptCheckpointError`.
 """
 
 from __future__ import annotations
