@@ -424,28 +424,33 @@ def depth_floor(depth, d_min):
 
 
 def camera_contrast(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, ratio, occlusion_aware,
-                    occlusion_tolerance: float = 0.0):
+                    occlusion_tolerance: float = 0.0, mean: str = "all"):
     """The camera-contrast term (beyond the paper): per pair, relu(L_warp - ratio · L_still), averaged over
     the pairs. rgb [B, H, W, C], depth [B, H, W], c2w [B, 4, 4], intrinsics [3, 3] -> scalar.
 
-    L_warp is the colour part of L_3D (`consistency_loss` with no depth term: both directions, the
-    official all-pixel mean) and L_still the same two directions under the explanation "nothing moved",
-    2 · mean |rgb1 - rgb2|. Why: at a flat initial depth Eq. 5 is lowest for a pair that ignores the camera
-    (rgb1 = rgb2 makes L_warp small and nothing pushes back, `experiments/rgbdgan/README.md`); this
-    term is zero only once the generated depth's warp explains the pair at least 1 / ratio times better
-    than no motion at all, which a camera-ignoring pair (L_still = 0) never does. Nothing is asked of the
-    images beyond that, so the GAN decides what the views look like.
+    L_warp is the colour part of Eq. 5 (both directions) and L_still the same two directions under the
+    explanation "nothing moved", |rgb1 - rgb2| at the same pixel. Why: at a flat initial depth Eq. 5 is
+    lowest for a pair that ignores the camera (rgb1 = rgb2 makes L_warp small and nothing pushes back:
+    `experiments/rgbdgan/README.md`, the probe); this term is zero only once the generated depth's warp
+    explains the pair at least 1 / ratio times better than no motion, which a camera-ignoring pair
+    (L_still = 0) never does. ``mean="all"``: L_warp is the official all-pixel mean (invalid pixels count
+    as 0) and L_still the mean over every pixel -- a generator can then lower L_warp by making pixels
+    invalid; ``"valid"``: both are means over the pixels valid in each direction.
     """
-    h, w = depth1.shape[1:3]
+    if mean not in ("all", "valid"):
+        raise ValueError(f"mean must be 'all' or 'valid', got {mean!r}")
+    h, w, c = rgb1.shape[1:]
 
-    def warp_colour(r1, d1, r2, d2, a, b):
+    def one(r1, d1, r2, d2, a, b):
         t = warp.rgbd_consistency_terms(r1, d1, r2, d2, intrinsics, a, b, occlusion_aware=occlusion_aware,
                                         occlusion_tolerance=occlusion_tolerance)
-        return jnp.sum(t.rgb * t.count / (h * w))
+        still = jnp.sum(jnp.abs(r1 - r2), axis=-1)  # [H, W], the same pixel in both views
+        if mean == "all":
+            return jax.nn.relu(jnp.sum(t.rgb * t.count / (h * w)) - ratio * 2.0 * jnp.sum(still) / (h * w * c))
+        l_still = jnp.sum(t.mask * still[None], axis=(1, 2)) / (jnp.maximum(t.count, 1) * c)
+        return jax.nn.relu(jnp.sum(t.rgb) - ratio * jnp.sum(l_still))
 
-    l_warp = jax.vmap(warp_colour)(rgb1, depth1, rgb2, depth2, c2w1, c2w2)
-    l_still = 2.0 * jnp.mean(jnp.abs(rgb1 - rgb2), axis=(1, 2, 3))
-    return jnp.mean(jax.nn.relu(l_warp - ratio * l_still))
+    return jnp.mean(jax.vmap(one)(rgb1, depth1, rgb2, depth2, c2w1, c2w2))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -50,7 +50,7 @@ def probe_depths(k, pairs, *, sphere: float = 2.0, nearer: float = 0.8) -> dict:
 
 
 def probe_scores(k, pairs, d1, d2, *, depth_weight: float = 1.0, contrast_ratio: float | None = None,
-                 occlusion_aware: bool = True, occlusion_tolerance: float = 0.0) -> dict:
+                 contrast_mean: str = "all", occlusion_aware: bool = True, occlusion_tolerance: float = 0.0) -> dict:
     """Mean over the pairs of the official L_3D (``"l3d"``, with the depth term × ``depth_weight``) and,
     when ``contrast_ratio`` is given, of the camera-contrast term (``"contrast"``), for the pairs' images
     (in the GAN's [-1, 1]) with depths ``d1``, ``d2`` at the pairs' commanded cameras."""
@@ -63,5 +63,5 @@ def probe_scores(k, pairs, d1, d2, *, depth_weight: float = 1.0, contrast_ratio:
     kw = dict(occlusion_aware=occlusion_aware, occlusion_tolerance=occlusion_tolerance)
     out = {"l3d": float(rgbdgan.consistency_loss(*args, depth_weight=depth_weight, **kw))}
     if contrast_ratio is not None:
-        out["contrast"] = float(rgbdgan.camera_contrast(*args, ratio=contrast_ratio, **kw))
+        out["contrast"] = float(rgbdgan.camera_contrast(*args, ratio=contrast_ratio, mean=contrast_mean, **kw))
     return out

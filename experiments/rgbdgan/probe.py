@@ -1,6 +1,7 @@
 """The cheap probe of the 3D loss on ground-truth car pairs (`nvs_jax.rgbdgan_probe`): for the second view
 rendered at a fraction f of the commanded camera change, the official L_3D and the camera-contrast term
-at the true depth, the generators' flat initial depth and a background nearer than the car.
+(all-pixel means, as the trained variant; and over valid pixels with a 1 % occlusion tolerance) at the
+true depth, the generators' flat initial depth and a background nearer than the car.
 
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/rgbdgan/probe.py [--pairs 48] [--out results/geometry]
 
@@ -38,6 +39,9 @@ def main(argv=None) -> int:
             for geo in (1.0, 2.0):
                 with train.dtype_policy():
                     s = probe.probe_scores(k, pairs, d1, d2, depth_weight=geo, contrast_ratio=args.ratio)
+                    s["contrast_valid"] = probe.probe_scores(k, pairs, d1, d2, depth_weight=geo,
+                                                             contrast_ratio=args.ratio, contrast_mean="valid",
+                                                             occlusion_tolerance=0.01)["contrast"]
                 rows.append({"fraction": f, "depth": name, "lambda_geo": geo, **s})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -47,8 +51,8 @@ def main(argv=None) -> int:
     print("|---|---|---|" + "---|" * len(FRACTIONS))
     for name in ("truth", "flat", "background_nearer"):
         for geo in (1.0, 2.0):
-            for term in ("l3d", "contrast"):
-                if term == "contrast" and geo == 2.0:
+            for term in ("l3d", "contrast", "contrast_valid"):
+                if term != "l3d" and geo == 2.0:
                     continue
                 vals = [r[term] for r in rows if r["depth"] == name and r["lambda_geo"] == geo]
                 print(f"| {name} | {geo:g} | {term} | " + " | ".join(f"{v:.4f}" for v in vals) + " |")
