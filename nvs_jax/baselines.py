@@ -59,7 +59,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from nvs_jax import evaluation, models, synsin, train
+from nvs_jax import evaluation, synsin
+from nvs_jax.model_interface import ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax.nets.blocks import MultiscaleDiscriminator
 from nvs_jax.render.sampling import bilinear_sample
 
@@ -244,7 +245,7 @@ def im2im_init(cfg: Im2ImConfig, batch, *, key):
             {"g": {"batch_stats": vg["batch_stats"]}, "d": {"batch_stats": vd.get("batch_stats", {})}})
 
 
-def im2im_predict(cfg: Im2ImConfig, state: train.TrainState, inputs) -> dict:
+def im2im_predict(cfg: Im2ImConfig, state: TrainState, inputs) -> dict:
     """``{"image": [B, H, W, 3]}``: the source image sampled at the predicted flow (no depth)."""
     gen, _ = _im2im_nets(cfg)
     image, _ = gen.apply({"params": state.params["g"], **state.collections["g"]}, inputs["src_image"],
@@ -252,7 +253,7 @@ def im2im_predict(cfg: Im2ImConfig, state: train.TrainState, inputs) -> dict:
     return {"image": image}
 
 
-def im2im_train_step(cfg: Im2ImConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+def im2im_train_step(cfg: Im2ImConfig, state: TrainState, batch, *, key, fraction, optimizers):
     """One generator and one discriminator Adam step on SynSin's losses (Sec. 3.4,
     `nvs_jax.synsin.synthesis_step`) with the official feature-matching weight (Σ over D's layers,
     averaged over the two scales, × λ_feat). Besides the losses, ``flow/outside`` is the share of output
@@ -299,11 +300,11 @@ IM2IM_PRESETS = {
     "paper": Im2ImConfig(**_synsin_recipe("paper")),
 }
 
-IM2IM = models.register(models.ModelSpec(
+IM2IM = register(ModelSpec(
     name="im2im",
     family="room",
     config=Im2ImConfig,
-    presets={p: (train.schedule("room", p), cfg) for p, cfg in IM2IM_PRESETS.items()},
+    presets={p: (schedule("room", p), cfg) for p, cfg in IM2IM_PRESETS.items()},
     init=im2im_init,
     optimizers=im2im_optimizers,
     train_step=im2im_train_step,
@@ -386,14 +387,14 @@ def pixels_init(cfg: Im2ImPixelsConfig, batch, *, key):
     return {"g": params}, {}
 
 
-def pixels_predict(cfg: Im2ImPixelsConfig, state: train.TrainState, inputs) -> dict:
+def pixels_predict(cfg: Im2ImPixelsConfig, state: TrainState, inputs) -> dict:
     """``{"image": [B, H, W, 3]}``; no depth."""
     image = _pixels_net(cfg).apply({"params": state.params["g"]}, inputs["src_image"],
                                    pose_code(inputs["tgt_from_src"]))
     return {"image": image}
 
 
-def pixels_train_step(cfg: Im2ImPixelsConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+def pixels_train_step(cfg: Im2ImPixelsConfig, state: TrainState, batch, *, key, fraction, optimizers):
     """One Adam step on the L1 photometric loss ``mean |I_pred - I_tgt|``."""
     del key, fraction  # deterministic network, constant loss
 
@@ -402,18 +403,18 @@ def pixels_train_step(cfg: Im2ImPixelsConfig, state: train.TrainState, batch, *,
         return jnp.mean(jnp.abs(pred - batch["tgt_image"]))
 
     l1, grads = jax.value_and_grad(loss_fn)(state.params["g"])
-    state, norms = train.apply_gradients(state, {"g": grads}, optimizers)
+    state, norms = apply_gradients(state, {"g": grads}, optimizers)
     return state, {"loss": l1, "loss/l1": l1, **norms}
 
 
-IM2IM_PIXELS = models.register(models.ModelSpec(
+IM2IM_PIXELS = register(ModelSpec(
     name="im2im_pixels",
     family="room",
     config=Im2ImPixelsConfig,
     presets={
-        "smoke": (train.schedule("room", "smoke"), Im2ImPixelsConfig(features=(8, 16), pose_features=8, lr=1e-3)),
-        "cpu": (train.schedule("room", "cpu"), Im2ImPixelsConfig(features=(16, 32, 64), pose_features=32, lr=1e-3)),
-        "paper": (train.schedule("room", "paper"),
+        "smoke": (schedule("room", "smoke"), Im2ImPixelsConfig(features=(8, 16), pose_features=8, lr=1e-3)),
+        "cpu": (schedule("room", "cpu"), Im2ImPixelsConfig(features=(16, 32, 64), pose_features=32, lr=1e-3)),
+        "paper": (schedule("room", "paper"),
                   Im2ImPixelsConfig(features=(16, 32, 64, 128, 256, 512), pose_features=128, lr=1e-4)),
     },
     init=pixels_init,

@@ -65,7 +65,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, losses, models, train
+from nvs_jax import camera, evaluation, losses
+from nvs_jax.model_interface import ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax.nets.conv3d import Conv3D, ConvTranspose3D
 from nvs_jax.render import voxels
 
@@ -615,7 +616,7 @@ def integrate(cfg: DeepVoxelsConfig, params, batch_stats, image, intrinsics, c2w
     return out[0] if train else out
 
 
-def predict(cfg: DeepVoxelsConfig, state: train.TrainState, inputs, *, pose_gradient: bool = False) -> dict:
+def predict(cfg: DeepVoxelsConfig, state: TrainState, inputs, *, pose_gradient: bool = False) -> dict:
     """Render the target cameras from the stored grid alone: ``{"image" [B, H, W, 3], "depth" [B, H, W]}``
     (no depth without the occlusion net). ``pose_gradient=True`` differentiates the render in
     ``inputs["tgt_c2w"]`` (pose refinement); by default the poses carry no gradient (module docstring)."""
@@ -644,7 +645,7 @@ def crop(x, border: int):
     return x[:, border:x.shape[1] - border, border:x.shape[2] - border]
 
 
-def train_step(cfg: DeepVoxelsConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+def train_step(cfg: DeepVoxelsConfig, state: TrainState, batch, *, key, fraction, optimizers):
     """Integrate the source into the grid, render both targets, one Adam step for G and one for D, both
     from the same state (the official loop stepped D before G's backward through it)."""
     del fraction
@@ -685,7 +686,7 @@ def train_step(cfg: DeepVoxelsConfig, state: train.TrainState, batch, *, key, fr
         return losses.bce_d(both[:2], both[2:]), stats
 
     (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
-    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers, collections={
+    state, norms = apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers, collections={
         "g": {"batch_stats": aux["stats"]}, "d": {"batch_stats": d_stats}, "grid": {"volume": aux["grid"]}})
     return state, {"loss": loss_g, "loss/d": loss_d, **aux["terms"], **norms, "update_gate": aux["update"],
                    "grid_norm": jnp.sqrt(jnp.mean(jnp.square(aux["grid"])))}
@@ -716,9 +717,9 @@ def variant_config(variant: str = "deepvoxels", preset: str = "paper", **overrid
 
 
 def _register(name: str, variant: str, description: str):
-    return models.register(models.ModelSpec(
+    return register(ModelSpec(
         name=name, family="object", config=DeepVoxelsConfig,
-        presets={p: (train.schedule("object", p), variant_config(variant, p)) for p in ("smoke", "cpu", "paper")},
+        presets={p: (schedule("object", p), variant_config(variant, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,
         evaluator=evaluator, configure=configure, description=description), replace=True)
 

@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import losses, models, train
+from nvs_jax import losses
+from nvs_jax.model_interface import ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax import deepvoxels as dv
 
 __all__ = ["BaselineConfig", "nearest_neighbour", "pose_code", "relative_rotation", "INPUTS", "KINDS", "variant_config"]
@@ -204,7 +205,7 @@ def init(cfg: BaselineConfig, batch, *, key):
     return params, cols
 
 
-def predict(cfg: BaselineConfig, state: train.TrainState, inputs) -> dict:
+def predict(cfg: BaselineConfig, state: TrainState, inputs) -> dict:
     """``{"image": [B, H, W, 3]}`` from the source view and the two poses (no depth)."""
     gen, _ = _nets(cfg)
     variables = {"params": state.params["g"], **state.collections["g"]}
@@ -218,7 +219,7 @@ def predict(cfg: BaselineConfig, state: train.TrainState, inputs) -> dict:
     return {"image": jax.vmap(one)(inputs["src_image"], inputs["src_c2w"], inputs["tgt_c2w"])}
 
 
-def train_step(cfg: BaselineConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+def train_step(cfg: BaselineConfig, state: TrainState, batch, *, key, fraction, optimizers):
     """L1 on the cropped image (+ GAN for pix2pix); G and D from the same state."""
     del fraction
     gen, disc = _nets(cfg)
@@ -254,7 +255,7 @@ def train_step(cfg: BaselineConfig, state: train.TrainState, batch, *, key, frac
 
         (terms["loss/d"], d_stats), grads["d"] = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
         cols["d"] = {"batch_stats": d_stats}
-    state, norms = train.apply_gradients(state, grads, optimizers, collections=cols)
+    state, norms = apply_gradients(state, grads, optimizers, collections=cols)
     return state, {"loss": loss, **terms, **norms}
 
 
@@ -288,9 +289,9 @@ def variant_config(kind: str, preset: str = "paper", **overrides) -> BaselineCon
 
 
 SPECS = {
-    kind: models.register(models.ModelSpec(
+    kind: register(ModelSpec(
         name=f"dv_{kind}", family="object", config=BaselineConfig,
-        presets={p: (train.schedule("object", p), variant_config(kind, p)) for p in ("smoke", "cpu", "paper")},
+        presets={p: (schedule("object", p), variant_config(kind, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,
         evaluator=evaluator, eval_sources=True, description=f"DeepVoxels' {kind} baseline (source view + pose -> target view)"),
         replace=True)

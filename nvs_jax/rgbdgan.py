@@ -80,7 +80,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, losses, metrics, models, train
+from nvs_jax import camera, evaluation, losses, metrics
+from nvs_jax.model_interface import ModelSpec, apply_gradients, register, schedule
 from nvs_jax.nets import style
 from nvs_jax.render import warp
 
@@ -547,7 +548,7 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
         return adv + r1, (adv, r1)
 
     (ld, (d_adv, r1)), d_grads = jax.value_and_grad(d_loss, has_aux=True)(d_params)
-    state, norms = train.apply_gradients(state, {**g_grads, "dis": d_grads}, optimizers)
+    state, norms = apply_gradients(state, {**g_grads, "dis": d_grads}, optimizers)
     ema = jax.tree.map(lambda e, p: cfg.ema_decay * e + (1.0 - cfg.ema_decay) * p, state.params["gen_ema"],
                        {n: state.params[n] for n in g_names})
     state = state.replace(params={**state.params, "gen_ema": ema})
@@ -657,7 +658,7 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> RGBDGANC
 
 def _schedule(variant: str, preset: str) -> dict:
     """The category schedule; the DeepVoxels-based generator's paper run is 64² at batch 10 (its config)."""
-    sched = dict(train.schedule("category", preset))
+    sched = dict(schedule("category", preset))
     if preset == "paper" and VARIANTS[variant]["generator"] == "deepvoxels":
         sched.update(image_size=64, batch_size=10)
     return sched
@@ -665,7 +666,7 @@ def _schedule(variant: str, preset: str) -> dict:
 
 for _variant in VARIANTS:
     _kind = "unconditional RGB" if not VARIANTS[_variant].get("conditional", True) else "camera-conditioned RGBD"
-    models.register(models.ModelSpec(
+    register(ModelSpec(
         name=f"rgbdgan_{_variant}", family="category", config=RGBDGANConfig,
         presets={p: (_schedule(_variant, p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,

@@ -70,7 +70,7 @@ PERCENTILES = (5.0, 25.0, 50.0, 75.0, 95.0)
 NUM_OUTPUTS = 6  # the regressor's (cos a, sin a, cos 2a, sin 2a, cos e, sin e)
 # flax and optax mix Python scalars and int32 step counts with float32 arrays, which the strict promotion
 # the test suite turns on rejects; the regressor is traced under the rules the trainer uses
-# (`nvs_jax.train.DTYPE_PROMOTION`).
+# (`nvs_jax.model_interface.DTYPE_PROMOTION`).
 _PROMOTION = "standard"
 
 
@@ -253,7 +253,7 @@ def fit_pose_regressor(images, azimuth, elevation, *, key, steps: int = 400, bat
     The regressor predicts (cos a, sin a, cos 2a, sin 2a, cos e, sin e) of azimuth a and elevation e
     (see `PoseRegressor`) with a mean squared error, Adam at ``learning_rate``, ``steps`` jitted steps
     of ``batch_size`` images drawn with replacement by ``fold_in(loop key, step)``; ``key`` is split
-    once into the init and the loop key (a key of `nvs_jax.train.KEY_IMPL`, "rbg", compiles the init
+    once into the init and the loop key (a key of `nvs_jax.model_interface.KEY_IMPL`, "rbg", compiles the init
     ~4x faster on CPU than the default). With ``augment`` each batch has its RGB channels permuted and
     its brightness scaled at random (`_augment`): without it the regressor learns the training cars by
     their colours and generalises far worse to unseen ones. Train it on the

@@ -98,7 +98,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, losses, models, train
+from nvs_jax import camera, evaluation, losses
+from nvs_jax.model_interface import KEY_IMPL, ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax.nets import vgg
 from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, resample
 from nvs_jax.render import voxels
@@ -413,12 +414,12 @@ def init(cfg: SynSinConfig, batch, *, key):
 EVAL_NOISE_SEED = 0
 
 
-def predict(cfg: SynSinConfig, state: train.TrainState, inputs) -> dict:
+def predict(cfg: SynSinConfig, state: TrainState, inputs) -> dict:
     """``{"image": [B, H, W, 3], "depth": [B, H, W]}``: I_G and the rendered depth in the target view
     (batch norm with running statistics, noise from the fixed key ``EVAL_NOISE_SEED``)."""
     gen, _ = _nets(cfg)
     out = gen.apply({"params": state.params["g"], **state.collections["g"]}, *_gen_inputs(inputs), train=False,
-                    rngs={"noise": jax.random.key(EVAL_NOISE_SEED, impl=train.KEY_IMPL)})
+                    rngs={"noise": jax.random.key(EVAL_NOISE_SEED, impl=KEY_IMPL)})
     return {"image": out["image"], "depth": out["depth"]}
 
 
@@ -440,7 +441,7 @@ def _tree_norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in leaves)) if leaves else jnp.zeros(())
 
 
-def synthesis_step(cfg, state: train.TrainState, batch, generate, disc, optimizers):
+def synthesis_step(cfg, state: TrainState, batch, generate, disc, optimizers):
     """One generator and one discriminator Adam step on SynSin's losses (Sec. 3.4), for any generator:
     L_G = λ_l1 L1 (+ λ_c L_content) + λ_GAN (hinge_G + λ_feat FM, `feature_matching`) + the generator's
     own terms,
@@ -484,12 +485,12 @@ def synthesis_step(cfg, state: train.TrainState, batch, generate, disc, optimize
         return losses.hinge_d(*_split_halves(both, b)), stats
 
     (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
-    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
+    state, norms = apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
                                          collections={"g": g_collections, "d": {"batch_stats": d_stats}})
     return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms}, g_grads
 
 
-def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+def train_step(cfg: SynSinConfig, state: TrainState, batch, *, key, fraction, optimizers):
     """One generator and one discriminator Adam step (Sec. 3.4, `synthesis_step`), with d's L1 against
     ground-truth depth when ``depth_supervision`` > 0."""
     del fraction  # SynSin's losses do not change over the schedule
@@ -585,9 +586,9 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinCo
 
 for _variant in VARIANTS:
     _name = "synsin" if _variant == "synsin" else f"synsin_{_variant}"
-    models.register(models.ModelSpec(
+    register(ModelSpec(
         name=_name, family="room", config=SynSinConfig,
-        presets={p: (train.schedule("room", sched), variant_config(_variant, p)) for p, (_, sched) in PRESETS.items()},
+        presets={p: (schedule("room", sched), variant_config(_variant, p)) for p, (_, sched) in PRESETS.items()},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS,
         evaluator=evaluator, needs_pairs=True,
         description=f"SynSin ({_variant.replace('_', ' ')}): single-image view synthesis on room pairs"), replace=True)

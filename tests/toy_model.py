@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, models, train
+from nvs_jax import camera, evaluation, model_interface, train
 from nvs_jax.data import Dataset
 
 SIZE = 8
@@ -63,7 +63,7 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
     stats = state.collections["w"]["stats"]
     count = stats["count"] + 1
     stats = {"count": count, "mean": stats["mean"] + (colour - stats["mean"]) / count.astype(jnp.float32)}
-    state, norms = train.apply_gradients(state, {"w": g}, optimizers, collections={"w": {"stats": stats}})
+    state, norms = model_interface.apply_gradients(state, {"w": g}, optimizers, collections={"w": {"stats": stats}})
     ema = cfg.ema_decay * state.params["w_ema"] + (1 - cfg.ema_decay) * state.params["w"]
     state = state.replace(params={**state.params, "w_ema": ema})
     return state, {"loss": loss, "loss/fit": fit, "warmup_on": on, **norms}
@@ -94,7 +94,7 @@ def evaluator(cfg):
                                 init=init, update=update, result=result)
 
 
-SPEC = models.register(models.ModelSpec(
+SPEC = model_interface.register(model_interface.ModelSpec(
     name="toy", family="object", config=ToyConfig,
     presets={"smoke": (dict(steps=12, batch_size=2, log_every=1, image_every=0, ckpt_every=2, eval_every=2,
                             eval_batches=0, keep=2, progress=False, tensorboard=False), ToyConfig())},

@@ -1,5 +1,6 @@
-"""How a run is configured: `TrainConfig` (shared by every model), the presets' schedules, ``key=value``
-overrides from the command line, and the JSON form written to ``config.json``.
+"""How a run is configured: `TrainConfig` (shared by every model), ``key=value`` overrides from the command
+line, and the JSON form written to ``config.json``. The shared schedules the presets take are part of the
+model interface (`nvs_jax.model_interface.SCHEDULES`).
 
 A run's config is the pair (`TrainConfig`, the model's frozen config dataclass). Both are validated
 completely by `resolve_config` / `apply_overrides` — before anything is written — so a bad value
@@ -14,7 +15,8 @@ import dataclasses
 import typing
 from typing import Any, Mapping, Sequence
 
-from nvs_jax import models as models_lib
+from nvs_jax import model_interface as interface
+from nvs_jax.model_interface import SCHEDULES, ConfigError, schedule  # noqa: F401  (re-exported)
 
 __all__ = ["TrainConfig", "ConfigError", "SCHEDULES", "schedule", "parse_overrides", "apply_overrides",
            "resolve_config", "config_to_dict", "config_from_dict", "config_keys", "RESUMABLE_KEYS"]
@@ -22,10 +24,6 @@ __all__ = ["TrainConfig", "ConfigError", "SCHEDULES", "schedule", "parse_overrid
 # Train fields a resumed run may change: they decide how long and how loudly it runs, not what it computes.
 RESUMABLE_KEYS = frozenset({"steps", "log_every", "image_every", "ckpt_every", "eval_every", "eval_batches",
                             "keep", "progress", "tensorboard"})
-
-
-class ConfigError(ValueError):
-    """An unknown preset, an unknown config key or a value that does not parse or is out of range."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,52 +76,6 @@ class TrainConfig:
             raise ConfigError(f"image_size must be at most 4096, got {self.image_size}")
         if self.keep < 1:
             raise ConfigError(f"keep must be >= 1, got {self.keep}")
-
-
-# One schedule per preset and data family: every model compared in one table trains with the same
-# batch size, step count and intervals (a table that departs from this says so). ``paper`` is each
-# paper's own schedule (SynSin: batch 32, 50k iterations at 256²).
-SCHEDULES: dict[str, dict[str, dict[str, Any]]] = {
-    "room": {
-        "smoke": dict(steps=3, batch_size=2, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=1, keep=2),
-        # 1,000 steps at 64², batch 4 (SynSin: about 0.5 s a step on an idle 2-core machine)
-        "cpu": dict(steps=1000, batch_size=4, log_every=25, image_every=250, ckpt_every=250, eval_every=250,
-                    eval_batches=4),
-        "paper": dict(steps=50000, batch_size=32, image_size=256, log_every=100, image_every=2000,
-                      ckpt_every=2000, eval_every=2000, eval_batches=16),
-        # one GPU: the paper's resolution, a quarter of its batch, a fifth of its steps
-        "gpu": dict(steps=10000, batch_size=8, image_size=256, log_every=100, image_every=1000, ckpt_every=1000,
-                    eval_every=1000, eval_batches=8),
-    },
-    # DeepVoxels and its baselines: one model per scene, batch 1 (the official code), 512² in the paper.
-    "object": {
-        # image_size fixed per preset: DeepVoxels renders from a pose alone, so its nets are built for one size.
-        "smoke": dict(steps=3, batch_size=1, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=2, keep=2),
-        "cpu": dict(steps=2000, batch_size=1, image_size=64, log_every=50, image_every=500, ckpt_every=500,
-                    eval_every=500, eval_batches=8),
-        "paper": dict(steps=190000, batch_size=1, image_size=512, log_every=100, image_every=5000,
-                      ckpt_every=5000, eval_every=5000, eval_batches=16),
-    },
-    # RGBD-GAN: unconditional generation of one category; the paper trains 128² at batch 32.
-    "category": {
-        "smoke": dict(steps=3, batch_size=4, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=1, keep=2),
-        "cpu": dict(steps=3000, batch_size=16, image_size=32, log_every=50, image_every=500, ckpt_every=500,
-                    eval_every=500, eval_batches=4),
-        "paper": dict(steps=300000, batch_size=32, image_size=128, log_every=100, image_every=5000,
-                      ckpt_every=5000, eval_every=5000, eval_batches=16),
-    },
-}
-
-
-def schedule(family: str, preset: str) -> dict[str, Any]:
-    """A copy of the shared schedule (`TrainConfig` overrides) of ``preset`` for models of ``family``."""
-    try:
-        return dict(SCHEDULES[family][preset])
-    except KeyError:
-        raise ConfigError(f"no shared schedule for preset {preset!r} of family {family!r}") from None
 
 
 def _field_types(cls) -> dict[str, Any]:
@@ -191,13 +143,13 @@ def parse_overrides(items: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def config_keys(spec: models_lib.ModelSpec) -> list[str]:
+def config_keys(spec: interface.ModelSpec) -> list[str]:
     """Every key ``key=value`` may set for ``spec``: the train keys, then the model's own."""
     train_types, model_types = _field_types(TrainConfig), _field_types(spec.config)
     return sorted(train_types) + [k for k in sorted(model_types) if k not in train_types]
 
 
-def apply_overrides(spec: models_lib.ModelSpec, train_cfg: TrainConfig, model_cfg, overrides: Mapping[str, str]):
+def apply_overrides(spec: interface.ModelSpec, train_cfg: TrainConfig, model_cfg, overrides: Mapping[str, str]):
     """``(train_cfg, model_cfg)`` with ``key=value`` ``overrides`` (values as text) applied and validated.
 
     A key names a `TrainConfig` field or a field of the model's config; ``train.KEY`` / ``model.KEY``
@@ -226,7 +178,7 @@ def apply_overrides(spec: models_lib.ModelSpec, train_cfg: TrainConfig, model_cf
         raise ConfigError(str(e)) from None
 
 
-def resolve_config(spec: models_lib.ModelSpec, preset: str, overrides: Mapping[str, str] | None = None):
+def resolve_config(spec: interface.ModelSpec, preset: str, overrides: Mapping[str, str] | None = None):
     """(TrainConfig, model config) of ``preset`` with ``overrides`` applied (see `apply_overrides`)."""
     if preset not in spec.presets:
         raise ConfigError(f"unknown preset {preset!r} for model {spec.name!r}; presets: {', '.join(spec.presets)}")
@@ -237,7 +189,7 @@ def resolve_config(spec: models_lib.ModelSpec, preset: str, overrides: Mapping[s
     return apply_overrides(spec, TrainConfig(**train_over), model_cfg, overrides or {})
 
 
-def config_to_dict(spec: models_lib.ModelSpec, preset: str | None, train_cfg: TrainConfig, model_cfg) -> dict:
+def config_to_dict(spec: interface.ModelSpec, preset: str | None, train_cfg: TrainConfig, model_cfg) -> dict:
     """The resolved config as written to ``config.json``."""
     from nvs_jax import __version__
 
@@ -245,7 +197,7 @@ def config_to_dict(spec: models_lib.ModelSpec, preset: str | None, train_cfg: Tr
             "model_config": dataclasses.asdict(model_cfg), "nvs_jax_version": __version__}
 
 
-def config_from_dict(spec: models_lib.ModelSpec, d: Mapping, where: str = "config.json") -> tuple[TrainConfig, Any]:
+def config_from_dict(spec: interface.ModelSpec, d: Mapping, where: str = "config.json") -> tuple[TrainConfig, Any]:
     """Inverse of `config_to_dict` (for ``spec``); unknown fields or invalid values raise `ConfigError`."""
     out = []
     for cls, key in ((TrainConfig, "train"), (spec.config, "model_config")):
