@@ -24,10 +24,10 @@ Where the paper and the official code (nogu-atsu/RGBD-GAN, Chainer) differ, the 
   the depth term weighted by λ_geo (``lambda_geometric``: 1 for PGGAN, 2 for StyleGAN) and both
   directions of the warp summed. The code averages over *all* pixels with the invalid ones (out of
   the image, or occluded once occlusion-aware) counted as 0, so the loss shrinks with the valid
-  share; `consistency_loss` does the same (from `nvs_jax.render.warp.rgbd_consistency_terms`, whose
-  own mean runs over the valid pixels only) so that λ_3D keeps the official scale.
+  share; the model calls the shared op with ``normalize="all"``, which does the same (its default
+  mean runs over the valid pixels only), so that λ_3D keeps the official scale.
 * Eq. 6 sums over pixels; the code takes the mean over pixels and batch (``F.mean(F.relu(d_min -
-  d) ** 2)``), as here.
+  d) ** 2)``), as here (``depth_floor_penalty(..., reduce="mean")``).
 * The 3D loss and the depth floor start at iteration 2,000 (``start_rotation``), the occlusion
   masking at 2,000 too (``start_occlusion_aware``), out of 300k at 128²; here both switch on at the
   training fraction ``warmup`` (0.1 on the cpu preset: 300 of 3,000 steps, long enough for G to draw
@@ -71,6 +71,7 @@ predict maps back to [0, 1].
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence
 
@@ -86,7 +87,7 @@ from nvs_jax.nets import style
 from nvs_jax.render import warp
 
 __all__ = ["RGBDGANConfig", "PGGANGenerator", "StyleMapping", "StyleSynthesis", "RGBDHead", "camera_code",
-           "angles_from_c2w", "generate", "sample_cameras", "consistency_loss", "depth_floor", "batch", "init",
+           "angles_from_c2w", "generate", "sample_cameras", "batch", "init",
            "optimizers", "train_step", "predict", "evaluator", "variant_config", "VARIANTS", "INPUTS"]
 
 DEPTH_BIAS = math.log(math.e - 1.0)  # softplus⁻¹(1): with a zero weight the depth head starts at 1 / (1 + 1e-4)
@@ -379,36 +380,6 @@ def _discriminate(cfg, d_params, rgb):
 
 
 # --------------------------------------------------------------------------------------------------
-# Losses (Eq. 5, 6)
-
-
-def consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, occlusion_aware, depth_weight,
-                     occlusion_tolerance: float = 0.0):
-    """L_3D of the official code for a batch of pairs: rgb [B, H, W, C], depth [B, H, W], c2w [B, 4, 4],
-    intrinsics [3, 3] -> scalar.
-
-    Per pair and direction (view 1 with view 2 warped into it, and the reverse; Eq. 5):
-    Σ_valid |rgb - warped rgb| / (H W C) + depth_weight Σ_valid |projected depth - warped depth| / (H W),
-    i.e. the mean over all pixels with invalid ones counted as 0 (official ``LossFuncRotate``); summed
-    over the two directions and averaged over the pairs.
-    """
-    h, w = depth1.shape[1:3]
-
-    def one(r1, d1, r2, d2, a, b):
-        t = warp.rgbd_consistency_terms(r1, d1, r2, d2, intrinsics, a, b, occlusion_aware=occlusion_aware,
-                                        occlusion_tolerance=occlusion_tolerance)
-        share = t.count / (h * w)  # the op's means run over valid pixels; rescale to all pixels
-        return jnp.sum(t.rgb * share) + depth_weight * jnp.sum(t.depth * share)
-
-    return jnp.mean(jax.vmap(one)(rgb1, depth1, rgb2, depth2, c2w1, c2w2))
-
-
-def depth_floor(depth, d_min):
-    """The official Eq. 6: mean over batch and pixels of relu(d_min - d)² (the paper writes a sum)."""
-    return jnp.mean(jnp.square(jax.nn.relu(d_min - depth)))
-
-
-# --------------------------------------------------------------------------------------------------
 # The trainer's interface
 
 
@@ -531,10 +502,13 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
         terms = {"adv": adv}
         loss = adv
         if cfg.use_3d:
-            l3d = consistency_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2,
-                                   occlusion_aware=on if cfg.occlusion_aware else False, depth_weight=cfg.geo_weight,
-                                   occlusion_tolerance=cfg.occlusion_tolerance)
-            floor = depth_floor(depth, cfg.depth_min)
+            # Eq. 5 per pair as the official code normalises it (over all pixels), averaged over the pairs
+            one = functools.partial(warp.rgbd_consistency_loss, occlusion_aware=on if cfg.occlusion_aware else False,
+                                    depth_weight=cfg.geo_weight, occlusion_tolerance=cfg.occlusion_tolerance,
+                                    normalize="all")
+            l3d = jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0, 0))(
+                rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2))
+            floor = warp.depth_floor_penalty(depth, cfg.depth_min, reduce="mean")  # Eq. 6, the official mean
             loss = loss + on.astype(jnp.float32) * cfg.lambda_3d * (l3d + cfg.lambda_depth * floor)
             terms.update({"3d": l3d, "depth_floor": floor})
         return loss, (terms, rgb, depth)

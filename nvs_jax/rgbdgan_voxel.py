@@ -97,7 +97,6 @@ from nvs_jax.render import voxels
 __all__ = [
     "OCCLUSION_MODES",
     "HOLOGAN_DEPTHS",
-    "OFFICIAL_TRAINING",
     "VoxelGeneratorConfig",
     "voxel_generator_config",
     "grid_side_for_intrinsics",
@@ -120,23 +119,6 @@ OCCLUSION_MODES = ("opacity", "softmax", "hologan")
 HOLOGAN_DEPTHS = ("official", "middle")
 
 NORM_EPS = 2e-5  # Chainer BatchNormalization's default eps (the official occlusion nets' norm)
-
-# The official training recipe of this generator (``configs/deepvoxels_shapenet_car.yml``,
-# ``train_rgbd.py``, ``updater_deepvoxels.py``), keyed by `nvs_jax.rgbdgan.RGBDGANConfig`'s field
-# names where one exists. ``warmup`` 0: ``start_rotation: 0`` turns the 3D loss (and the depth floor)
-# on from the first step; occlusion-aware masking is never passed to ``LossFuncRotate`` (default
-# False). λ_3D is 0.3 whatever the config says (the ``lambda_loss_rotatec`` typo), λ_geo 3 is
-# ``LossFuncRotate``'s default (the config sets none). The mapping network gets its own optimiser
-# (``adam_alpha_g / 100``); it is not a registered child of the generator, so the generator's
-# optimiser does not see it. No EMA generator (``keep_smoothed_gen: False``). The generator's loss is
-# the focal variant with γ = 2 (``focal_loss_gamma: 2``).
-OFFICIAL_TRAINING = dict(
-    image_size=64, batch_size=10, iterations=150_000, z_dim=256, mapping_width=256, mapping_layers=8,
-    lr_g=1e-3, lr_d=3e-3, lr_mapping=1e-5, beta1=0.0, beta2=0.999, clip_norm=5.0, r1_weight=1.0,
-    lambda_3d=0.3, lambda_geo=3.0, lambda_depth=10.0, depth_min=0.6, warmup=0.0, occlusion_aware=False,
-    focal_loss_gamma=2.0, ema=False,
-    elevation_range=(-0.3054, 0.3054), azimuth_range=(-3.1415, 3.1415),
-)
 
 
 # --------------------------------------------------------------------------------------------------

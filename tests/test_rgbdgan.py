@@ -14,6 +14,7 @@ import pytest
 
 from nvs_jax import camera, losses, models, pose_tools, rgbdgan, train
 from nvs_jax.data import Dataset
+from nvs_jax.render import warp
 
 S = 16
 
@@ -78,9 +79,11 @@ def test_discriminator_sees_rgb_only_and_the_3d_loss_reaches_depth():
 
         def geo(gp):
             rgb, depth = _gen(cfg, gp, [0, 1, 0, 1], az, el)
-            return (rgbdgan.consistency_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c1, c2,
-                                             occlusion_aware=True, depth_weight=cfg.geo_weight)
-                    + rgbdgan.depth_floor(depth + 0.5, 1.6))
+            l3d = jax.vmap(functools.partial(warp.rgbd_consistency_loss, occlusion_aware=True, normalize="all",
+                                             occlusion_tolerance=0.0, depth_weight=cfg.geo_weight),
+                           in_axes=(0, 0, 0, 0, None, 0, 0))
+            return (jnp.mean(l3d(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c1, c2))
+                    + warp.depth_floor_penalty(depth + 0.5, 1.6, reduce="mean"))
 
         return jax.grad(gan)(g)["gen"]["head"], jax.grad(geo)(g)["gen"]["head"]
 
@@ -135,15 +138,22 @@ def _np_official_3d_loss(rgb1, d1, rgb2, d2, k, c1, c2, occlusion, lam_geo, near
 
 
 @jax.jit
-def _consistency_losses(*args):
-    """`consistency_loss` without and with occlusion masking (λ_geo = 2), one compilation for both."""
-    return tuple(rgbdgan.consistency_loss(*args, occlusion_aware=occ, depth_weight=2.0) for occ in (False, True))
+def _consistency_losses(rgb1, d1, rgb2, d2, k, c1, c2):
+    """L_3D as RGBD-GAN trains with it (the shared op over all pixels, official strict occlusion test,
+    mean over the pairs) without and with occlusion masking (λ_geo = 2), one compilation for both."""
+    def l3d(occ):
+        one = functools.partial(warp.rgbd_consistency_loss, occlusion_aware=occ, depth_weight=2.0,
+                                occlusion_tolerance=0.0, normalize="all")
+        return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0, 0))(rgb1, d1, rgb2, d2, k, c1, c2))
+
+    return l3d(False), l3d(True)
 
 
 @pytest.mark.parametrize("occlusion", [False, True])
 def test_3d_loss_matches_the_official_formula(occlusion):
-    """`consistency_loss` equals a pixel-loop NumPy version of the official L_3D (breaks if the mean runs
-    over valid pixels only, a direction is dropped or λ_geo is applied to the colour term)."""
+    """The shared `warp.rgbd_consistency_loss` with ``normalize="all"`` equals a pixel-loop NumPy version
+    of the official L_3D (breaks if the mean runs over valid pixels only, a direction is dropped or λ_geo
+    is applied to the colour term)."""
     rng = np.random.default_rng(0)
     b, h, w = 2, 6, 7
     rgb1, rgb2 = rng.uniform(-1, 1, (2, b, h, w, 3)).astype(np.float32)
@@ -162,7 +172,8 @@ def test_3d_loss_matches_the_official_formula(occlusion):
 
 def test_depth_floor_is_the_official_mean():
     d = jnp.array([[[0.5, 0.6], [0.7, 0.1]]], jnp.float32)
-    np.testing.assert_allclose(float(rgbdgan.depth_floor(d, 0.6)), (0.1 ** 2 + 0.5 ** 2) / 4, rtol=1e-6)
+    np.testing.assert_allclose(float(warp.depth_floor_penalty(d, 0.6, reduce="mean")), (0.1 ** 2 + 0.5 ** 2) / 4,
+                               rtol=1e-6)
 
 
 def test_r1_penalty_closed_form():
@@ -327,13 +338,14 @@ def test_the_3d_ablations_switch_their_term(monkeypatch, variant, occlusion, flo
     cfg = _cfg(variant)
     assert cfg.lambda_depth == floor
     seen = {}
-    real = rgbdgan.consistency_loss
+    real = warp.rgbd_consistency_loss
 
     def spy(*args, **kw):
         seen["occlusion_aware"] = kw["occlusion_aware"]
+        seen["normalize"] = kw["normalize"]
         return real(*args, **kw)
 
-    monkeypatch.setattr(rgbdgan, "consistency_loss", spy)
+    monkeypatch.setattr(warp, "rgbd_consistency_loss", spy)
     spec = models.get(f"rgbdgan_{variant}")
     tc, mc = train.resolve_config(spec, "smoke", {})
     batch = {"image": np.zeros((4, S, S, 3), np.float32), "intrinsics": np.tile(np.eye(3, dtype=np.float32), (4, 1, 1)),
@@ -341,6 +353,7 @@ def test_the_3d_ablations_switch_their_term(monkeypatch, variant, occlusion, flo
     state = jax.eval_shape(lambda: train.init_state(spec, mc, batch, jax.random.key(0, impl=train.KEY_IMPL)))
     step = functools.partial(rgbdgan.train_step, mc, fraction=jnp.float32(1.0), optimizers=train.model_optimizers(spec, mc))
     jax.eval_shape(lambda s, b: step(s, b, key=jax.random.key(1, impl=train.KEY_IMPL)), state, batch)
+    assert seen["normalize"] == "all"  # RGBD-GAN trains through the shared op, normalised as the official code
     if occlusion:
         assert not isinstance(seen["occlusion_aware"], bool)  # the traced warm-up switch
     else:

@@ -260,8 +260,6 @@ def test_presets_and_errors():
     assert p.grid_side == pytest.approx(rv.grid_side_for_intrinsics(
         np.array([[128.0, 0, 32], [0, 128.0, 32], [0, 0, 1]]), (64, 64)))
     assert p.near == pytest.approx(math.sqrt(3) / 4) and (p.far - p.near) / 55 == pytest.approx(0.55 / 32)
-    assert rv.OFFICIAL_TRAINING["batch_size"] == 10 and rv.OFFICIAL_TRAINING["lambda_3d"] == 0.3
-    assert rv.OFFICIAL_TRAINING["lambda_geo"] == 3.0
     cpu = rv.voxel_generator_config("cpu")
     assert cpu.image_size == 32 and cpu.synthesis().resolution == 16
     with pytest.raises(ValueError, match="preset"):

@@ -420,6 +420,69 @@ def test_depth_floor_penalty_matches_reference_with_exact_zero_gradient_above_fl
     assert float(warp.depth_floor_penalty(depth[0], 0.1)) == 0.0
 
 
+# The options RGBD-GAN trains with: the official normalisation over all pixels, the occlusion tolerance,
+# which inputs carry the gradient, and the floor's mean over pixels.
+TERMS_OPTS = jax.jit(warp.rgbd_consistency_terms, static_argnames=("normalize", "gradient"))
+
+
+def test_normalize_all_is_the_mean_over_all_pixels_at_any_occlusion_tolerance():
+    """``normalize="all"``: each direction's sums over its valid pixels divided by all H W pixels (the
+    official ``LossFuncRotate``), against the pixel loop; the tolerance reaches the occlusion test
+    (breaks if "all" divides by the valid count, or the tolerance is ignored)."""
+    rgb1, d1, rgb2, d2, k, c2w1, c2w2 = case = loss_case()
+    counts = {}
+    for tol in (0.0, 0.05):
+        with jax.enable_x64(True):
+            terms = TERMS_OPTS(*case, occlusion_aware=True, depth_weight=2.0, occlusion_tolerance=tol,
+                               normalize="all")
+        want = 0.0
+        for i, (ra, da, rb, db, ca, cb) in enumerate(((rgb1, d1, rgb2, d2, c2w1, c2w2),
+                                                      (rgb2, d2, rgb1, d1, c2w2, c2w1))):
+            r, e, n = ref_direction(ra, da, rb, db, k, ca, cb, True, tol=tol)
+            assert int(terms.count[i]) == n > 10
+            assert float(terms.rgb[i]) == pytest.approx(r * n / (H * W), abs=1e-9)
+            assert float(terms.depth[i]) == pytest.approx(e * n / (H * W), abs=1e-9)
+            want += (r + 2.0 * e) * n / (H * W)
+        assert float(terms.loss) == pytest.approx(want, abs=1e-9)
+        counts[tol] = np.asarray(terms.count)
+    assert np.all(counts[0.05] > counts[0.0])  # the margin keeps pixels the strict test drops
+
+
+def test_gradient_option_holds_the_other_inputs_fixed():
+    """``gradient="depth"`` passes no gradient to the colours and the same gradient to the depths as
+    "rgbd"; ``gradient="rgb"`` the reverse (breaks if an option stops the wrong inputs)."""
+    rgb1, d1, rgb2, d2, k, c2w1, c2w2 = (np.asarray(a, np.float32) for a in loss_case())
+
+    @functools.partial(jax.jit, static_argnames="gradient")
+    def grads(r1, e1, r2, e2, gradient):
+        def f(r1, e1, r2, e2):
+            return warp.rgbd_consistency_loss(r1, e1, r2, e2, k, c2w1, c2w2, normalize="all", gradient=gradient)
+        return jax.grad(f, argnums=(0, 1, 2, 3))(r1, e1, r2, e2)
+
+    full = [np.asarray(g) for g in grads(rgb1, d1, rgb2, d2, "rgbd")]
+    assert all(np.abs(g).max() > 0 for g in full)
+    for option, kept in (("depth", (1, 3)), ("rgb", (0, 2))):
+        got = [np.asarray(g) for g in grads(rgb1, d1, rgb2, d2, option)]
+        for i in range(4):
+            if i in kept:
+                np.testing.assert_array_equal(got[i], full[i])
+            else:
+                assert np.all(got[i] == 0.0), (option, i)
+
+
+def test_depth_floor_mean_over_pixels_matches_reference():
+    rng = np.random.default_rng(8)
+    depth = rng.uniform(0.2, 2.0, (3, H, W)).astype(np.float32)
+    got = jax.jit(functools.partial(warp.depth_floor_penalty, reduce="mean"))(depth, 1.0)
+    assert float(got) == pytest.approx(ref_floor_penalty(depth.astype(np.float64), 1.0) / (H * W), rel=1e-5)
+    with pytest.raises(ValueError, match="reduce"):
+        warp.depth_floor_penalty(depth, 1.0, reduce="max")
+    for name, kw in (("normalize", {"normalize": "pixels"}), ("gradient", {"gradient": "colour"})):
+        with pytest.raises(ValueError, match=name):
+            warp.rgbd_consistency_loss(depth[0][..., None], depth[0], depth[0][..., None], depth[0], intrinsics(),
+                                       np.eye(4), np.eye(4), **kw)
+
+
 def test_visibility_mask_and_zbuffer_match_reference():
     rng = np.random.default_rng(9)
     cases = [(random_depth(rng), intrinsics(), rigid(rng, 15.0, 0.4), (H, W)),

@@ -19,6 +19,7 @@ arguments, outputs and temporaries; ``peak_bytes`` is their sum, an upper bound 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import time
@@ -30,6 +31,7 @@ import numpy as np
 
 from nvs_jax import losses, models, results, rgbdgan, train
 from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.render import warp
 
 HERE = Path(__file__).resolve().parent
 # the five generators of the paper's Table 1 (the 3D-loss-free and unconditional variants share a step
@@ -73,14 +75,16 @@ class Case:
             real = 2.0 * jnp.asarray(batch["image"]) - 1.0
 
             def l3d(rgb, depth):
-                return rgbdgan.consistency_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], kj, c1, c2,
-                                                occlusion_aware=True, depth_weight=cfg.geo_weight)
+                one = functools.partial(warp.rgbd_consistency_loss, occlusion_aware=True, normalize="all",
+                                        occlusion_tolerance=0.0, depth_weight=cfg.geo_weight)
+                return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0, 0))(
+                    rgb[:half], depth[:half], rgb[half:], depth[half:], kj, c1, c2))
 
             def g_loss(gp, use_3d):
                 rgb, depth = rgbdgan.generate(cfg, gp, z, az, el, nk)
                 loss = losses.nonsaturating_g(rgbdgan._discriminate(cfg, params["dis"], rgb))
                 if use_3d:
-                    floor = rgbdgan.depth_floor(depth, cfg.depth_min)
+                    floor = warp.depth_floor_penalty(depth, cfg.depth_min, reduce="mean")
                     loss = loss + cfg.lambda_3d * (l3d(rgb, depth) + cfg.lambda_depth * floor)
                 return loss
 

@@ -1,7 +1,7 @@
 """Can the 3D loss of RGBD-GAN teach depth when the RGB already obeys the camera? Gradient descent on
-L_3D (Eq. 5, the official formula: `nvs_jax.rgbdgan.consistency_loss`) plus the depth floor (Eq. 6) over
-the depth alone, with the RGB fixed to ground-truth renders of the category cars at the commanded
-cameras, from the generator's own start (depth 1 everywhere).
+L_3D (Eq. 5, the official formula: `nvs_jax.render.warp.rgbd_consistency_loss`, ``normalize="all"``)
+plus the depth floor (Eq. 6) over the depth alone, with the RGB fixed to ground-truth renders of the
+category cars at the commanded cameras, from the generator's own start (depth 1 everywhere).
 
     PYOPENGL_PLATFORM=egl python experiments/rgbdgan/depth_descent.py [--size 32] [--tolerance 0.01]
         [--param pixels|net] [--rgb truth|ignores|generator --workdir RUN] [--steps 600] [--out DIR]
@@ -145,6 +145,7 @@ def main(argv=None) -> int:
     from loss_landscape import render_pairs
     from nvs_jax import rgbdgan
     from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.render import warp
 
     if args.rgb == "generator":
         k, v, daz = generated_pairs(args.workdir, args.pairs, args.seed, args.size)
@@ -170,11 +171,14 @@ def main(argv=None) -> int:
         return 1.0 / (jax.nn.softplus(to_h(prm)) + rgbdgan.DEPTH_EPS)
 
     def l3d(d):
-        return rgbdgan.consistency_loss(rgb[:n], d[:n], rgb[n:], d[n:], depth_weight=cfg.geo_weight, **kw)
+        one = lambda a, b, c, e, f, g: warp.rgbd_consistency_loss(  # noqa: E731
+            a, b, c, e, kw["intrinsics"], f, g, occlusion_aware=True, occlusion_tolerance=args.tolerance,
+            depth_weight=cfg.geo_weight, normalize="all")
+        return jnp.mean(jax.vmap(one)(rgb[:n], d[:n], rgb[n:], d[n:], kw["c2w1"], kw["c2w2"]))
 
     def loss_fn(prm):
         d = depth_of(prm)
-        return l3d(d) + cfg.lambda_depth * rgbdgan.depth_floor(d, cfg.depth_min)
+        return l3d(d) + cfg.lambda_depth * warp.depth_floor_penalty(d, cfg.depth_min, reduce="mean")
 
     opt = optax.adam(args.lr, b1=0.0, b2=0.999)
 

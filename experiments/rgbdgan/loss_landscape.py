@@ -1,6 +1,6 @@
-"""Where the 3D loss of RGBD-GAN (Eq. 5, the official formula: `nvs_jax.rgbdgan.consistency_loss`) is
-lowest, on ground-truth renders of the category cars: does it prefer the true geometry to a generator
-that ignores the camera?
+"""Where the 3D loss of RGBD-GAN (Eq. 5, the official formula: `nvs_jax.render.warp.rgbd_consistency_loss`
+with ``normalize="all"``, as `nvs_jax.rgbdgan` trains) is lowest, on ground-truth renders of the category
+cars: does it prefer the true geometry to a generator that ignores the camera?
 
     PYOPENGL_PLATFORM=egl python experiments/rgbdgan/loss_landscape.py [--pairs 64] [--out DIR]
 
@@ -104,7 +104,6 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from nvs_jax import rgbdgan
     from nvs_jax.data.dataset import atomic_write_bytes
     from nvs_jax.render import warp
 
@@ -115,8 +114,13 @@ def main(argv=None) -> int:
     def parts(rgb1, d1, rgb2, d2):
         kw = dict(intrinsics=jnp.asarray(k), c2w1=jnp.asarray(v["c2w1"]), c2w2=jnp.asarray(v["c2w2"]),
                   occlusion_aware=True, occlusion_tolerance=args.tolerance)
-        both = rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, depth_weight=1.0, **kw)
-        rgb = rgbdgan.consistency_loss(rgb1, d1, rgb2, d2, depth_weight=0.0, **kw)
+        def l3d(depth_weight):  # RGBD-GAN's L_3D: the shared op over all pixels, mean over the pairs
+            one = lambda a, b, c, d, e, f: warp.rgbd_consistency_loss(  # noqa: E731
+                a, b, c, d, kw["intrinsics"], e, f, occlusion_aware=True, occlusion_tolerance=args.tolerance,
+                depth_weight=depth_weight, normalize="all")
+            return jnp.mean(jax.vmap(one)(rgb1, d1, rgb2, d2, kw["c2w1"], kw["c2w2"]))
+
+        both, rgb = l3d(1.0), l3d(0.0)
         counts = jax.vmap(lambda a, b, c, d, e, f: warp.rgbd_consistency_terms(
             a, b, c, d, kw["intrinsics"], e, f, occlusion_aware=True,
             occlusion_tolerance=args.tolerance).count)(rgb1, d1, rgb2, d2, kw["c2w1"], kw["c2w2"])

@@ -194,7 +194,8 @@ def project_depth(depth, intrinsics, tgt_from_src):
 
 class ConsistencyTerms(NamedTuple):
     """The parts of `rgbd_consistency_loss`, per direction: index 0 is view 1 (view 2 warped into it),
-    index 1 is view 2. ``rgb`` and ``depth`` are [2] means over the masked pixels; ``mask`` is [2, H, W]."""
+    index 1 is view 2. ``rgb`` and ``depth`` are [2] means over the masked pixels (``normalize="valid"``)
+    or over all pixels with the others counted as 0 (``normalize="all"``); ``mask`` is [2, H, W]."""
 
     rgb: jax.Array
     depth: jax.Array
@@ -203,7 +204,8 @@ class ConsistencyTerms(NamedTuple):
     loss: jax.Array  # scalar: sum over directions of rgb + depth_weight * depth
 
 
-def _direction(rgb_a, depth_a, rgb_b, depth_b, k, c2w_a, c2w_b, near, occlusion_aware, occlusion_tolerance):
+def _direction(rgb_a, depth_a, rgb_b, depth_b, k, c2w_a, c2w_b, near, occlusion_aware, occlusion_tolerance,
+               normalize):
     """Eq. 5 for the pixels of view a, with view b warped into it. Returns (rgb, depth, mask, count)."""
     h, w, c = rgb_a.shape
     w2c_a = camera.invert_pose(c2w_a)
@@ -228,12 +230,19 @@ def _direction(rgb_a, depth_a, rgb_b, depth_b, k, c2w_a, c2w_b, near, occlusion_
     diff_depth = jnp.where(mask, rep.z - warped_depth, 0.0)
     l_rgb = jnp.sum(jnp.abs(diff_rgb).astype(depth_a.dtype)) / (denom * c)
     l_depth = jnp.sum(jnp.abs(diff_depth)) / denom
+    if normalize == "all":  # the valid pixels' mean scaled by their share: the mean over all H W pixels
+        share = count / (h * w)
+        l_rgb, l_depth = l_rgb * share, l_depth * share
     return l_rgb, l_depth, mask, count
 
 
+NORMALIZE = ("valid", "all")
+GRADIENT = ("rgbd", "rgb", "depth")
+
+
 def rgbd_consistency_terms(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, occlusion_aware: bool = True,
-                           depth_weight: float = 1.0, near: float = 1e-2,
-                           occlusion_tolerance: float = 1e-2) -> ConsistencyTerms:
+                           depth_weight: float = 1.0, near: float = 1e-2, occlusion_tolerance: float = 1e-2,
+                           normalize: str = "valid", gradient: str = "rgbd") -> ConsistencyTerms:
     """`rgbd_consistency_loss` with its parts (per-direction colour and depth terms, masks, counts).
 
     Unbatched (vmap it over a batch); see `rgbd_consistency_loss` for the arguments.
@@ -250,6 +259,10 @@ def rgbd_consistency_terms(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *
     _check_near(near)
     if not isinstance(occlusion_tolerance, jax.core.Tracer) and not float(occlusion_tolerance) >= 0.0:
         raise ValueError(f"occlusion_tolerance must be >= 0, got {occlusion_tolerance}")
+    if normalize not in NORMALIZE:
+        raise ValueError(f"normalize must be one of {NORMALIZE}, got {normalize!r}")
+    if gradient not in GRADIENT:
+        raise ValueError(f"gradient must be one of {GRADIENT}, got {gradient!r}")
     depth1 = jnp.asarray(depth1)
     depth2 = jnp.asarray(depth2, depth1.dtype)
     rgb1 = jnp.asarray(rgb1)
@@ -257,9 +270,13 @@ def rgbd_consistency_terms(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *
     k = jnp.asarray(intrinsics, depth1.dtype)
     c2w1 = jnp.asarray(c2w1, depth1.dtype)
     c2w2 = jnp.asarray(c2w2, depth1.dtype)
+    if gradient == "depth":  # the colours are held fixed: the loss moves the depths only
+        rgb1, rgb2 = jax.lax.stop_gradient(rgb1), jax.lax.stop_gradient(rgb2)
+    elif gradient == "rgb":
+        depth1, depth2 = jax.lax.stop_gradient(depth1), jax.lax.stop_gradient(depth2)
     # Both directions in one vmapped pass: half the program to compile, the same arithmetic per view.
     one = lambda ra, da, rb, db, ca, cb: _direction(ra, da, rb, db, k, ca, cb, near, occlusion_aware,  # noqa: E731
-                                                    occlusion_tolerance)
+                                                    occlusion_tolerance, normalize)
     rgb, dep, mask, count = jax.vmap(one)(jnp.stack([rgb1, rgb2]), jnp.stack([depth1, depth2]),
                                           jnp.stack([rgb2, rgb1]), jnp.stack([depth2, depth1]),
                                           jnp.stack([c2w1, c2w2]), jnp.stack([c2w2, c2w1]))
@@ -268,7 +285,8 @@ def rgbd_consistency_terms(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *
 
 
 def rgbd_consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, occlusion_aware: bool = True,
-                          depth_weight: float = 1.0, near: float = 1e-2, occlusion_tolerance: float = 1e-2):
+                          depth_weight: float = 1.0, near: float = 1e-2, occlusion_tolerance: float = 1e-2,
+                          normalize: str = "valid", gradient: str = "rgbd"):
     """RGBD-GAN's 3D consistency loss (Eq. 5) in both directions.
 
     Unbatched (vmap it over a batch and average). For the pixels of view 1, view 2 is warped into
@@ -280,7 +298,9 @@ def rgbd_consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *,
 
     Departures from the text of Eq. 5, on purpose: it writes squared L1 norms; nvs_jax uses the plain
     L1 norm averaged over valid pixels (the contract of this op), which keeps the loss scale independent of the
-    image size and of how many pixels are valid.
+    image size and of how many pixels are valid. ``normalize="all"`` averages over all H W pixels instead,
+    the invalid ones counted as 0, as the official code (``LossFuncRotate``) does: the loss then shrinks
+    with the valid share, and RGBD-GAN's λ_3D keeps its official scale.
 
     With ``occlusion_aware`` (Gordon et al. 2019, as RGBD-GAN uses it) a pixel is kept only where its
     projected depth is not behind the warped depth of the other view,
@@ -297,21 +317,27 @@ def rgbd_consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *,
         bool (switching it under ``jit`` does not recompile).
       depth_weight: weight of the depth term.
       near: points at or in front of the other camera's near plane are invalid.
-      occlusion_tolerance: relative depth margin of the occlusion test.
+      occlusion_tolerance: relative depth margin of the occlusion test (0 is the official strict test).
+      normalize: ``"valid"`` (means over the valid pixels) or ``"all"`` (means over all pixels).
+      gradient: which inputs the loss passes gradient to: ``"rgbd"`` (both), ``"depth"`` (the colours
+        are held fixed) or ``"rgb"`` (the depths are held fixed, the warp included).
 
     Returns:
       scalar loss in ``depth1``'s dtype.
     """
     return rgbd_consistency_terms(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2,
                                   occlusion_aware=occlusion_aware, depth_weight=depth_weight, near=near,
-                                  occlusion_tolerance=occlusion_tolerance).loss
+                                  occlusion_tolerance=occlusion_tolerance, normalize=normalize,
+                                  gradient=gradient).loss
 
 
-def depth_floor_penalty(depth, d_min):
+def depth_floor_penalty(depth, d_min, *, reduce: str = "sum"):
     """RGBD-GAN Eq. 6: ``L_depth = sum_{x,y} max(0, d_min - d(x, y))^2``.
 
     Batched over leading axes: ``depth`` is [..., H, W]; the penalty is summed over H and W as in
-    Eq. 6 and averaged over the leading axes (the expectation over generated images). Its gradient is
+    Eq. 6 (``reduce="sum"``) or averaged over them as the official code does (``reduce="mean"``,
+    ``F.mean(F.relu(d_min - d) ** 2)``), and averaged over the leading axes (the expectation over
+    generated images). Its gradient is
     ``-2 (d_min - d)`` below the floor and exactly 0 at and above it. Note that depth 0 (the "no
     surface" value of datasets) is penalised like any other depth below the floor: Eq. 6 applies to
     generated depth, which is always positive.
@@ -319,6 +345,7 @@ def depth_floor_penalty(depth, d_min):
     Args:
       depth: [..., H, W].
       d_min: scalar floor (RGBD-GAN: 0.6 for cars, 1.0 for faces).
+      reduce: ``"sum"`` (Eq. 6) or ``"mean"`` (the official code) over H and W.
 
     Returns:
       scalar.
@@ -328,8 +355,12 @@ def depth_floor_penalty(depth, d_min):
     _check_ndim(depth, np.ndim(depth), "depth", "..., H, W")
     if np.ndim(d_min) != 0:
         raise ValueError(f"d_min must be a scalar, got shape {np.shape(d_min)}")
+    if reduce not in ("sum", "mean"):
+        raise ValueError(f"reduce must be 'sum' or 'mean', got {reduce!r}")
     depth = jnp.asarray(depth)
     below = jnp.maximum(jnp.asarray(d_min, depth.dtype) - depth, 0.0)
+    if reduce == "mean":
+        return jnp.mean(jnp.square(below))
     per_image = jnp.sum(jnp.square(below), axis=(-2, -1))
     return jnp.mean(per_image)
 
