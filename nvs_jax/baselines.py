@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 
 import flax.linen as nn
 import jax
@@ -60,6 +59,7 @@ import jax.numpy as jnp
 import optax
 
 from nvs_jax import evaluation, synsin
+from nvs_jax.checks import to_tuple
 from nvs_jax.model_interface import ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax.nets.blocks import MultiscaleDiscriminator
 from nvs_jax.render.sampling import bilinear_sample
@@ -117,13 +117,10 @@ def sample_at_flow(image, flow):
 # im2im: the appearance-flow network
 
 
-def _to_tuple(v):
-    return tuple(_to_tuple(x) for x in v) if isinstance(v, (list, tuple)) else v
-
-
 @dataclasses.dataclass(frozen=True)
-class Im2ImConfig:
-    """Im2Im (appearance flow) hyperparameters; the defaults are the official code's at 256².
+class Im2ImConfig(synsin.SynSinRecipe):
+    """Im2Im (appearance flow) hyperparameters; the defaults are the official code's at 256². It trains
+    by SynSin's recipe: the losses, discriminators and optimisers are `nvs_jax.synsin.SynSinRecipe`'s fields.
 
     encoder_features: widths of the stride-2 3×3 convolutions (one halving each).
     fc_features: width of the encoder's two and the decoder's first fully connected layers.
@@ -131,10 +128,6 @@ class Im2ImConfig:
     decoder_channels: channels of the map the decoder's second fully connected layer is reshaped to, at
       1 / 2**len(decoder_features) of the image.
     decoder_features: widths of the decoder's (3×3 conv, ReLU, BN, ×2 upsampling) stages.
-    l1_weight, content_weight, gan_weight, fm_weight: λ_l1, λ_c, λ_GAN and λ_feat (SynSin's).
-    content_weights: local VGG19 weights for the content loss ("" = no content loss, as SynSin).
-    disc_features, disc_layers: SynSin's two-scale patch discriminators.
-    lr_g, lr_d, b1, b2: Adam for the generator and the discriminators (SynSin's).
     """
 
     encoder_features: tuple = (16, 32, 64, 128, 256, 512)
@@ -142,38 +135,17 @@ class Im2ImConfig:
     pose_features: tuple = (128, 256)
     decoder_channels: int = 64
     decoder_features: tuple = (256, 128, 64, 32, 16)
-    l1_weight: float = 1.0
-    content_weight: float = 10.0
-    gan_weight: float = 1.0
-    fm_weight: float = 10.0
-    content_weights: str = ""
-    disc_features: int = 64
-    disc_layers: int = 3
-    lr_g: float = 1e-4
-    lr_d: float = 1e-2
-    b1: float = 0.0
-    b2: float = 0.9
 
     def __post_init__(self):
+        super().__post_init__()
         for name in ("encoder_features", "pose_features", "decoder_features"):
-            object.__setattr__(self, name, _to_tuple(getattr(self, name)))
+            object.__setattr__(self, name, to_tuple(getattr(self, name)))
             widths = getattr(self, name)
             if not widths or not all(isinstance(w, int) and w > 0 for w in widths):
                 raise ValueError(f"{name} must be positive widths, got {widths!r}")
-        for name in ("fc_features", "decoder_channels", "disc_features", "disc_layers", "lr_g", "lr_d"):
+        for name in ("fc_features", "decoder_channels"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("l1_weight", "content_weight", "gan_weight", "fm_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not (0 <= self.b1 < 1 and 0 <= self.b2 < 1):
-            raise ValueError(f"Adam betas must lie in [0, 1), got b1={self.b1}, b2={self.b2}")
-        if self.content_weights and not os.path.isfile(self.content_weights):
-            raise ValueError(f"content_weights: no such file {self.content_weights!r}")
-
-    @property
-    def uses_content_loss(self) -> bool:
-        return bool(self.content_weights) and self.content_weight > 0
 
 
 class AppearanceFlow(nn.Module):
@@ -284,9 +256,7 @@ def view_synthesis_evaluator(cfg) -> evaluation.Evaluator:
 def _synsin_recipe(preset: str) -> dict:
     """SynSin's loss weights, discriminators and optimiser at ``preset``, read from `nvs_jax.synsin`."""
     s = synsin.variant_config("synsin", preset)
-    keys = ("l1_weight", "content_weight", "gan_weight", "fm_weight", "disc_features", "disc_layers", "lr_g", "lr_d",
-            "b1", "b2")
-    return {k: getattr(s, k) for k in keys}
+    return {f.name: getattr(s, f.name) for f in dataclasses.fields(synsin.SynSinRecipe) if f.name != "content_weights"}
 
 
 IM2IM_PRESETS = {

@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["check_last", "check_ndim", "float_dtype", "positive_int"]
+__all__ = ["check_last", "check_ndim", "float_dtype", "positive_int", "to_tuple"]
 
 
 def check_last(x, size: int, name: str) -> None:
@@ -39,3 +39,9 @@ def positive_int(x, name: str) -> int:
     if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x < 1:
         raise ValueError(f"{name} must be a positive int, got {x!r}")
     return int(x)
+
+
+def to_tuple(value):
+    """Lists (and tuples) as tuples, nested: configs read back from JSON carry lists, and a frozen config
+    must stay hashable (it is a static argument of jitted functions)."""
+    return tuple(to_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value

@@ -110,11 +110,9 @@ def train_command(args) -> int:
     size = train_cfg.image_size or None
     data = Path(args.data)
     train_ds = load_dataset(data, "train", image_size=size)
-    train.check_data(spec, train_ds, str(data))
+    # fit checks this too; checked here so that a refusal comes before the banner, as one line
+    train.check_data(spec, train_ds, f"training data {data}", batch_size=train_cfg.batch_size)
     val_ds = load_dataset(data, args.val_split, image_size=size) if args.val_split in _splits(data) else None
-    if train_cfg.batch_size > len(train_ds):
-        raise train.ConfigError(f"batch_size={train_cfg.batch_size} is larger than the {len(train_ds)} items of the "
-                                "training data; lower batch_size or generate more data")
     if jax_process_index() == 0:
         print(f"training {spec.name} ({preset}) on {data} ({len(train_ds)} items"
               f"{', validation on ' + args.val_split if val_ds is not None else ', no validation split'}) "

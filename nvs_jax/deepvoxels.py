@@ -84,7 +84,8 @@ def _log2(n: int) -> int | None:
 class DeepVoxelsConfig:
     """DeepVoxels hyperparameters (defaults: the official code at 512², supplement Sec. 4).
 
-    image_size: image side the model renders (the data is resized to it by the schedule's image_size).
+    image_size: image side the model renders (the trainer resizes the data to it: `TrainConfig.image_size`
+      is this field).
     feature_size: side of the lifting and frustum feature maps (64); image_size / feature_size is a power of 2.
     grid_resolution: R (32).            grid_features: C, channels of the grid (64).
     grid_side: edge of the cubic grid around ``grid_center`` in scene units (the object family's
@@ -585,7 +586,7 @@ def _check_batch(cfg: DeepVoxelsConfig, batch) -> None:
     h, w = batch["tgt_image"].shape[1:3]
     if (h, w) != (cfg.image_size, cfg.image_size):
         raise ValueError(f"images are {h}x{w}, but the DeepVoxels config renders {cfg.image_size}² "
-                         f"(set image_size= in both the schedule and the model)")
+                         f"(set image_size=; the trainer resizes the data to it)")
 
 
 def init(cfg: DeepVoxelsConfig, batch, *, key):

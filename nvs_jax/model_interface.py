@@ -132,24 +132,26 @@ SCHEDULES: dict[str, dict[str, dict[str, Any]]] = {
         "gpu": dict(steps=10000, batch_size=8, image_size=256, log_every=100, image_every=1000, ckpt_every=1000,
                     eval_every=1000, eval_batches=8),
     },
-    # DeepVoxels and its baselines: one model per scene, batch 1 (the official code), 512² in the paper.
+    # DeepVoxels and its baselines: one model per scene, batch 1 (the official code). Their networks are
+    # built for one image size, so it is a field of their configs (16², 64², the paper's 512²), not of
+    # the schedule: the trainer takes it from there.
     "object": {
-        # image_size fixed per preset: DeepVoxels renders from a pose alone, so its nets are built for one size.
-        "smoke": dict(steps=3, batch_size=1, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=2, keep=2),
-        "cpu": dict(steps=2000, batch_size=1, image_size=64, log_every=50, image_every=500, ckpt_every=500,
-                    eval_every=500, eval_batches=8),
-        "paper": dict(steps=190000, batch_size=1, image_size=512, log_every=100, image_every=5000,
-                      ckpt_every=5000, eval_every=5000, eval_batches=16),
+        "smoke": dict(steps=3, batch_size=1, log_every=1, image_every=2, ckpt_every=2, eval_every=2, eval_batches=2,
+                      keep=2),
+        "cpu": dict(steps=2000, batch_size=1, log_every=50, image_every=500, ckpt_every=500, eval_every=500,
+                    eval_batches=8),
+        "paper": dict(steps=190000, batch_size=1, log_every=100, image_every=5000, ckpt_every=5000, eval_every=5000,
+                      eval_batches=16),
     },
-    # RGBD-GAN: unconditional generation of one category; the paper trains 128² at batch 32.
+    # RGBD-GAN: unconditional generation of one category, batch 32 in the paper; the image size is a field
+    # of its config (16², 32², the paper's 128²).
     "category": {
-        "smoke": dict(steps=3, batch_size=4, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=1, keep=2),
-        "cpu": dict(steps=3000, batch_size=16, image_size=32, log_every=50, image_every=500, ckpt_every=500,
-                    eval_every=500, eval_batches=4),
-        "paper": dict(steps=300000, batch_size=32, image_size=128, log_every=100, image_every=5000,
-                      ckpt_every=5000, eval_every=5000, eval_batches=16),
+        "smoke": dict(steps=3, batch_size=4, log_every=1, image_every=2, ckpt_every=2, eval_every=2, eval_batches=1,
+                      keep=2),
+        "cpu": dict(steps=3000, batch_size=16, log_every=50, image_every=500, ckpt_every=500, eval_every=500,
+                    eval_batches=4),
+        "paper": dict(steps=300000, batch_size=32, log_every=100, image_every=5000, ckpt_every=5000, eval_every=5000,
+                      eval_batches=16),
     },
 }
 
@@ -232,6 +234,9 @@ class ModelSpec:
                                  f"not a {self.config.__name__}")
             if not isinstance(overrides, Mapping):
                 raise ValueError(f"preset {preset!r} of model {self.name!r}: train overrides must be a mapping")
+            if "image_size" in overrides and hasattr(cfg, "image_size"):  # one fact, held by the model config
+                raise ValueError(f"preset {preset!r} of model {self.name!r}: image_size is a field of "
+                                 f"{self.config.__name__}; the train overrides must not set it again")
 
 
 def register(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:

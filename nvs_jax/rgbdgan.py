@@ -432,8 +432,8 @@ def configure(cfg, ds):
 def init(cfg, batch, *, key):
     b, h, w = batch["image"].shape[:3]
     if (h, w) != (cfg.image_size, cfg.image_size):
-        raise ValueError(f"RGBD-GAN with image_size {cfg.image_size} got {h}x{w} images: set the model's "
-                         f"image_size to the data's (or the train config's image_size)")
+        raise ValueError(f"RGBD-GAN with image_size {cfg.image_size} got {h}x{w} images: set image_size= to "
+                         f"the data's (the trainer resizes the data to it)")
     nets, d = _networks(cfg)
     kg, km, kd = jax.random.split(key, 3)
     z, nk = _latents(cfg, jnp.zeros((1,), jnp.int32))
@@ -631,10 +631,11 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> RGBDGANC
 
 
 def _schedule(variant: str, preset: str) -> dict:
-    """The category schedule; the DeepVoxels-based generator's paper run is 64² at batch 10 (its config)."""
+    """The category schedule; the DeepVoxels-based generator's paper run is at batch 10 (its official config;
+    its 64² is the image_size of its config)."""
     sched = dict(schedule("category", preset))
     if preset == "paper" and VARIANTS[variant]["generator"] == "deepvoxels":
-        sched.update(image_size=64, batch_size=10)
+        sched.update(batch_size=10)
     return sched
 
 

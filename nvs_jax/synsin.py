@@ -99,6 +99,7 @@ import numpy as np
 import optax
 
 from nvs_jax import camera, evaluation, losses
+from nvs_jax.checks import to_tuple
 from nvs_jax.model_interface import KEY_IMPL, ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax.nets import vgg
 from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, resample
@@ -111,8 +112,49 @@ __all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "PRESETS", "INPUTS", "
 
 
 @dataclasses.dataclass(frozen=True)
-class SynSinConfig:
+class SynSinRecipe:
+    """SynSin's losses, discriminators and optimisers (Sec. 3.4), shared by SynSin and the Im2Im baseline
+    (`nvs_jax.baselines.Im2ImConfig`), which train by the same recipe.
+
+    l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, λ_feat).
+    content_weights: path of local VGG19 weights for the content loss ("" = no content loss).
+    disc_features, disc_layers: the two-scale patch discriminators.
+    lr_g, lr_d, b1, b2: Adam for the generator and the discriminators.
+    """
+
+    l1_weight: float = 1.0
+    content_weight: float = 10.0
+    gan_weight: float = 1.0
+    fm_weight: float = 10.0
+    content_weights: str = ""
+    disc_features: int = 64
+    disc_layers: int = 3
+    lr_g: float = 1e-4
+    lr_d: float = 1e-2
+    b1: float = 0.0
+    b2: float = 0.9
+
+    def __post_init__(self):
+        for name in ("disc_features", "disc_layers", "lr_g", "lr_d"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("l1_weight", "content_weight", "gan_weight", "fm_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not (0 <= self.b1 < 1 and 0 <= self.b2 < 1):
+            raise ValueError(f"Adam betas must lie in [0, 1), got b1={self.b1}, b2={self.b2}")
+        if self.content_weights and not os.path.isfile(self.content_weights):
+            raise ValueError(f"content_weights: no such file {self.content_weights!r}")
+
+    @property
+    def uses_content_loss(self) -> bool:
+        return bool(self.content_weights) and self.content_weight > 0
+
+
+@dataclasses.dataclass(frozen=True)
+class SynSinConfig(SynSinRecipe):
     """SynSin's hyperparameters; the defaults are the paper's recipe as the released code builds it.
+    The losses, discriminators and optimisers are `SynSinRecipe`'s fields.
 
     renderer: ``"points"`` (SynSin) or ``"voxels"`` (the Vox baselines).
     nets: ``"resnet"`` (SynSin, Vox w/ ours) or ``"unet"`` (Vox w/ UNet) for f and g.
@@ -132,10 +174,6 @@ class SynSinConfig:
       ``"zero"`` (they start at zero and are learned; the cpu and smoke presets, see the module docstring).
     voxel_*: the Vox baselines' grid (in the source camera frame), its frustum and occlusion net;
       voxel_scale: the image is voxel_scale times the lifted feature maps' size.
-    l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, λ_feat).
-    content_weights: path of local VGG19 weights for the content loss ("" = no content loss).
-    disc_features, disc_layers: the patch discriminators.
-    lr_g, lr_d, b1, b2: Adam for the generator (f, d, g) and the discriminators.
     """
 
     renderer: str = "points"
@@ -166,23 +204,10 @@ class SynSinConfig:
     voxel_planes: int = 32
     voxel_scale: int = 4
     occlusion_features: tuple = (16, 32)
-    l1_weight: float = 1.0
-    content_weight: float = 10.0
-    gan_weight: float = 1.0
-    fm_weight: float = 10.0
-    content_weights: str = ""
-    disc_features: int = 64
-    disc_layers: int = 3
-    lr_g: float = 1e-4
-    lr_d: float = 1e-2
-    b1: float = 0.0
-    b2: float = 0.9
 
     def __post_init__(self):
+        super().__post_init__()
         # configs read back from config.json carry lists; frozen configs must stay hashable (jit statics)
-        def to_tuple(v):
-            return tuple(to_tuple(x) for x in v) if isinstance(v, (list, tuple)) else v
-
         for name in ("f_blocks", "g_blocks", "depth_features", "f_unet_features", "g_unet_features",
                      "occlusion_features"):
             object.__setattr__(self, name, to_tuple(getattr(self, name)))
@@ -196,7 +221,7 @@ class SynSinConfig:
             raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
         if self.renderer == "voxels" and not self.use_features:
             raise ValueError("the voxel baselines lift features; use_features must be True")
-        for name in ("lr_g", "lr_d", "radius_256", "points_per_pixel", "feature_dim", "voxel_resolution",
+        for name in ("radius_256", "points_per_pixel", "feature_dim", "voxel_resolution",
                      "voxel_planes", "voxel_side", "voxel_scale"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -229,16 +254,10 @@ class SynSinConfig:
             widths = getattr(self, name)
             if not widths or not all(isinstance(w, int) and w > 0 for w in widths):
                 raise ValueError(f"{name} must be positive widths, got {widths!r}")
-        if self.content_weights and not os.path.isfile(self.content_weights):
-            raise ValueError(f"content_weights: no such file {self.content_weights!r}")
 
     def splat_radius(self, image_height: int) -> float:
         """The splat radius in pixels for images ``image_height`` high."""
         return float(self.radius_px) if self.radius_px > 0 else self.radius_256 * image_height / 256.0
-
-    @property
-    def uses_content_loss(self) -> bool:
-        return bool(self.content_weights) and self.content_weight > 0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -448,8 +467,7 @@ def synthesis_step(cfg, state: TrainState, batch, generate, disc, optimizers):
     L_D = hinge_D. Real and generated images go through the discriminators as one batch, so each
     network is traced once per loss.
 
-    cfg: any config with SynSin's loss fields (l1_weight, gan_weight, fm_weight, content_weight,
-    content_weights, uses_content_loss). generate(g_params) -> (image [B, H, W, 3] in [0, 1], the
+    cfg: a `SynSinRecipe` (SynSin's or Im2Im's config). generate(g_params) -> (image [B, H, W, 3] in [0, 1], the
     generator's updated collections, extra loss, extra logged terms). disc: the discriminators (with
     batch stats). Returns (state, logged metrics, the generator's gradients).
     """

@@ -117,6 +117,29 @@ def test_presets_overrides_and_their_errors():
         models.get("nope")
 
 
+@pytest.mark.parametrize("name,extra", [
+    ("synsin", {}), ("deepvoxels", {}), ("dv_tatarchenko", {}),
+    ("rgbdgan_stylegan", {"widths": "(8, 8, 8, 8)", "d_widths": "(8, 8, 8, 8)"})])
+def test_image_size_is_one_fact(name, extra):
+    """``image_size=`` (bare, ``train.`` or ``model.``) sets the size the data is resized to and, for a
+    model built for one size, its config's field, which every preset's schedule takes (breaks if the
+    trainer and the model read two fields, or a bare key is refused as ambiguous)."""
+    spec = models.get(name)
+    for preset, (over, cfg) in spec.presets.items():
+        tc, mc = train.resolve_config(spec, preset)
+        assert tc.image_size == getattr(mc, "image_size", over.get("image_size", 0)), preset
+    for key in ("image_size", "train.image_size", "model.image_size"):
+        if key == "model.image_size" and not hasattr(spec.presets["smoke"][1], "image_size"):
+            continue
+        tc, mc = train.resolve_config(spec, "smoke", {key: "32", **extra})
+        assert tc.image_size == 32 and getattr(mc, "image_size", 32) == 32, key
+    if hasattr(mc, "image_size"):  # a preset may not state the size twice
+        with pytest.raises(ValueError, match="image_size is a field of"):
+            models.ModelSpec(name="twice", family=spec.family, config=spec.config, init=spec.init,
+                             train_step=spec.train_step, predict=spec.predict,
+                             presets={"smoke": ({"image_size": 16}, spec.presets["smoke"][1])})
+
+
 def test_pose_code_is_the_row_major_rt_of_tgt_from_src():
     t = np.random.default_rng(0).normal(size=(3, 4, 4)).astype(np.float32)
     code = np.asarray(pose_code(t))

@@ -16,11 +16,15 @@ import typing
 from typing import Any, Mapping, Sequence
 
 from nvs_jax import model_interface as interface
+from nvs_jax.checks import to_tuple
 from nvs_jax.model_interface import SCHEDULES, ConfigError, schedule  # noqa: F401  (re-exported)
 
 __all__ = ["TrainConfig", "ConfigError", "SCHEDULES", "schedule", "parse_overrides", "apply_overrides",
-           "resolve_config", "config_to_dict", "config_from_dict", "config_keys", "RESUMABLE_KEYS"]
+           "resolve_config", "config_to_dict", "config_from_dict", "config_keys", "RESUMABLE_KEYS", "SHARED_KEYS",
+           "shared_fields"]
 
+# Fields that a model config may hold too, as the same fact: the train config's value is the model's.
+SHARED_KEYS = ("image_size",)
 # Train fields a resumed run may change: they decide how long and how loudly it runs, not what it computes.
 RESUMABLE_KEYS = frozenset({"steps", "log_every", "image_every", "ckpt_every", "eval_every", "eval_batches",
                             "keep", "progress", "tensorboard"})
@@ -33,7 +37,9 @@ class TrainConfig:
     Attributes:
       steps: total optimisation steps.           batch_size: global batch B (divisible by the devices).
       seed: root seed, split once into init and loop keys; also seeds the data order.
-      image_size: resize the data to this side on load (0 = keep the dataset's size).
+      image_size: resize the data to this side on load (0 = keep the dataset's size). For a model whose
+        config has an ``image_size`` (a model built for one size), this is that field: one fact that
+        `resolve_config` copies from the model config and a ``key=value`` override sets in both.
       log_every / image_every / ckpt_every / eval_every: intervals in steps (0 = never; a checkpoint is
         always written at the end).
       eval_batches: validation batches per evaluation (the first ones of the val split, in order;
@@ -82,10 +88,6 @@ def _field_types(cls) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
-def _to_tuple(value):
-    return tuple(_to_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value
-
-
 def _parse_value(text: str, typ, key: str):
     """Parse an override value by the field's type: bool, int, float, str, or a (nested) tuple written
     as a Python literal (``features=8``, ``features=(4, 8)``, ``f_blocks=((16, 'id'), (32, 'down'))``)."""
@@ -106,7 +108,7 @@ def _parse_value(text: str, typ, key: str):
             return text
         if typ is tuple or origin in (tuple, collections.abc.Sequence):  # a Sequence field is set as a tuple
             value = ast.literal_eval(text.strip()) if text.strip() else ()
-            value = _to_tuple(value if isinstance(value, (list, tuple)) else (value,))
+            value = to_tuple(value if isinstance(value, (list, tuple)) else (value,))
             args = typing.get_args(typ)
             if origin is collections.abc.Sequence and args:
                 args = (args[0], Ellipsis)
@@ -123,7 +125,7 @@ def _parse_value(text: str, typ, key: str):
 def _coerce(value, typ):
     """A JSON value back to the field's type (lists to tuples)."""
     if typ is tuple or typing.get_origin(typ) in (tuple, collections.abc.Sequence):
-        return _to_tuple(value)
+        return to_tuple(value)
     if typ is float and isinstance(value, int):
         return float(value)
     return value
@@ -153,8 +155,9 @@ def apply_overrides(spec: interface.ModelSpec, train_cfg: TrainConfig, model_cfg
     """``(train_cfg, model_cfg)`` with ``key=value`` ``overrides`` (values as text) applied and validated.
 
     A key names a `TrainConfig` field or a field of the model's config; ``train.KEY`` / ``model.KEY``
-    say which when both have it. An unknown key raises `ConfigError` listing every valid key; a value
-    the config rejects raises `ConfigError` with its message.
+    say which when both have it. ``image_size`` (`SHARED_KEYS`) is one fact: written bare or scoped, it
+    sets both configs. An unknown key raises `ConfigError` listing every valid key; a value the config
+    rejects raises `ConfigError` with its message.
     """
     train_types, model_types = _field_types(TrainConfig), _field_types(spec.config)
     train_kw, model_kw = {}, {}
@@ -165,6 +168,9 @@ def apply_overrides(spec: interface.ModelSpec, train_cfg: TrainConfig, model_cfg
         if scope not in ("", "train", "model") or not (in_train or in_model):
             raise ConfigError(f"unknown config key {key!r} for model {spec.name!r}; "
                               f"valid keys: {', '.join(config_keys(spec))}")
+        if name in SHARED_KEYS and name in train_types and name in model_types:
+            train_kw[name] = model_kw[name] = _parse_value(text, train_types[name], key)
+            continue
         if in_train and in_model:
             raise ConfigError(f"config key {name!r} exists in the train and the model config; "
                               f"write train.{name}= or model.{name}=")
@@ -186,7 +192,14 @@ def resolve_config(spec: interface.ModelSpec, preset: str, overrides: Mapping[st
     bad = set(train_over) - set(_field_types(TrainConfig))
     if bad:
         raise ConfigError(f"preset {preset!r} of {spec.name!r} sets unknown train keys {sorted(bad)}")
+    train_over = {**train_over, **shared_fields(model_cfg)}
     return apply_overrides(spec, TrainConfig(**train_over), model_cfg, overrides or {})
+
+
+def shared_fields(model_cfg) -> dict[str, Any]:
+    """The `SHARED_KEYS` that ``model_cfg`` has, with its values (the train config takes them from it)."""
+    names = {f.name for f in dataclasses.fields(model_cfg)}
+    return {k: getattr(model_cfg, k) for k in SHARED_KEYS if k in names}
 
 
 def config_to_dict(spec: interface.ModelSpec, preset: str | None, train_cfg: TrainConfig, model_cfg) -> dict:

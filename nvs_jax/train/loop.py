@@ -65,8 +65,9 @@ def _spec(model) -> models_lib.ModelSpec:
     return models_lib.get(model) if isinstance(model, str) else model
 
 
-def check_data(spec: models_lib.ModelSpec, ds: Dataset, where: str = "data") -> None:
-    """`DataFamilyError` unless ``ds`` is a dataset ``spec`` trains on (its family, pairs if it needs them)."""
+def check_data(spec: models_lib.ModelSpec, ds: Dataset, where: str = "data", *, batch_size: int | None = None) -> None:
+    """`DataFamilyError` unless ``ds`` is a dataset ``spec`` trains on (its family, pairs if it needs them);
+    with ``batch_size``, `ConfigError` unless ``ds`` holds at least one batch (the training data)."""
     fam = ds.family
     if fam != spec.family and fam != "external":
         raise DataFamilyError(f"{where} holds a {fam!r} dataset; model {spec.name!r} needs a {spec.family!r} dataset "
@@ -74,6 +75,9 @@ def check_data(spec: models_lib.ModelSpec, ds: Dataset, where: str = "data") -> 
     if spec.needs_pairs and ds.pairs is None:
         raise DataFamilyError(f"{where} has no image pairs; model {spec.name!r} trains on (source, target) pairs "
                               f"of a {spec.family!r} dataset")
+    if batch_size is not None and batch_size > len(ds):
+        raise ConfigError(f"batch_size={batch_size} is larger than the {len(ds)} items of the {where}; lower "
+                          "batch_size or generate more data")
 
 
 def _sized(ds: Dataset | None, image_size: int) -> Dataset | None:
@@ -340,7 +344,8 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
     spec = _spec(model)
     workdir = Path(workdir)
     cfg = train_cfg
-    check_data(spec, train_ds, "training data")
+    check_data(spec, train_ds, f"training data {data_path}" if data_path is not None else "training data",
+               batch_size=cfg.batch_size)
     if val_ds is not None:
         check_data(spec, val_ds, "validation data")
     train_ds, val_ds = _sized(train_ds, cfg.image_size), _sized(val_ds, cfg.image_size)
@@ -348,9 +353,6 @@ def fit(model, train_ds: Dataset, workdir, train_cfg: TrainConfig, model_cfg, *,
         model_cfg = spec.configure(model_cfg, train_ds)
     mesh = make_mesh(cfg.num_devices) if mesh is None else mesh
     check_batch_size(cfg.batch_size, mesh)
-    if cfg.batch_size > len(train_ds):
-        raise ConfigError(f"batch_size={cfg.batch_size} is larger than the {len(train_ds)} items of the training "
-                          "data; lower batch_size or generate more data")
     metric, direction = best_metric(spec, model_cfg, cfg)
     check_workdir(workdir, spec, preset, cfg, model_cfg)
 
