@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.io import atomic_write_bytes
 from nvs_jax.visual import image_grid, save_png, to_uint8
 
 __all__ = ["register", "train_command", "evaluate_command", "render_command", "report_command",

@@ -18,7 +18,7 @@ __all__ = ["ModelSpec", "UnknownModelError", "register", "get", "names", "defaul
            "MODEL_MODULES"]
 
 # Modules that define models, imported by `get` / `names` (a module that does not exist yet is skipped).
-MODEL_MODULES = ("nvs_jax.baselines", "nvs_jax.synsin", "nvs_jax.deepvoxels", "nvs_jax.deepvoxels_baselines",
+MODEL_MODULES = ("nvs_jax.synsin_baselines", "nvs_jax.synsin", "nvs_jax.deepvoxels", "nvs_jax.deepvoxels_baselines",
                  "nvs_jax.rgbdgan")
 
 

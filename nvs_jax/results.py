@@ -28,7 +28,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.io import atomic_write_bytes
 
 __all__ = ["parse_names", "parse_seeds", "metric_stats", "machine_info", "write_record", "read_record", "read_per_example", "seed_table",
            "bootstrap_difference", "finding", "stack_seeds"]

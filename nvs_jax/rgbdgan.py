@@ -8,7 +8,7 @@ emerges because only a consistent RGBD pair satisfies Eq. 5 across camera change
 
 Reading order, as in Fig. 3 of the paper:
 
-1. the camera prior (`nvs_jax.camera.sample_camera_pair`): azimuth over the full circle for cars,
+1. the camera prior (`nvs_jax.rgbdgan_camera.sample_camera_pair`): azimuth over the full circle for cars,
    elevation ±17.5°, distance 1, looking at the origin (Sec. 3.1 / 3.2); pairs share z;
 2. the generators: `PGGANGenerator` (Sec. 3.1, "PGGAN": [z, 10 θ] -> 4x4, nearest ×2 + convs per
    level) and `StyleSynthesis` + `StyleMapping` (Sec. 3.1, "StyleGAN": a mapping net, AdaIN, the
@@ -81,7 +81,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, losses, metrics
+from nvs_jax import camera, evaluation, losses, metrics, rgbdgan_camera
 from nvs_jax.model_interface import ModelSpec, apply_gradients, register, schedule
 from nvs_jax.nets import style
 from nvs_jax.render import warp
@@ -135,7 +135,7 @@ class RGBDGANConfig:
     warmup: float = 2000 / 300000
     occlusion_tolerance: float = 0.0
     azimuth_range: tuple = (-math.pi, math.pi)
-    elevation_range: tuple = camera.RGBD_GAN_ELEVATION_RANGE
+    elevation_range: tuple = rgbdgan_camera.RGBD_GAN_ELEVATION_RANGE
     camera_radius: float = 1.0
     ema_decay: float = 0.999
     eval_swd_patches: int = 64
@@ -190,7 +190,7 @@ class RGBDGANConfig:
             if not 0.0 <= getattr(self, name) < 1.0 + (name == "warmup"):
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
         # The camera sampler's own checks (ranges in radians, elevation within ±90°).
-        camera.sample_camera_pair(jax.random.key(0), 1, azimuth_range=self.azimuth_range,
+        rgbdgan_camera.sample_camera_pair(jax.random.key(0), 1, azimuth_range=self.azimuth_range,
                                   elevation_range=self.elevation_range)
 
     @property
@@ -383,11 +383,11 @@ def _discriminate(cfg, d_params, rgb):
 # The trainer's interface
 
 
-def sample_cameras(cfg, key, pairs: int) -> camera.CameraPair:
+def sample_cameras(cfg, key, pairs: int) -> rgbdgan_camera.CameraPair:
     """G's camera pairs (Sec. 2.2.2, App. A): the first camera from the prior (azimuth ``cfg.azimuth_range``,
     elevation ``cfg.elevation_range``), the second within 0.5 rad azimuth and half the elevation range's
-    half-width, towards the centre (official ``CameraParamPrior``; `camera.sample_camera_pair`)."""
-    return camera.sample_camera_pair(key, pairs, azimuth_range=cfg.azimuth_range,
+    half-width, towards the centre (official ``CameraParamPrior``; `rgbdgan_camera.sample_camera_pair`)."""
+    return rgbdgan_camera.sample_camera_pair(key, pairs, azimuth_range=cfg.azimuth_range,
                                      elevation_range=cfg.elevation_range)
 
 
@@ -541,7 +541,7 @@ def predict(cfg, state, inputs):
     if "tgt_c2w" in inputs:
         az, el = angles_from_c2w(inputs["tgt_c2w"].astype(jnp.float32))
     else:
-        cam = jax.vmap(lambda s: camera.sample_camera_pair(jax.random.fold_in(jax.random.key(1), s), 1,
+        cam = jax.vmap(lambda s: rgbdgan_camera.sample_camera_pair(jax.random.fold_in(jax.random.key(1), s), 1,
                                                            azimuth_range=cfg.azimuth_range,
                                                            elevation_range=cfg.elevation_range))(seed)
         az, el = cam.azimuth1[:, 0], cam.elevation1[:, 0]

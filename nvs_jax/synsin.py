@@ -114,7 +114,7 @@ __all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "PRESETS", "INPUTS", "
 @dataclasses.dataclass(frozen=True)
 class SynSinRecipe:
     """SynSin's losses, discriminators and optimisers (Sec. 3.4), shared by SynSin and the Im2Im baseline
-    (`nvs_jax.baselines.Im2ImConfig`), which train by the same recipe.
+    (`nvs_jax.synsin_baselines.Im2ImConfig`), which train by the same recipe.
 
     l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, λ_feat).
     content_weights: path of local VGG19 weights for the content loss ("" = no content loss).

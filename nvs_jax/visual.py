@@ -8,7 +8,7 @@ from typing import Mapping
 
 import numpy as np
 
-from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.io import atomic_write_bytes
 
 __all__ = ["to_uint8", "save_png", "save_figure", "image_grid", "depth_to_rgb", "colorize_depth"]
 

@@ -1,4 +1,4 @@
-"""SynSin's Im2Im baseline (appearance flow, `nvs_jax.baselines`) and the pixel-regression baseline:
+"""SynSin's Im2Im baseline (appearance flow, `nvs_jax.synsin_baselines`) and the pixel-regression baseline:
 the flow sampler against a NumPy loop, np.roll and torch's grid_sample; the output is the input sampled;
 the losses recomputed by hand with their signs and weights, down to the parameter update; predict sees
 only its inputs; a few steps on a fixed batch lower the loss; the official network's sizes; the presets'
@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nvs_jax import baselines as B
+from nvs_jax import synsin_baselines as B
 from nvs_jax import models, synsin, train
 from test_train import room_dataset  # tiny 16² room pairs, no rendering
 

@@ -84,7 +84,7 @@ def levels(graph) -> dict[str, int]:
 def test_no_model_module_imports_the_trainer():
     graph = import_graph()
     mods = model_modules(graph)
-    assert {"nvs_jax.synsin", "nvs_jax.deepvoxels", "nvs_jax.rgbdgan", "nvs_jax.baselines",
+    assert {"nvs_jax.synsin", "nvs_jax.deepvoxels", "nvs_jax.rgbdgan", "nvs_jax.synsin_baselines",
             "nvs_jax.deepvoxels_baselines"} <= mods
     bad = {m: sorted(d for d in graph[m] if d.startswith(ABOVE_MODELS)) for m in mods}
     assert not any(bad.values()), {m: d for m, d in bad.items() if d}

@@ -14,6 +14,7 @@ from skimage.metrics import structural_similarity as sk_ssim
 
 from nvs_jax import evaluation
 from nvs_jax import metrics as M
+from nvs_jax.metrics import masks
 
 SK_SSIM = dict(gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0, channel_axis=-1)
 
@@ -722,9 +723,9 @@ def test_integer_key_sort_matches_numpy():
     rng = np.random.default_rng(33)
     x = rng.standard_normal((3, 257)) * np.array([[1e-30], [1.0], [1e30]])
     x[0, :4] = [0.0, -0.0, np.inf, -np.inf]
-    np.testing.assert_array_equal(np.asarray(M._sort_last(f32(x))), np.sort(np.float32(x), axis=-1))
+    np.testing.assert_array_equal(np.asarray(masks.sort_last(f32(x))), np.sort(np.float32(x), axis=-1))
     with jax.enable_x64(True):
-        np.testing.assert_array_equal(np.asarray(M._sort_last(jnp.asarray(x))), np.sort(x, axis=-1))
+        np.testing.assert_array_equal(np.asarray(masks.sort_last(jnp.asarray(x))), np.sort(x, axis=-1))
 
 
 def test_sliced_wasserstein_closed_forms():

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from nvs_jax import camera, commands, models, train
-from nvs_jax.baselines import Im2ImPixelsConfig, pose_code
+from nvs_jax.synsin_baselines import Im2ImPixelsConfig, pose_code
 from nvs_jax.data import Dataset, load_dataset
 
 SIZE = 16

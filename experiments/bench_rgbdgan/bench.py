@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import losses, models, results, rgbdgan, train
-from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.io import atomic_write_bytes
 from nvs_jax.render import warp
 
 HERE = Path(__file__).resolve().parent

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     from nvs_jax import deepvoxels_baselines as dvb
     from nvs_jax import evaluation, models, results, train
     from nvs_jax.data import load_dataset
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     try:
         targets = [int(t) for t in args.targets.split(",") if t]

@@ -57,7 +57,7 @@ def main(argv=None) -> int:
 
     from nvs_jax import train
     from nvs_jax.data import load_dataset
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     spec, train_cfg, model_cfg, _ = train.load_run(args.workdir)
     if not spec.name.startswith("deepvoxels"):
@@ -124,7 +124,7 @@ def sensitivity(model_cfg, state, step: int, clean, out: Path, name: str) -> int
 
     from nvs_jax import deepvoxels as dv
     from nvs_jax import pose_tools
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     state = jax.device_get(state)
     k = jnp.asarray(clean.intrinsics[:1])

@@ -202,7 +202,7 @@ def refine_training_poses(model_cfg, state, ds, path: Path, truth_c2w, axes=(0, 
 
     from nvs_jax import deepvoxels as dv
     from nvs_jax import pose_tools
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     if path.is_file():
         c2w = np.load(path)["c2w"]
@@ -229,7 +229,7 @@ def record_dir(out: Path, obj: str, row: str, seed: int) -> Path:
 
 
 def _write(path: Path, text: str) -> None:
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, text.encode())

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from nvs_jax import results
-from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.io import atomic_write_bytes
 
 R = Path("experiments/rgbdgan/results")
 MEASURES = ["swd", "az_err_mod180", "az_err_mod180_shuffled", "el_err", "cons_gap", "valid_fwd", "pose_rec_err",

@@ -144,7 +144,7 @@ def main(argv=None) -> int:
 
     from loss_landscape import render_pairs
     from nvs_jax import rgbdgan
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
     from nvs_jax.render import warp
 
     if args.rgb == "generator":

@@ -4,7 +4,7 @@ cars: does it prefer the true geometry to a generator that ignores the camera?
 
     PYOPENGL_PLATFORM=egl python experiments/rgbdgan/loss_landscape.py [--pairs 64] [--out DIR]
 
-Pairs of cameras come from the training's own sampler (`camera.sample_camera_pair`, the cars' prior:
+Pairs of cameras come from the training's own sampler (`rgbdgan_camera.sample_camera_pair`, the cars' prior:
 azimuth full circle, elevation ±17.5°, the second camera within 0.5 rad in azimuth), one procedural car
 per pair (`scenes.car_scene`), rendered at ``--size``² (32² default) as `generate("category")` renders
 them. RGB is in the GAN's [−1, 1]; the depth of the background (where the render hits nothing) is set
@@ -56,11 +56,11 @@ def sphere_depth(k: np.ndarray, size: int, radius: float) -> np.ndarray:
 def render_pairs(n: int, seed: int, size: int):
     import jax
 
-    from nvs_jax import camera
+    from nvs_jax import camera, rgbdgan_camera
     from nvs_jax.data import scenes
     from nvs_jax.data.render import Renderer
 
-    cams = camera.sample_camera_pair(jax.random.key(seed), n)
+    cams = rgbdgan_camera.sample_camera_pair(jax.random.key(seed), n)
     az1, el1, az2, el2 = (np.asarray(x, np.float64) for x in (cams.azimuth1, cams.elevation1,
                                                                cams.azimuth2, cams.elevation2))
     k = camera.intrinsics_from_fov(FOV, (size, size)).astype(np.float32)
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
     from nvs_jax.render import warp
 
     k, v, daz = render_pairs(args.pairs, args.seed, args.size)

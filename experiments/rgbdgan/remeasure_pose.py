@@ -105,7 +105,7 @@ def main(argv=None) -> int:
                 found.append({"a": v, "b": base, "seeds": common, **f})
     for f in found:
         print(f"{f['claim']}: {f['mean']:+.1f} [{f['lo']:+.1f}, {f['hi']:+.1f}] {f['verdict']}", flush=True)
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     doc = {"runs": {v: {str(s): r for s, r in by.items()} for v, by in runs.items()}, "findings": found,
            "regressor": R.regressor_id(cache)}

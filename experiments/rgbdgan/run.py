@@ -111,7 +111,7 @@ CLAIMS += [
 
 
 def _write(path: Path, content: str | bytes) -> None:
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, content.encode() if isinstance(content, str) else content)

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
 
     from nvs_jax import evaluation, synsin, train
     from nvs_jax.data import generate, get_batch, load_dataset
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     data = Path(args.data)
     if not (data / "meta.json").exists():

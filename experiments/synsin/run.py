@@ -112,7 +112,7 @@ def run_model(name, data, workdir, record, steps, seed, progress, batch_size):
 
 
 def _write(path: Path, text: str) -> None:
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     atomic_write_bytes(path, text.encode())
 

@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from nvs_jax import __version__, camera
-from nvs_jax.data.dataset import FORMAT_VERSION, DatasetError, atomic_write_bytes, read_json
+from nvs_jax.data.dataset import FORMAT_VERSION, DatasetError, read_json
+from nvs_jax.io import atomic_write_bytes
 
 __all__ = ["generate", "plan", "FrameSpec", "DEFAULTS", "ArgumentError", "MIN_SIZE", "MAX_SIZE"]
 

@@ -19,7 +19,8 @@ import jax
 import numpy as np
 
 from nvs_jax import models as models_lib
-from nvs_jax.data.dataset import Dataset, atomic_write_bytes
+from nvs_jax.data.dataset import Dataset
+from nvs_jax.io import atomic_write_bytes
 from nvs_jax.train.config import RESUMABLE_KEYS, TrainConfig, config_to_dict
 from nvs_jax.train.state import TrainState
 

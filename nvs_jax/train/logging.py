@@ -11,7 +11,7 @@ from typing import Mapping
 import jax
 import numpy as np
 
-from nvs_jax.data.dataset import atomic_write_bytes
+from nvs_jax.io import atomic_write_bytes
 from nvs_jax.visual import depth_to_rgb, image_grid, save_png
 
 __all__ = ["Logger", "visual_rows", "image_grid", "save_png"]
