@@ -229,7 +229,7 @@ class PadConv(nn.Module):
 # (running averages, no dropout) or TEST_BATCH_STATS: batch statistics without dropout, what `predict`
 # uses by default (``test_norm="batch"``, one view at a time). pix2pix normalises with the test batch's
 # own statistics (Isola et al., Sec. 3.3); with batch 1 the running variances of the small inner maps are
-# far from any single view's, and the running-average model scored 6-7 dB below its training loss here.
+# far from any single view's, and the running-average model scores far below its training loss.
 TEST_BATCH_STATS = "test_batch_stats"
 
 

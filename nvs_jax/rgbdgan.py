@@ -16,7 +16,8 @@ Reading order, as in Fig. 3 of the paper:
    (linear RGB, depth = 1 / (softplus(h) + 1e-4), initialised to 1);
 3. the discriminator (`nvs_jax.nets.style.ResNetDiscriminator`, on RGB only, no normalisation);
 4. the losses in `train_step`: non-saturating GAN (Sec. 2.2.3), R1 on reals, and after a warm-up
-   L_G += λ_3D (L_3D + λ_d mean(relu(d_min - d)²)) (Eq. 5, 6, 7).
+   L_G += λ_3D (L_3D + λ_d mean(relu(d_min - d)²)) (Eq. 5, 6, 7), both from the shared ops
+   `nvs_jax.render.warp.rgbd_consistency_loss` and `depth_floor_penalty`.
 
 Where the paper and the official code (nogu-atsu/RGBD-GAN, Chainer) differ, the code is the recipe:
 
@@ -51,7 +52,9 @@ DeepVoxels generator's frustum row index is a true division (``tmp / W``); the
 scaling its weights with ksize² Cin (`nvs_jax.nets.style.EqualizedConv` uses the 3D fan-in). The
 DeepVoxels updater's typo also means it never switches occlusion-aware masking on; here the DeepVoxels
 generator is masked after the warm-up like the others, with λ_3D = 0.3 (the value the typo fixes, the
-one its config states) and λ_geo = 3.
+one its config states) and λ_geo = 3. Its official recipe also turns the 3D loss on from the first
+step, keeps no EMA generator and uses the focal generator loss (γ = 2); here it trains like the other
+generators (warm-up, EMA, plain non-saturating loss).
 
 The DeepVoxels-based generator (Sec. 3.1, App. B; `nvs_jax.rgbdgan_voxel.VoxelSynthesis`): a style-
 modulated 3D generator of a feature volume, sampled in the camera's frustum, an occlusion step
@@ -109,8 +112,8 @@ class RGBDGANConfig:
     switch; False keeps every projected pixel, an ablation). lambda_depth 0 drops the depth floor.
     occlusion_tolerance: the relative depth margin of that mask; 0 is the official strict test, which
     masks every pixel of an inward-curved depth and so lets a camera-ignoring generator reach L_3D = 0
-    (``experiments/rgbdgan/README.md``, the loss landscape); 0.01 closes that hole. The default stays
-    the official 0: at the cpu schedule the 1 % run ended as flat as the strict ones.
+    (``experiments/rgbdgan/README.md``, the loss landscape); a margin such as 0.01 closes that hole.
+    The default is the official 0.
     """
 
     generator: str = "stylegan"

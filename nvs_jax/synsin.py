@@ -55,19 +55,15 @@ Departures, each for a stated reason:
 * The cpu and smoke presets start the noise projections W_g, W_b at zero (``noise_init="zero"``: the
   layers start as plain batch norm and learn how much noise to let in); the paper and released presets
   keep the released order-1 initialisation. At these short schedules and narrow widths the released
-  noise swamps what the networks learn: on the smoke preset's tiny room set, 300 steps give 15.90 dB
-  PSNR with it and 22.87 dB without it (copying the input: 18.10), and one cpu-preset run of 1,000
-  steps (seed 0) scored 15.69 dB on the held-out pairs, below copying the input (15.89).
+  noise swamps what the networks learn (the measurements are in ``experiments/synsin/README.md``);
   ``synsin_released_noise`` is the cpu preset with the released initialisation. Started at zero, the
   two projections are also no longer spectrally normalised (`nvs_jax.nets.blocks.NoiseBatchNorm`).
 * Except the small footprint's: what that ablation tests is a footprint that leaves holes, and the
-  holes depend on the radius in pixels, not relative to the image. Splatting the ground-truth depth of
-  30 room pairs rendered at 256² and at 64² (the same scenes and poses; K = 128; coverage: alpha >
-  0.01, over the target's Vis pixels), r = 0.5 px at 256² covers 67.7 % of Vis. At 64² the same pairs
-  give 65.8 % at r = 0.50 px, 67.7 % at 0.51 and 69.5 % at 0.52, and 4.3 % at the scaled 0.125 px (the
-  64 training pairs of a 64² cpu dataset: 66.5 % at 0.50, 68.4 % at 0.51, 4.6 % at 0.125). So the
-  smoke and cpu presets use ``radius_px = 0.51`` (a radius in pixels at every image size) and the
-  paper preset keeps 0.5 px at 256². The hard z-buffer ablation keeps K = 1 and the scaled r = 4 at
+  holes depend on the radius in pixels, not relative to the image: the ground-truth-depth coverage of
+  the Vis pixels that r = 0.5 px gives at 256² is matched at 64² by about the same radius in pixels
+  and not by the scaled 0.125 px (``experiments/synsin/README.md``). So the smoke and cpu presets use
+  ``radius_px = 0.51`` (a radius in pixels at every image size) and the paper preset keeps 0.5 px at
+  256². The hard z-buffer ablation keeps K = 1 and the scaled r = 4 at
   every preset.
 * The released splatter (its ``RasterizePointsXYsBlending``, the path every SynSin model renders
   through) clamps d²/r² ≥ 1e-3, so ρ ≤ 0.968 and a point never fully hides what is behind it. The
