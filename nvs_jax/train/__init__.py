@@ -1,12 +1,14 @@
 """The shared trainer: every model trains, is scored and is loaded back through this package, so a
 difference in a results table is a difference between models.
 
-A model supplies a `nvs_jax.models.ModelSpec` (its batches, its state, its step, its ``predict`` and its
-evaluator); the trainer owns the loop, the keys, sharding, the non-finite guard, checkpoints, logging
-and resumption. One module per concern:
+A model supplies a `nvs_jax.model_interface.ModelSpec` (its batches, its state, its step, its
+``predict`` and its evaluator), found by name in the registry (`nvs_jax.models`); the trainer owns the
+loop, the keys, sharding, the non-finite guard, checkpoints, logging and resumption. The state pytree,
+`apply_gradients` and the shared schedules belong to the model interface and are re-exported here. One
+module per concern:
 
-* `config` — `TrainConfig`, the shared schedules, ``key=value`` overrides, ``config.json``;
-* `state` — `TrainState` (parameters, optimizer states, per-network collections), keys, dtype policy;
+* `config` — `TrainConfig`, ``key=value`` overrides, ``config.json``;
+* `state` — a fresh `TrainState`, the run's keys;
 * `sharding` — the data-parallel mesh and batch placement (multi-host too);
 * `checkpoints` — the work dir, the last and the best checkpoints;
 * `logging` — progress bar, ``metrics.jsonl``, TensorBoard, image grids;
