@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nvs_jax.metrics.masks import float_dtype, sort_last
+from nvs_jax.metrics.masks import filter_valid, float_dtype, sort_last
 
 __all__ = ["laplacian_pyramid", "SWDDraws", "swd_draws", "extract_patches", "normalize_descriptors", "sliced_wasserstein", "sliced_wasserstein_distance", "frechet_distance", "kernel_distance", "kernel_distance_subsets", "kid_subset_indices", "extract_features", "fid", "kid"]
 
@@ -30,7 +30,7 @@ def _blur5(x, taps: np.ndarray):
     widths = [(0, 0)] * (x.ndim - 3) + [(2, 2), (2, 2), (0, 0)]
     x = jnp.pad(x, widths, mode="reflect")
     taps = tuple(float(t) for t in taps)
-    return _filter_valid(_filter_valid(x, taps, -3), taps, -2)
+    return filter_valid(filter_valid(x, taps, -3), taps, -2)
 
 
 def _pyr_down(x):

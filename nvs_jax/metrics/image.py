@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nvs_jax.metrics.masks import check_images, check_mask, masked_mean
+from nvs_jax.metrics.masks import check_images, check_mask, filter_valid, masked_mean
 
 __all__ = ["psnr", "ssim", "ssim_map", "gaussian_window", "image_metrics"]
 
@@ -61,41 +61,6 @@ def gaussian_window(sigma: float = SSIM_SIGMA, radius: int = SSIM_RADIUS) -> np.
     return w / w.sum()
 
 
-def _correlate_valid(x, taps: tuple[float, ...], axis: int):
-    n = x.shape[axis] - len(taps) + 1
-    out = None
-    for k, t in enumerate(taps):
-        term = jax.lax.slice_in_dim(x, k, k + n, axis=axis) * jnp.asarray(t, x.dtype)
-        out = term if out is None else out + term
-    return out
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
-def _filter_valid(x, taps: tuple[float, ...], axis: int):
-    """Correlate ``x`` with 1D ``taps`` along ``axis``, keeping only fully covered outputs.
-
-    A sum of shifted slices, which XLA fuses into one elementwise loop: on CPU it runs ~10x faster
-    than a depthwise ``conv_general_dilated`` (measured on 40x256x256x3), float32 stays float32 on
-    every backend (no TF32 passes), and any number of leading axes just works. The VJP is the
-    transposed filter written the same way (correlate the zero-padded cotangent with the reversed
-    taps), which compiles ~4x faster than the transpose JAX derives from the slices.
-    """
-    return _correlate_valid(x, taps, axis)
-
-
-def _filter_valid_fwd(x, taps, axis):
-    return _correlate_valid(x, taps, axis), None
-
-
-def _filter_valid_bwd(taps, axis, _, g):
-    widths = [(0, 0)] * g.ndim
-    widths[axis] = (len(taps) - 1, len(taps) - 1)
-    return (_correlate_valid(jnp.pad(g, widths), taps[::-1], axis),)
-
-
-_filter_valid.defvjp(_filter_valid_fwd, _filter_valid_bwd)
-
-
 def _gaussian_blur(x, taps: np.ndarray, *, padding: str):
     """Separable Gaussian over the (H, W) axes -3, -2 of ``[..., H, W, C]``.
 
@@ -109,7 +74,7 @@ def _gaussian_blur(x, taps: np.ndarray, *, padding: str):
         widths = [(0, 0)] * (x.ndim - 3) + [(r, r), (r, r), (0, 0)]
         x = jnp.pad(x, widths, mode="symmetric" if padding == "reflect" else "constant")
     taps = tuple(float(t) for t in taps)
-    return _filter_valid(_filter_valid(x, taps, -3), taps, -2)
+    return filter_valid(filter_valid(x, taps, -3), taps, -2)
 
 
 def _window_mass(size: int, taps: np.ndarray) -> np.ndarray:
