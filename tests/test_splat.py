@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nvs_jax.render import _splat_select as splat_select
 from nvs_jax.render import splat as splat_mod
 from nvs_jax.render.splat import SplatResult, choose_points_per_pixel, splat_points
 
@@ -174,7 +175,7 @@ def test_selection_methods_and_key_pair_path_agree(monkeypatch):
         for x, y in zip(outs[0], other):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert_matches(outs[0], reference_splat(pts, feat, K_OFF, (H, W), radius=3.0, k=5))
-    monkeypatch.setattr(splat_mod, "_PACKED_KEY_LIMIT", 10)  # force the (pixel, rank) key-pair sort
+    monkeypatch.setattr(splat_select, "PACKED_KEY_LIMIT", 10)  # force the (pixel, rank) key-pair sort
     monkeypatch.setattr(splat_mod, "_GATHER_SCAN_MIN", 0)  # and the column-by-column composite
     pts2, feat2 = scene(33, 2, seed=3)  # a new shape, so the function is traced again
     rng = np.random.default_rng(3)
