@@ -124,12 +124,10 @@ def train_command(args) -> int:
     if args.val_split is not None and args.val_split not in splits:
         raise UsageError(f"--val-split {args.val_split!r}: {data} has no such split; it has {splits}")
     train_ds = load_dataset(data, "train", image_size=size)
-    train.check_data(spec, train_ds, str(data))
+    # fit checks this too; checked here so that a refusal comes before the banner, as one line
+    train.check_data(spec, train_ds, f"training data {data}", batch_size=train_cfg.batch_size)
     val_split = args.val_split or "val"
     val_ds = load_dataset(data, val_split, image_size=size) if val_split in splits else None
-    if train_cfg.batch_size > len(train_ds):
-        raise train.ConfigError(f"batch_size={train_cfg.batch_size} is larger than the {len(train_ds)} items of the "
-                                "training data; lower batch_size or generate more data")
     if jax_process_index() == 0:
         print(f"training {spec.name} ({preset}) on {data} ({len(train_ds)} items"
               f"{', validation on ' + val_split if val_ds is not None else ', no validation split'}) "

@@ -267,7 +267,7 @@ def refine_training_poses(render, params, ds, path, truth_c2w, *, axes=(0, 1, 2)
     import io
     from pathlib import Path
 
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     path = Path(path)
     if path.is_file():

@@ -8,7 +8,7 @@ emerges because only a consistent RGBD pair satisfies Eq. 5 across camera change
 
 Reading order, as in Fig. 3 of the paper:
 
-1. the camera prior (`nvs_jax.camera.sample_camera_pair`): azimuth over the full circle for cars,
+1. the camera prior (`nvs_jax.rgbdgan_camera.sample_camera_pair`): azimuth over the full circle for cars,
    elevation ±17.5°, distance 1, looking at the origin (Sec. 3.1 / 3.2); pairs share z;
 2. the generators: `PGGANGenerator` (Sec. 3.1, "PGGAN": [z, 10 θ] -> 4x4, nearest ×2 + convs per
    level) and `StyleSynthesis` + `StyleMapping` (Sec. 3.1, "StyleGAN": a mapping net, AdaIN, the
@@ -16,7 +16,8 @@ Reading order, as in Fig. 3 of the paper:
    (linear RGB, depth = 1 / (softplus(h) + 1e-4), initialised to 1);
 3. the discriminator (`nvs_jax.nets.style.ResNetDiscriminator`, on RGB only, no normalisation);
 4. the losses in `train_step`: non-saturating GAN (Sec. 2.2.3), R1 on reals, and after a warm-up
-   L_G += λ_3D (L_3D + λ_d mean(relu(d_min - d)²)) (Eq. 5, 6, 7).
+   L_G += λ_3D (L_3D + λ_d mean(relu(d_min - d)²)) (Eq. 5, 6, 7), both from the shared ops
+   `nvs_jax.render.warp.rgbd_consistency_loss` and `depth_floor_penalty`.
 
 Where the paper and the official code (nogu-atsu/RGBD-GAN, Chainer) differ, the code is the recipe:
 
@@ -24,10 +25,10 @@ Where the paper and the official code (nogu-atsu/RGBD-GAN, Chainer) differ, the 
   the depth term weighted by λ_geo (``lambda_geometric``: 1 for PGGAN, 2 for StyleGAN) and both
   directions of the warp summed. The code averages over *all* pixels with the invalid ones (out of
   the image, or occluded once occlusion-aware) counted as 0, so the loss shrinks with the valid
-  share; `consistency_loss` does the same (from `nvs_jax.render.warp.rgbd_consistency_terms`, whose
-  own mean runs over the valid pixels only) so that λ_3D keeps the official scale.
+  share; the model calls the shared op with ``normalize="all"``, which does the same (its default
+  mean runs over the valid pixels only), so that λ_3D keeps the official scale.
 * Eq. 6 sums over pixels; the code takes the mean over pixels and batch (``F.mean(F.relu(d_min -
-  d) ** 2)``), as here.
+  d) ** 2)``), as here (``depth_floor_penalty(..., reduce="mean")``).
 * The 3D loss and the depth floor start at iteration 2,000 (``start_rotation``), the occlusion
   masking at 2,000 too (``start_occlusion_aware``), out of 300k at 128²; here both switch on at the
   training fraction ``warmup`` (0.1 on the cpu preset: 300 of 3,000 steps, long enough for G to draw
@@ -51,7 +52,9 @@ DeepVoxels generator's frustum row index is a true division (``tmp / W``); the
 scaling its weights with ksize² Cin (`nvs_jax.nets.style.EqualizedConv` uses the 3D fan-in). The
 DeepVoxels updater's typo also means it never switches occlusion-aware masking on; here the DeepVoxels
 generator is masked after the warm-up like the others, with λ_3D = 0.3 (the value the typo fixes, the
-one its config states) and λ_geo = 3.
+one its config states) and λ_geo = 3. Its official recipe also turns the 3D loss on from the first
+step, keeps no EMA generator and uses the focal generator loss (γ = 2); here it trains like the other
+generators (warm-up, EMA, plain non-saturating loss).
 
 The DeepVoxels-based generator (Sec. 3.1, App. B; `nvs_jax.rgbdgan_voxel.VoxelSynthesis`): a style-
 modulated 3D generator of a feature volume, sampled in the camera's frustum, an occlusion step
@@ -71,6 +74,7 @@ predict maps back to [0, 1].
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence
 
@@ -80,13 +84,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, losses, metrics, models, train
+from nvs_jax import camera, evaluation, losses, metrics, rgbdgan_camera
+from nvs_jax.model_interface import ModelSpec, apply_gradients, register, schedule
 from nvs_jax.nets import style
 from nvs_jax.render import warp
 
 __all__ = ["RGBDGANConfig", "PGGANGenerator", "StyleMapping", "StyleSynthesis", "RGBDHead", "camera_code",
-           "angles_from_c2w", "generate", "sample_cameras", "fake_pairs", "consistency_loss", "depth_floor",
-           "camera_contrast", "batch", "init",
+           "angles_from_c2w", "generate", "sample_cameras", "fake_pairs", "batch_3d_loss", "camera_contrast",
+           "batch", "init",
            "optimizers", "train_step", "predict", "evaluator", "variant_config", "VARIANTS", "INPUTS"]
 
 DEPTH_BIAS = math.log(math.e - 1.0)  # softplus⁻¹(1): with a zero weight the depth head starts at 1 / (1 + 1e-4)
@@ -108,8 +113,8 @@ class RGBDGANConfig:
     switch; False keeps every projected pixel, an ablation). lambda_depth 0 drops the depth floor.
     occlusion_tolerance: the relative depth margin of that mask; 0 is the official strict test, which
     masks every pixel of an inward-curved depth and so lets a camera-ignoring generator reach L_3D = 0
-    (``experiments/rgbdgan/README.md``, the loss landscape); 0.01 closes that hole. The default stays
-    the official 0: at the cpu schedule the 1 % run ended as flat as the strict ones.
+    (``experiments/rgbdgan/README.md``, the loss landscape); a margin such as 0.01 closes that hole.
+    The default is the official 0.
     lambda_contrast: weight (inside λ_3D) of the camera-contrast term `camera_contrast` -- beyond the paper,
     0 (off) in every paper variant; contrast_ratio: how much better than "nothing moved" the warp must
     explain a pair's colours before the term is satisfied. rgb_grad_3d: False stops L_3D's gradient to
@@ -141,7 +146,7 @@ class RGBDGANConfig:
     contrast_ratio: float = 0.5
     rgb_grad_3d: bool = True
     azimuth_range: tuple = (-math.pi, math.pi)
-    elevation_range: tuple = camera.RGBD_GAN_ELEVATION_RANGE
+    elevation_range: tuple = rgbdgan_camera.RGBD_GAN_ELEVATION_RANGE
     camera_radius: float = 1.0
     ema_decay: float = 0.999
     eval_swd_patches: int = 64
@@ -201,7 +206,7 @@ class RGBDGANConfig:
             if not 0.0 <= getattr(self, name) < 1.0 + (name == "warmup"):
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
         # The camera sampler's own checks (ranges in radians, elevation within ±90°).
-        camera.sample_camera_pair(jax.random.key(0), 1, azimuth_range=self.azimuth_range,
+        rgbdgan_camera.sample_camera_pair(jax.random.key(0), 1, azimuth_range=self.azimuth_range,
                                   elevation_range=self.elevation_range)
 
     @property
@@ -394,33 +399,18 @@ def _discriminate(cfg, d_params, rgb):
 
 
 # --------------------------------------------------------------------------------------------------
-# Losses (Eq. 5, 6)
+# Losses (Eq. 5, 6 through `nvs_jax.render.warp`) and, beyond the paper, the camera-contrast term
 
 
-def consistency_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, occlusion_aware, depth_weight,
-                     occlusion_tolerance: float = 0.0):
-    """L_3D of the official code for a batch of pairs: rgb [B, H, W, C], depth [B, H, W], c2w [B, 4, 4],
-    intrinsics [3, 3] -> scalar.
-
-    Per pair and direction (view 1 with view 2 warped into it, and the reverse; Eq. 5):
-    Σ_valid |rgb - warped rgb| / (H W C) + depth_weight Σ_valid |projected depth - warped depth| / (H W),
-    i.e. the mean over all pixels with invalid ones counted as 0 (official ``LossFuncRotate``); summed
-    over the two directions and averaged over the pairs.
-    """
-    h, w = depth1.shape[1:3]
-
-    def one(r1, d1, r2, d2, a, b):
-        t = warp.rgbd_consistency_terms(r1, d1, r2, d2, intrinsics, a, b, occlusion_aware=occlusion_aware,
-                                        occlusion_tolerance=occlusion_tolerance)
-        share = t.count / (h * w)  # the op's means run over valid pixels; rescale to all pixels
-        return jnp.sum(t.rgb * share) + depth_weight * jnp.sum(t.depth * share)
-
-    return jnp.mean(jax.vmap(one)(rgb1, depth1, rgb2, depth2, c2w1, c2w2))
-
-
-def depth_floor(depth, d_min):
-    """The official Eq. 6: mean over batch and pixels of relu(d_min - d)² (the paper writes a sum)."""
-    return jnp.mean(jnp.square(jax.nn.relu(d_min - depth)))
+def batch_3d_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, occlusion_aware, depth_weight,
+                  occlusion_tolerance: float = 0.0, gradient: str = "rgbd"):
+    """L_3D of a batch of pairs as the official code normalises it: Eq. 5 per pair over all pixels (invalid
+    ones count as 0; `warp.rgbd_consistency_loss` with ``normalize="all"``), averaged over the pairs.
+    rgb [B, H, W, C], depth [B, H, W], c2w [B, 4, 4], intrinsics [3, 3] -> scalar."""
+    one = functools.partial(warp.rgbd_consistency_loss, occlusion_aware=occlusion_aware, depth_weight=depth_weight,
+                            occlusion_tolerance=occlusion_tolerance, normalize="all", gradient=gradient)
+    return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0, 0))(rgb1, depth1, rgb2, depth2, intrinsics,
+                                                                    c2w1, c2w2))
 
 
 def camera_contrast(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, ratio, occlusion_aware,
@@ -457,11 +447,11 @@ def camera_contrast(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, ratio
 # The trainer's interface
 
 
-def sample_cameras(cfg, key, pairs: int) -> camera.CameraPair:
+def sample_cameras(cfg, key, pairs: int) -> rgbdgan_camera.CameraPair:
     """G's camera pairs (Sec. 2.2.2, App. A): the first camera from the prior (azimuth ``cfg.azimuth_range``,
     elevation ``cfg.elevation_range``), the second within 0.5 rad azimuth and half the elevation range's
-    half-width, towards the centre (official ``CameraParamPrior``; `camera.sample_camera_pair`)."""
-    return camera.sample_camera_pair(key, pairs, azimuth_range=cfg.azimuth_range,
+    half-width, towards the centre (official ``CameraParamPrior``; `rgbdgan_camera.sample_camera_pair`)."""
+    return rgbdgan_camera.sample_camera_pair(key, pairs, azimuth_range=cfg.azimuth_range,
                                      elevation_range=cfg.elevation_range)
 
 
@@ -519,8 +509,8 @@ def configure(cfg, ds):
 def init(cfg, batch, *, key):
     b, h, w = batch["image"].shape[:3]
     if (h, w) != (cfg.image_size, cfg.image_size):
-        raise ValueError(f"RGBD-GAN with image_size {cfg.image_size} got {h}x{w} images: set the model's "
-                         f"image_size to the data's (or the train config's image_size)")
+        raise ValueError(f"RGBD-GAN with image_size {cfg.image_size} got {h}x{w} images: set image_size= to "
+                         f"the data's (the trainer resizes the data to it)")
     nets, d = _networks(cfg)
     kg, km, kd = jax.random.split(key, 3)
     z, nk = _latents(cfg, jnp.zeros((1,), jnp.int32))
@@ -582,11 +572,11 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
         terms = {"adv": adv}
         loss = adv
         if cfg.use_3d:
-            rgb3d = rgb if cfg.rgb_grad_3d else jax.lax.stop_gradient(rgb)
-            l3d = consistency_loss(rgb3d[:half], depth[:half], rgb3d[half:], depth[half:], k, c2w1, c2w2,
-                                   occlusion_aware=on if cfg.occlusion_aware else False, depth_weight=cfg.geo_weight,
-                                   occlusion_tolerance=cfg.occlusion_tolerance)
-            floor = depth_floor(depth, cfg.depth_min)
+            l3d = batch_3d_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2,
+                                occlusion_aware=on if cfg.occlusion_aware else False, depth_weight=cfg.geo_weight,
+                                occlusion_tolerance=cfg.occlusion_tolerance,
+                                gradient="rgbd" if cfg.rgb_grad_3d else "depth")
+            floor = warp.depth_floor_penalty(depth, cfg.depth_min, reduce="mean")  # Eq. 6, the official mean
             l3d_total = l3d + cfg.lambda_depth * floor
             terms.update({"3d": l3d, "depth_floor": floor})
             if cfg.lambda_contrast:
@@ -608,7 +598,7 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
         return adv + r1, (adv, r1)
 
     (ld, (d_adv, r1)), d_grads = jax.value_and_grad(d_loss, has_aux=True)(d_params)
-    state, norms = train.apply_gradients(state, {**g_grads, "dis": d_grads}, optimizers)
+    state, norms = apply_gradients(state, {**g_grads, "dis": d_grads}, optimizers)
     ema = jax.tree.map(lambda e, p: cfg.ema_decay * e + (1.0 - cfg.ema_decay) * p, state.params["gen_ema"],
                        {n: state.params[n] for n in g_names})
     state = state.replace(params={**state.params, "gen_ema": ema})
@@ -627,7 +617,7 @@ def predict(cfg, state, inputs):
     if "tgt_c2w" in inputs:
         az, el = angles_from_c2w(inputs["tgt_c2w"].astype(jnp.float32))
     else:
-        cam = jax.vmap(lambda s: camera.sample_camera_pair(jax.random.fold_in(jax.random.key(1), s), 1,
+        cam = jax.vmap(lambda s: rgbdgan_camera.sample_camera_pair(jax.random.fold_in(jax.random.key(1), s), 1,
                                                            azimuth_range=cfg.azimuth_range,
                                                            elevation_range=cfg.elevation_range))(seed)
         az, el = cam.azimuth1[:, 0], cam.elevation1[:, 0]
@@ -721,16 +711,17 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> RGBDGANC
 
 
 def _schedule(variant: str, preset: str) -> dict:
-    """The category schedule; the DeepVoxels-based generator's paper run is 64² at batch 10 (its config)."""
-    sched = dict(train.schedule("category", preset))
+    """The category schedule; the DeepVoxels-based generator's paper run is at batch 10 (its official config;
+    its 64² is the image_size of its config)."""
+    sched = dict(schedule("category", preset))
     if preset == "paper" and VARIANTS[variant]["generator"] == "deepvoxels":
-        sched.update(image_size=64, batch_size=10)
+        sched.update(batch_size=10)
     return sched
 
 
 for _variant in VARIANTS:
     _kind = "unconditional RGB" if not VARIANTS[_variant].get("conditional", True) else "camera-conditioned RGBD"
-    models.register(models.ModelSpec(
+    register(ModelSpec(
         name=f"rgbdgan_{_variant}", family="category", config=RGBDGANConfig,
         presets={p: (_schedule(_variant, p), variant_config(_variant, p)) for p in ("smoke", "cpu", "paper")},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS, batch=batch,

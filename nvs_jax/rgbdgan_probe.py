@@ -3,7 +3,7 @@
 A generator can lower Eq. 5 by changing its depth or its images. With ground-truth images, the true
 depth should score lowest; and with the flat depth a generator starts from, the loss should not prefer
 images that ignore the camera. `probe_scores` scores both questions for the official L_3D
-(`rgbdgan.consistency_loss`) and, where asked, the camera-contrast term (`rgbdgan.camera_contrast`) on
+(`rgbdgan.batch_3d_loss`) and, where asked, the camera-contrast term (`rgbdgan.camera_contrast`) on
 pairs from `nvs_jax.data.car_pairs.render_car_pairs`. Depth configurations (the images are the true ones):
 
 * ``truth``: the true depth, the background on a sphere about the orbit centre (`sphere_depth`, the
@@ -61,7 +61,7 @@ def probe_scores(k, pairs, d1, d2, *, depth_weight: float = 1.0, contrast_ratio:
     args = (jnp.asarray(pairs["rgb1"]), jnp.asarray(d1), jnp.asarray(pairs["rgb2"]),
             jnp.asarray(d2), jnp.asarray(k), jnp.asarray(pairs["c2w1"]), jnp.asarray(pairs["c2w2"]))
     kw = dict(occlusion_aware=occlusion_aware, occlusion_tolerance=occlusion_tolerance)
-    out = {"l3d": float(rgbdgan.consistency_loss(*args, depth_weight=depth_weight, **kw))}
+    out = {"l3d": float(rgbdgan.batch_3d_loss(*args, depth_weight=depth_weight, **kw))}
     if contrast_ratio is not None:
         out["contrast"] = float(rgbdgan.camera_contrast(*args, ratio=contrast_ratio, mean=contrast_mean, **kw))
     return out

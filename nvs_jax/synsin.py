@@ -55,19 +55,15 @@ Departures, each for a stated reason:
 * The cpu and smoke presets start the noise projections W_g, W_b at zero (``noise_init="zero"``: the
   layers start as plain batch norm and learn how much noise to let in); the paper and released presets
   keep the released order-1 initialisation. At these short schedules and narrow widths the released
-  noise swamps what the networks learn: on the smoke preset's tiny room set, 300 steps give 15.90 dB
-  PSNR with it and 22.87 dB without it (copying the input: 18.10), and one cpu-preset run of 1,000
-  steps (seed 0) scored 15.69 dB on the held-out pairs, below copying the input (15.89).
+  noise swamps what the networks learn (the measurements are in ``experiments/synsin/README.md``);
   ``synsin_released_noise`` is the cpu preset with the released initialisation. Started at zero, the
   two projections are also no longer spectrally normalised (`nvs_jax.nets.blocks.NoiseBatchNorm`).
 * Except the small footprint's: what that ablation tests is a footprint that leaves holes, and the
-  holes depend on the radius in pixels, not relative to the image. Splatting the ground-truth depth of
-  30 room pairs rendered at 256² and at 64² (the same scenes and poses; K = 128; coverage: alpha >
-  0.01, over the target's Vis pixels), r = 0.5 px at 256² covers 67.7 % of Vis. At 64² the same pairs
-  give 65.8 % at r = 0.50 px, 67.7 % at 0.51 and 69.5 % at 0.52, and 4.3 % at the scaled 0.125 px (the
-  64 training pairs of a 64² cpu dataset: 66.5 % at 0.50, 68.4 % at 0.51, 4.6 % at 0.125). So the
-  smoke and cpu presets use ``radius_px = 0.51`` (a radius in pixels at every image size) and the
-  paper preset keeps 0.5 px at 256². The hard z-buffer ablation keeps K = 1 and the scaled r = 4 at
+  holes depend on the radius in pixels, not relative to the image: the ground-truth-depth coverage of
+  the Vis pixels that r = 0.5 px gives at 256² is matched at 64² by about the same radius in pixels
+  and not by the scaled 0.125 px (``experiments/synsin/README.md``). So the smoke and cpu presets use
+  ``radius_px = 0.51`` (a radius in pixels at every image size) and the paper preset keeps 0.5 px at
+  256². The hard z-buffer ablation keeps K = 1 and the scaled r = 4 at
   every preset.
 * The released splatter (its ``RasterizePointsXYsBlending``, the path every SynSin model renders
   through) clamps d²/r² ≥ 1e-3, so ρ ≤ 0.968 and a point never fully hides what is behind it. The
@@ -98,7 +94,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, losses, models, train
+from nvs_jax import camera, evaluation, losses
+from nvs_jax.checks import to_tuple
+from nvs_jax.model_interface import KEY_IMPL, ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax.nets import vgg
 from nvs_jax.nets.blocks import MultiscaleDiscriminator, ResNetStack, UNet, resample
 from nvs_jax.render import voxels
@@ -110,8 +108,49 @@ __all__ = ["SynSinConfig", "SynSinGenerator", "VARIANTS", "PRESETS", "INPUTS", "
 
 
 @dataclasses.dataclass(frozen=True)
-class SynSinConfig:
+class SynSinRecipe:
+    """SynSin's losses, discriminators and optimisers (Sec. 3.4), shared by SynSin and the Im2Im baseline
+    (`nvs_jax.synsin_baselines.Im2ImConfig`), which train by the same recipe.
+
+    l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, λ_feat).
+    content_weights: path of local VGG19 weights for the content loss ("" = no content loss).
+    disc_features, disc_layers: the two-scale patch discriminators.
+    lr_g, lr_d, b1, b2: Adam for the generator and the discriminators.
+    """
+
+    l1_weight: float = 1.0
+    content_weight: float = 10.0
+    gan_weight: float = 1.0
+    fm_weight: float = 10.0
+    content_weights: str = ""
+    disc_features: int = 64
+    disc_layers: int = 3
+    lr_g: float = 1e-4
+    lr_d: float = 1e-2
+    b1: float = 0.0
+    b2: float = 0.9
+
+    def __post_init__(self):
+        for name in ("disc_features", "disc_layers", "lr_g", "lr_d"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("l1_weight", "content_weight", "gan_weight", "fm_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not (0 <= self.b1 < 1 and 0 <= self.b2 < 1):
+            raise ValueError(f"Adam betas must lie in [0, 1), got b1={self.b1}, b2={self.b2}")
+        if self.content_weights and not os.path.isfile(self.content_weights):
+            raise ValueError(f"content_weights: no such file {self.content_weights!r}")
+
+    @property
+    def uses_content_loss(self) -> bool:
+        return bool(self.content_weights) and self.content_weight > 0
+
+
+@dataclasses.dataclass(frozen=True)
+class SynSinConfig(SynSinRecipe):
     """SynSin's hyperparameters; the defaults are the paper's recipe as the released code builds it.
+    The losses, discriminators and optimisers are `SynSinRecipe`'s fields.
 
     renderer: ``"points"`` (SynSin) or ``"voxels"`` (the Vox baselines).
     nets: ``"resnet"`` (SynSin, Vox w/ ours) or ``"unet"`` (Vox w/ UNet) for f and g.
@@ -131,10 +170,6 @@ class SynSinConfig:
       ``"zero"`` (they start at zero and are learned; the cpu and smoke presets, see the module docstring).
     voxel_*: the Vox baselines' grid (in the source camera frame), its frustum and occlusion net;
       voxel_scale: the image is voxel_scale times the lifted feature maps' size.
-    l1_weight, content_weight, gan_weight, fm_weight: loss weights (λ_l1, λ_c, λ_GAN, λ_feat).
-    content_weights: path of local VGG19 weights for the content loss ("" = no content loss).
-    disc_features, disc_layers: the patch discriminators.
-    lr_g, lr_d, b1, b2: Adam for the generator (f, d, g) and the discriminators.
     """
 
     renderer: str = "points"
@@ -165,23 +200,10 @@ class SynSinConfig:
     voxel_planes: int = 32
     voxel_scale: int = 4
     occlusion_features: tuple = (16, 32)
-    l1_weight: float = 1.0
-    content_weight: float = 10.0
-    gan_weight: float = 1.0
-    fm_weight: float = 10.0
-    content_weights: str = ""
-    disc_features: int = 64
-    disc_layers: int = 3
-    lr_g: float = 1e-4
-    lr_d: float = 1e-2
-    b1: float = 0.0
-    b2: float = 0.9
 
     def __post_init__(self):
+        super().__post_init__()
         # configs read back from config.json carry lists; frozen configs must stay hashable (jit statics)
-        def to_tuple(v):
-            return tuple(to_tuple(x) for x in v) if isinstance(v, (list, tuple)) else v
-
         for name in ("f_blocks", "g_blocks", "depth_features", "f_unet_features", "g_unet_features",
                      "occlusion_features"):
             object.__setattr__(self, name, to_tuple(getattr(self, name)))
@@ -195,7 +217,7 @@ class SynSinConfig:
             raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
         if self.renderer == "voxels" and not self.use_features:
             raise ValueError("the voxel baselines lift features; use_features must be True")
-        for name in ("lr_g", "lr_d", "radius_256", "points_per_pixel", "feature_dim", "voxel_resolution",
+        for name in ("radius_256", "points_per_pixel", "feature_dim", "voxel_resolution",
                      "voxel_planes", "voxel_side", "voxel_scale"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -228,16 +250,10 @@ class SynSinConfig:
             widths = getattr(self, name)
             if not widths or not all(isinstance(w, int) and w > 0 for w in widths):
                 raise ValueError(f"{name} must be positive widths, got {widths!r}")
-        if self.content_weights and not os.path.isfile(self.content_weights):
-            raise ValueError(f"content_weights: no such file {self.content_weights!r}")
 
     def splat_radius(self, image_height: int) -> float:
         """The splat radius in pixels for images ``image_height`` high."""
         return float(self.radius_px) if self.radius_px > 0 else self.radius_256 * image_height / 256.0
-
-    @property
-    def uses_content_loss(self) -> bool:
-        return bool(self.content_weights) and self.content_weight > 0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -413,12 +429,12 @@ def init(cfg: SynSinConfig, batch, *, key):
 EVAL_NOISE_SEED = 0
 
 
-def predict(cfg: SynSinConfig, state: train.TrainState, inputs) -> dict:
+def predict(cfg: SynSinConfig, state: TrainState, inputs) -> dict:
     """``{"image": [B, H, W, 3], "depth": [B, H, W]}``: I_G and the rendered depth in the target view
     (batch norm with running statistics, noise from the fixed key ``EVAL_NOISE_SEED``)."""
     gen, _ = _nets(cfg)
     out = gen.apply({"params": state.params["g"], **state.collections["g"]}, *_gen_inputs(inputs), train=False,
-                    rngs={"noise": jax.random.key(EVAL_NOISE_SEED, impl=train.KEY_IMPL)})
+                    rngs={"noise": jax.random.key(EVAL_NOISE_SEED, impl=KEY_IMPL)})
     return {"image": out["image"], "depth": out["depth"]}
 
 
@@ -440,15 +456,14 @@ def _tree_norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in leaves)) if leaves else jnp.zeros(())
 
 
-def synthesis_step(cfg, state: train.TrainState, batch, generate, disc, optimizers):
+def synthesis_step(cfg, state: TrainState, batch, generate, disc, optimizers):
     """One generator and one discriminator Adam step on SynSin's losses (Sec. 3.4), for any generator:
     L_G = λ_l1 L1 (+ λ_c L_content) + λ_GAN (hinge_G + λ_feat FM, `feature_matching`) + the generator's
     own terms,
     L_D = hinge_D. Real and generated images go through the discriminators as one batch, so each
     network is traced once per loss.
 
-    cfg: any config with SynSin's loss fields (l1_weight, gan_weight, fm_weight, content_weight,
-    content_weights, uses_content_loss). generate(g_params) -> (image [B, H, W, 3] in [0, 1], the
+    cfg: a `SynSinRecipe` (SynSin's or Im2Im's config). generate(g_params) -> (image [B, H, W, 3] in [0, 1], the
     generator's updated collections, extra loss, extra logged terms). disc: the discriminators (with
     batch stats). Returns (state, logged metrics, the generator's gradients).
     """
@@ -484,12 +499,12 @@ def synthesis_step(cfg, state: train.TrainState, batch, generate, disc, optimize
         return losses.hinge_d(*_split_halves(both, b)), stats
 
     (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
-    state, norms = train.apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
+    state, norms = apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers,
                                          collections={"g": g_collections, "d": {"batch_stats": d_stats}})
     return state, {"loss": loss_g, "loss/d": loss_d, **terms, **norms}, g_grads
 
 
-def train_step(cfg: SynSinConfig, state: train.TrainState, batch, *, key, fraction, optimizers):
+def train_step(cfg: SynSinConfig, state: TrainState, batch, *, key, fraction, optimizers):
     """One generator and one discriminator Adam step (Sec. 3.4, `synthesis_step`), with d's L1 against
     ground-truth depth when ``depth_supervision`` > 0."""
     del fraction  # SynSin's losses do not change over the schedule
@@ -585,9 +600,9 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinCo
 
 for _variant in VARIANTS:
     _name = "synsin" if _variant == "synsin" else f"synsin_{_variant}"
-    models.register(models.ModelSpec(
+    register(ModelSpec(
         name=_name, family="room", config=SynSinConfig,
-        presets={p: (train.schedule("room", sched), variant_config(_variant, p)) for p, (_, sched) in PRESETS.items()},
+        presets={p: (schedule("room", sched), variant_config(_variant, p)) for p, (_, sched) in PRESETS.items()},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS,
         evaluator=evaluator, needs_pairs=True,
         description=f"SynSin ({_variant.replace('_', ' ')}): single-image view synthesis on room pairs"), replace=True)

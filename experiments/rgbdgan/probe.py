@@ -30,7 +30,7 @@ def main(argv=None) -> int:
 
     from nvs_jax import rgbdgan_probe as probe, train
     from nvs_jax.data.car_pairs import render_car_pairs
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     rows = []
     for f in FRACTIONS:

@@ -50,7 +50,7 @@ def main(argv=None) -> int:
 
     from nvs_jax import camera, rgbdgan, rgbdgan_measures as rm, train
     from nvs_jax.data import load_dataset
-    from nvs_jax.data.dataset import atomic_write_bytes
+    from nvs_jax.io import atomic_write_bytes
 
     wd, out = Path(args.workdir), Path(args.out)
     steps = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())

@@ -16,13 +16,13 @@ __all__ = ["render_car_pairs"]
 
 def render_car_pairs(n: int, seed: int, size: int, *, fov: float = 40.0, fraction: float = 1.0):
     """``n`` cars (car i from rng 50,000 + 1,000·seed + i), each rendered at a camera pair of
-    `nvs_jax.camera.sample_camera_pair` (key ``seed``) at distance 1 looking at the origin, the second view
+    `nvs_jax.rgbdgan_camera.sample_camera_pair` (key ``seed``) at distance 1 looking at the origin, the second view
     at ``fraction`` of the pair's change. Returns (intrinsics [3, 3], ``{"rgb1", "d1", "rgb2", "d2", "c2w1",
     "c2w2"}`` with RGB in [−1, 1] ``[n, size, size, 3]``, depth ``[n, size, size]`` (0 = background) and the
     commanded poses ``[n, 4, 4]``, |Δ azimuth| [n] of the commanded pair in radians)."""
     import jax
 
-    from nvs_jax import camera
+    from nvs_jax import camera, rgbdgan_camera
     from nvs_jax.data import scenes
     from nvs_jax.data.render import Renderer
 
@@ -32,7 +32,7 @@ def render_car_pairs(n: int, seed: int, size: int, *, fov: float = 40.0, fractio
         raise ValueError(f"size must be >= 4, got {size}")
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must be in [0, 1], got {fraction}")
-    cams = camera.sample_camera_pair(jax.random.key(seed), n)
+    cams = rgbdgan_camera.sample_camera_pair(jax.random.key(seed), n)
     az1, el1, az2, el2 = (np.asarray(x, np.float64) for x in (cams.azimuth1, cams.elevation1,
                                                                cams.azimuth2, cams.elevation2))
     daz = np.angle(np.exp(1j * (az2 - az1)))  # the change as drawn, wrapped into (-π, π]

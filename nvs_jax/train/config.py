@@ -1,5 +1,6 @@
-"""How a run is configured: `TrainConfig` (shared by every model), the presets' schedules, ``key=value``
-overrides from the command line, and the JSON form written to ``config.json``.
+"""How a run is configured: `TrainConfig` (shared by every model), ``key=value`` overrides from the command
+line, and the JSON form written to ``config.json``. The shared schedules the presets take are part of the
+model interface (`nvs_jax.model_interface.SCHEDULES`).
 
 A run's config is the pair (`TrainConfig`, the model's frozen config dataclass). Both are validated
 completely by `resolve_config` / `apply_overrides` — before anything is written — so a bad value
@@ -14,18 +15,19 @@ import dataclasses
 import typing
 from typing import Any, Mapping, Sequence
 
-from nvs_jax import models as models_lib
+from nvs_jax import model_interface as interface
+from nvs_jax.checks import to_tuple
+from nvs_jax.model_interface import SCHEDULES, ConfigError, schedule  # noqa: F401  (re-exported)
 
 __all__ = ["TrainConfig", "ConfigError", "SCHEDULES", "schedule", "parse_overrides", "apply_overrides",
-           "resolve_config", "config_to_dict", "config_from_dict", "config_keys", "RESUMABLE_KEYS"]
+           "resolve_config", "config_to_dict", "config_from_dict", "config_keys", "RESUMABLE_KEYS", "SHARED_KEYS",
+           "shared_fields"]
 
+# Fields that a model config may hold too, as the same fact: the train config's value is the model's.
+SHARED_KEYS = ("image_size",)
 # Train fields a resumed run may change: they decide how long and how loudly it runs, not what it computes.
 RESUMABLE_KEYS = frozenset({"steps", "log_every", "image_every", "ckpt_every", "eval_every", "eval_batches",
                             "keep", "progress", "tensorboard"})
-
-
-class ConfigError(ValueError):
-    """An unknown preset, an unknown config key or a value that does not parse or is out of range."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +37,9 @@ class TrainConfig:
     Attributes:
       steps: total optimisation steps.           batch_size: global batch B (divisible by the devices).
       seed: root seed, split once into init and loop keys; also seeds the data order.
-      image_size: resize the data to this side on load (0 = keep the dataset's size).
+      image_size: resize the data to this side on load (0 = keep the dataset's size). For a model whose
+        config has an ``image_size`` (a model built for one size), this is that field: one fact that
+        `resolve_config` copies from the model config and a ``key=value`` override sets in both.
       log_every / image_every / ckpt_every / eval_every: intervals in steps (0 = never; a checkpoint is
         always written at the end).
       eval_batches: validation batches per evaluation (the first ones of the val split, in order;
@@ -80,58 +84,8 @@ class TrainConfig:
             raise ConfigError(f"keep must be >= 1, got {self.keep}")
 
 
-# One schedule per preset and data family: every model compared in one table trains with the same
-# batch size, step count and intervals (a table that departs from this says so). ``paper`` is each
-# paper's own schedule (SynSin: batch 32, 50k iterations at 256²).
-SCHEDULES: dict[str, dict[str, dict[str, Any]]] = {
-    "room": {
-        "smoke": dict(steps=3, batch_size=2, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=1, keep=2),
-        # 1,000 steps at 64², batch 4 (SynSin: about 0.5 s a step on an idle 2-core machine)
-        "cpu": dict(steps=1000, batch_size=4, log_every=25, image_every=250, ckpt_every=250, eval_every=250,
-                    eval_batches=4),
-        "paper": dict(steps=50000, batch_size=32, image_size=256, log_every=100, image_every=2000,
-                      ckpt_every=2000, eval_every=2000, eval_batches=16),
-        # one GPU: the paper's resolution, a quarter of its batch, a fifth of its steps
-        "gpu": dict(steps=10000, batch_size=8, image_size=256, log_every=100, image_every=1000, ckpt_every=1000,
-                    eval_every=1000, eval_batches=8),
-    },
-    # DeepVoxels and its baselines: one model per scene, batch 1 (the official code), 512² in the paper.
-    "object": {
-        # image_size fixed per preset: DeepVoxels renders from a pose alone, so its nets are built for one size.
-        "smoke": dict(steps=3, batch_size=1, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=2, keep=2),
-        "cpu": dict(steps=2000, batch_size=1, image_size=64, log_every=50, image_every=500, ckpt_every=500,
-                    eval_every=500, eval_batches=8),
-        "paper": dict(steps=190000, batch_size=1, image_size=512, log_every=100, image_every=5000,
-                      ckpt_every=5000, eval_every=5000, eval_batches=16),
-    },
-    # RGBD-GAN: unconditional generation of one category; the paper trains 128² at batch 32.
-    "category": {
-        "smoke": dict(steps=3, batch_size=4, image_size=16, log_every=1, image_every=2, ckpt_every=2, eval_every=2,
-                      eval_batches=1, keep=2),
-        "cpu": dict(steps=3000, batch_size=16, image_size=32, log_every=50, image_every=500, ckpt_every=500,
-                    eval_every=500, eval_batches=4),
-        "paper": dict(steps=300000, batch_size=32, image_size=128, log_every=100, image_every=5000,
-                      ckpt_every=5000, eval_every=5000, eval_batches=16),
-    },
-}
-
-
-def schedule(family: str, preset: str) -> dict[str, Any]:
-    """A copy of the shared schedule (`TrainConfig` overrides) of ``preset`` for models of ``family``."""
-    try:
-        return dict(SCHEDULES[family][preset])
-    except KeyError:
-        raise ConfigError(f"no shared schedule for preset {preset!r} of family {family!r}") from None
-
-
 def _field_types(cls) -> dict[str, Any]:
     return typing.get_type_hints(cls)
-
-
-def _to_tuple(value):
-    return tuple(_to_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value
 
 
 def _parse_value(text: str, typ, key: str):
@@ -154,7 +108,7 @@ def _parse_value(text: str, typ, key: str):
             return text
         if typ is tuple or origin in (tuple, collections.abc.Sequence):  # a Sequence field is set as a tuple
             value = ast.literal_eval(text.strip()) if text.strip() else ()
-            value = _to_tuple(value if isinstance(value, (list, tuple)) else (value,))
+            value = to_tuple(value if isinstance(value, (list, tuple)) else (value,))
             args = typing.get_args(typ)
             if origin is collections.abc.Sequence and args:
                 args = (args[0], Ellipsis)
@@ -171,7 +125,7 @@ def _parse_value(text: str, typ, key: str):
 def _coerce(value, typ):
     """A JSON value back to the field's type (lists to tuples)."""
     if typ is tuple or typing.get_origin(typ) in (tuple, collections.abc.Sequence):
-        return _to_tuple(value)
+        return to_tuple(value)
     if typ is float and isinstance(value, int):
         return float(value)
     return value
@@ -191,18 +145,19 @@ def parse_overrides(items: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def config_keys(spec: models_lib.ModelSpec) -> list[str]:
+def config_keys(spec: interface.ModelSpec) -> list[str]:
     """Every key ``key=value`` may set for ``spec``: the train keys, then the model's own."""
     train_types, model_types = _field_types(TrainConfig), _field_types(spec.config)
     return sorted(train_types) + [k for k in sorted(model_types) if k not in train_types]
 
 
-def apply_overrides(spec: models_lib.ModelSpec, train_cfg: TrainConfig, model_cfg, overrides: Mapping[str, str]):
+def apply_overrides(spec: interface.ModelSpec, train_cfg: TrainConfig, model_cfg, overrides: Mapping[str, str]):
     """``(train_cfg, model_cfg)`` with ``key=value`` ``overrides`` (values as text) applied and validated.
 
     A key names a `TrainConfig` field or a field of the model's config; ``train.KEY`` / ``model.KEY``
-    say which when both have it. An unknown key raises `ConfigError` listing every valid key; a value
-    the config rejects raises `ConfigError` with its message.
+    say which when both have it. ``image_size`` (`SHARED_KEYS`) is one fact: written bare or scoped, it
+    sets both configs. An unknown key raises `ConfigError` listing every valid key; a value the config
+    rejects raises `ConfigError` with its message.
     """
     train_types, model_types = _field_types(TrainConfig), _field_types(spec.config)
     train_kw, model_kw = {}, {}
@@ -213,6 +168,9 @@ def apply_overrides(spec: models_lib.ModelSpec, train_cfg: TrainConfig, model_cf
         if scope not in ("", "train", "model") or not (in_train or in_model):
             raise ConfigError(f"unknown config key {key!r} for model {spec.name!r}; "
                               f"valid keys: {', '.join(config_keys(spec))}")
+        if name in SHARED_KEYS and name in train_types and name in model_types:
+            train_kw[name] = model_kw[name] = _parse_value(text, train_types[name], key)
+            continue
         if in_train and in_model:
             raise ConfigError(f"config key {name!r} exists in the train and the model config; "
                               f"write train.{name}= or model.{name}=")
@@ -226,7 +184,7 @@ def apply_overrides(spec: models_lib.ModelSpec, train_cfg: TrainConfig, model_cf
         raise ConfigError(str(e)) from None
 
 
-def resolve_config(spec: models_lib.ModelSpec, preset: str, overrides: Mapping[str, str] | None = None):
+def resolve_config(spec: interface.ModelSpec, preset: str, overrides: Mapping[str, str] | None = None):
     """(TrainConfig, model config) of ``preset`` with ``overrides`` applied (see `apply_overrides`)."""
     if preset not in spec.presets:
         raise ConfigError(f"unknown preset {preset!r} for model {spec.name!r}; presets: {', '.join(spec.presets)}")
@@ -234,10 +192,17 @@ def resolve_config(spec: models_lib.ModelSpec, preset: str, overrides: Mapping[s
     bad = set(train_over) - set(_field_types(TrainConfig))
     if bad:
         raise ConfigError(f"preset {preset!r} of {spec.name!r} sets unknown train keys {sorted(bad)}")
+    train_over = {**train_over, **shared_fields(model_cfg)}
     return apply_overrides(spec, TrainConfig(**train_over), model_cfg, overrides or {})
 
 
-def config_to_dict(spec: models_lib.ModelSpec, preset: str | None, train_cfg: TrainConfig, model_cfg) -> dict:
+def shared_fields(model_cfg) -> dict[str, Any]:
+    """The `SHARED_KEYS` that ``model_cfg`` has, with its values (the train config takes them from it)."""
+    names = {f.name for f in dataclasses.fields(model_cfg)}
+    return {k: getattr(model_cfg, k) for k in SHARED_KEYS if k in names}
+
+
+def config_to_dict(spec: interface.ModelSpec, preset: str | None, train_cfg: TrainConfig, model_cfg) -> dict:
     """The resolved config as written to ``config.json``."""
     from nvs_jax import __version__
 
@@ -245,7 +210,7 @@ def config_to_dict(spec: models_lib.ModelSpec, preset: str | None, train_cfg: Tr
             "model_config": dataclasses.asdict(model_cfg), "nvs_jax_version": __version__}
 
 
-def config_from_dict(spec: models_lib.ModelSpec, d: Mapping, where: str = "config.json") -> tuple[TrainConfig, Any]:
+def config_from_dict(spec: interface.ModelSpec, d: Mapping, where: str = "config.json") -> tuple[TrainConfig, Any]:
     """Inverse of `config_to_dict` (for ``spec``); unknown fields or invalid values raise `ConfigError`."""
     out = []
     for cls, key in ((TrainConfig, "train"), (spec.config, "model_config")):
