@@ -29,7 +29,7 @@ from nvs_jax import camera
 from nvs_jax.render import warp
 
 __all__ = ["rotate_about_z", "warp_residual", "PoseFit", "recover_azimuth", "rotation_matrix", "turn_camera",
-           "rotation_error_deg", "RotationFit", "refine_rotation", "euler_rotation", "rotation_noise", "view_subset",
+           "rotation_error_deg", "RotationFit", "refine_rotation", "euler_rotation", "rotation_noise", "view_subset", "view_subset_indices",
            "refine_training_poses"]
 
 
@@ -244,6 +244,14 @@ def rotation_noise(ds, degrees: float, seed: int = 0):
     return dataclasses.replace(ds, c2w=c2w.astype(np.float32), meta={**ds.meta, "rotation_noise_deg": degrees})
 
 
+def view_subset_indices(views: int, fraction: float) -> np.ndarray:
+    """The indices `view_subset` keeps of ``views`` training views: round(fraction · views) of them, evenly
+    spaced in view order (all of them for a fraction >= 1)."""
+    if fraction >= 1.0:
+        return np.arange(views)
+    return np.unique(np.round(np.linspace(0, views - 1, max(1, int(round(fraction * views))))).astype(np.int64))
+
+
 def view_subset(ds, fraction: float):
     """round(fraction · V) of the V training views of ``ds``, evenly spaced in the data's (random) view
     order: DeepVoxels' number-of-views ablation."""
@@ -251,8 +259,7 @@ def view_subset(ds, fraction: float):
 
     if fraction >= 1.0:
         return ds
-    v = len(ds.images)
-    idx = np.unique(np.round(np.linspace(0, v - 1, max(1, int(round(fraction * v))))).astype(np.int64))
+    idx = view_subset_indices(len(ds.images), fraction)
     return dataclasses.replace(ds, images=ds.images[idx], depths=None if ds.depths is None else ds.depths[idx],
                                intrinsics=ds.intrinsics[idx], c2w=ds.c2w[idx], scene=ds.scene[idx],
                                meta={**ds.meta, "views_kept": [int(i) for i in idx]})

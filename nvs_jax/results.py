@@ -35,7 +35,7 @@ import numpy as np
 from nvs_jax.data.dataset import atomic_write_bytes
 
 __all__ = ["parse_names", "parse_seeds", "metric_stats", "machine_info", "write_record", "read_record", "read_per_example", "seed_table",
-           "blocks", "compare", "chance_test", "verdict", "holm", "finding", "adjust", "stack_seeds"]
+           "blocks", "compare", "draws", "chance_test", "verdict", "holm", "finding", "adjust", "stack_seeds"]
 
 
 def parse_names(text: str, known, flag: str) -> list[str]:
@@ -364,6 +364,49 @@ def compare(a, b, *, clusters=None, strata=None, paired_seeds: bool | None = Non
     parts.append(_cluster_variance(ca.mean(0) - cb.mean(0), w, cstrata))
     lo, hi, se, df, p = _t_interval(theta, parts, confidence)
     return {"mean": theta, "lo": float(lo), "hi": float(hi), "se": se, "df": df, "p": p, **base}
+
+
+def draws(clusters, strata=None, *, seeds_a: int = 1, seeds_b: int = 1, paired_seeds: bool | None = None,
+          samples: int = 2000, seed: int = 0):
+    """Resamples consistent with `compare`, for a statistic that is not a mean (a ratio, a crossing):
+    ``samples`` draws of ``(seeds of A, seeds of B, examples)``, index arrays into A's and B's seeds and
+    into the N examples.
+
+    The strata are fixed; within each stratum of C_h clusters, C_h − 1 are drawn with replacement, and
+    of a row's S seeds S − 1 (its one seed when S is 1), the same indices for both rows with
+    ``paired_seeds`` (default: when both have the same S > 1). Drawing n − 1 of n makes the bootstrap
+    variance of a mean (the population variance over n − 1) equal to the unbiased one over n, so for a
+    linear statistic the draws' variance is `compare`'s seed and cluster terms instead of those terms
+    times (S − 1) / S and (C_h − 1) / C_h (`tests/test_results.py`). The strata keep their relative
+    weights when they hold equally many clusters of equal size (one object's spiral views each)."""
+    clusters = np.asarray(clusters)
+    n = clusters.size
+    strata = np.zeros(n, np.int64) if strata is None else np.asarray(strata)
+    if strata.shape != (n,):
+        raise ValueError(f"strata must be [N] = [{n}], got {strata.shape}")
+    if seeds_a < 1 or seeds_b < 1 or samples < 1:
+        raise ValueError(f"seeds_a, seeds_b and samples must be >= 1, got {seeds_a}, {seeds_b}, {samples}")
+    if paired_seeds is None:
+        paired_seeds = seeds_a == seeds_b and seeds_a > 1
+    if paired_seeds and seeds_a != seeds_b:
+        raise ValueError(f"paired seeds need as many seeds in both rows, got {seeds_a} and {seeds_b}")
+    members = []  # per stratum: the example indices of each of its clusters
+    for h in np.unique(strata):
+        in_h = np.flatnonzero(strata == h)
+        groups = [in_h[clusters[in_h] == c] for c in np.unique(clusters[in_h])]
+        if len(groups) < 2:
+            raise ValueError("every stratum needs at least two clusters to resample")
+        members.append(groups)
+    rng = np.random.default_rng(seed)
+
+    def pick(s):
+        return rng.integers(0, s, s - 1) if s > 1 else np.zeros(1, np.int64)
+
+    for _ in range(samples):
+        ia = pick(seeds_a)
+        ib = ia if paired_seeds else pick(seeds_b)
+        ex = np.concatenate([groups[k] for groups in members for k in rng.integers(0, len(groups), len(groups) - 1)])
+        yield ia, ib, ex
 
 
 def chance_test(a, chance, *, clusters=None, strata=None, confidence: float = 0.95, permutations: int = 20000,

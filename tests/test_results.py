@@ -322,3 +322,26 @@ def test_claim_findings_pair_the_named_metrics_cluster_and_skip_what_is_missing(
     ref = results.finding("x", results.stack_seeds(per_seed["good"], "err"),
                           results.stack_seeds(per_seed["shuffled"], "err"), direction="min")
     assert aligned["mean"] == pytest.approx(ref["mean"])
+
+
+@pytest.mark.parametrize("paired", [False, True])
+def test_draws_give_a_mean_compares_variance(paired):
+    """On additive seed + cluster data (no interaction, so `compare`'s variance is exact), the variance
+    of the mean over `draws` is `compare`'s se² (strata fixed, C_h − 1 of C_h clusters and S − 1 of S
+    seeds drawn); drawing n of n would understate it by (C − 1) / C and (S − 1) / S."""
+    rng = np.random.default_rng(3)
+    strata = np.repeat(np.arange(3), 16)  # 3 objects × 4 blocks of 4 views
+    clusters = results.blocks(np.arange(48), 4)
+    s = 3
+    a = rng.normal(0, 1.0, (s, 1)) + rng.normal(0, 2.0, 12)[clusters] + strata
+    b = rng.normal(0, 1.0, (s, 1)) + rng.normal(0, 0.5, 12)[clusters] if paired else np.zeros((1, 48))
+    ref = results.compare(a, b, clusters=clusters, strata=strata)
+    assert ref["paired_seeds"] is paired
+    stat = [a[ia][:, ex].mean() - b[ib][:, ex].mean()
+            for ia, ib, ex in results.draws(clusters, strata, seeds_a=s, seeds_b=b.shape[0], samples=20000, seed=1)]
+    assert np.var(stat) / ref["se"] ** 2 == pytest.approx(1.0, abs=0.05)
+    # every draw keeps each stratum's share: C_h − 1 blocks of each object
+    ia, ib, ex = next(results.draws(clusters, strata, seeds_a=s, seeds_b=b.shape[0]))
+    assert np.bincount(strata[ex]).tolist() == [12, 12, 12] and ia.size == s - 1 and (ib is ia) == paired
+    with pytest.raises(ValueError, match="two clusters"):
+        next(results.draws(np.zeros(48), strata))

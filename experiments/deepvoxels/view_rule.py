@@ -119,6 +119,20 @@ def plot(out: Path, res: dict) -> None:
     save_figure(fig, out)
 
 
+def pooled_intervals(per_object: dict, objects, counts) -> dict[str, list[float]]:
+    """95 % interval of each pooled NN val PSNR: `nvs_jax.results.compare` against zero, the objects
+    fixed strata and the val views (random, not along a path) independent within them."""
+    from nvs_jax import results
+
+    out = {}
+    for n in counts:
+        v = np.concatenate([per_object[o][str(n)]["val_psnr"] for o in objects])
+        strata = np.concatenate([np.full(len(per_object[o][str(n)]["val_psnr"]), j) for j, o in enumerate(objects)])
+        r = results.compare(v[None], np.zeros((1, v.size)), strata=strata)
+        out[str(n)] = [r["lo"], r["hi"]]
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="out/data/view_rule", help="datasets OBJECT_vN (generated when missing)")
@@ -154,12 +168,7 @@ def main(argv=None) -> int:
             print(f"{obj:9s} {n:3d} views: NN val PSNR {psnr.mean():.2f} dB", flush=True)
     pooled = {str(n): float(np.mean([v for o in objects for v in per_object[o][str(n)]["val_psnr"]]))
               for n in counts}
-    # 95 % interval of each pooled mean over the val views (objects x views resampled together)
-    pooled_ci = {}
-    for n in counts:
-        v = np.asarray([x for o in objects for x in per_object[o][str(n)]["val_psnr"]])
-        bd = results.bootstrap_difference(v, np.zeros_like(v))
-        pooled_ci[str(n)] = [bd["lo"], bd["hi"]]
+    pooled_ci = pooled_intervals(per_object, objects, counts)
     chosen = choose({n: pooled[str(n)] for n in counts})
     res = {"rule": "the training-view count whose nearest-neighbour val PSNR pooled over the objects is nearest "
                    f"the paper's NN band {list(PAPER_NN_BAND)} dB (0 inside; ties: the band's middle, then fewer views)",
