@@ -65,7 +65,7 @@ def training_views(recs) -> int:
     return int(tv.pop())
 
 
-def binned(values, index, gaps, clusters, strata, edges, ref=None) -> list[dict]:
+def binned(values, gaps, clusters, strata, edges, ref=None) -> list[dict]:
     """Per gap bin, `results.compare` of ``values`` [S, N] against ``ref`` [S', N] (None: zero) over the
     views in it, with the spec's clusters and strata."""
     from nvs_jax import angular, results
@@ -282,14 +282,14 @@ def main(argv=None) -> int:
             gaps = gap_full[index % ex.POOL]
             clusters, strata = exp.clusters(index), exp.strata(index)
             e = {"training_views": n_views, "objects": sorted({r.get("object", group) for r in grecs[row]}),
-                 "seeds": int(vals.shape[0]), "psnr_by_bin": binned(vals, index, gaps, clusters, strata, EDGES)}
+                 "seeds": int(vals.shape[0]), "psnr_by_bin": binned(vals, gaps, clusters, strata, EDGES)}
             ref_name = nn.get(n_views) if row in learned else None
             if ref_name is not None:
                 ref = results.stack_seeds(per[ref_name], METRIC)
                 if not np.array_equal(np.sort(np.asarray(per[ref_name][0]["index"])), index):
                     raise SystemExit(f"{group}: {row} and {ref_name} scored different views")
                 e["nn_row"] = ref_name
-                e["diff_by_bin"] = binned(vals, index, gaps, clusters, strata, EDGES, ref=ref)
+                e["diff_by_bin"] = binned(vals, gaps, clusters, strata, EDGES, ref=ref)
                 e["break_even"] = break_even(vals, ref, gaps, clusters, strata, num_samples=args.samples)
             if group == "all":
                 res["pooled"][row] = e
