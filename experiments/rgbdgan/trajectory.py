@@ -9,7 +9,11 @@ its own chance level (commands permuted).
 Objects: latent seeds 10,000 + i at the commanded cameras of `nvs_jax.rgbdgan_measures.run_measures`
 (uniform over the prior, rng 0), each rendered at azimuth a and a + 0.5 rad. The split scored for the model's own evaluator is val
 (nothing here is chosen on it). Writes OUT.json atomically after each checkpoint, so a stopped run keeps
-what it measured; a rerun measures only the missing steps.
+what it measured; a rerun measures only the missing steps. Then, beside it, findings.json / .md: per
+step, "follows its camera beyond chance" (`nvs_jax.results.finding` with the sign-flip permutation test
+over the objects, on the run's own two readings) and the geometry criteria of the study (the Δ recovered
+within a third of the commanded change, the background farther than the car in >= 90 % of images, the
+object's relief against the real cars'), each with the Holm-adjusted verdicts of the table.
 """
 
 from __future__ import annotations
@@ -43,7 +47,11 @@ def main(argv=None) -> int:
     p.add_argument("--objects", type=int, default=100)
     p.add_argument("--every", type=int, default=2000, help="measure checkpoints whose step is a multiple of this")
     p.add_argument("--regressor", default=str(HERE / "results" / "pose_regressor.msgpack"))
+    p.add_argument("--findings-only", action="store_true", help="rewrite the findings from OUT.json; measure nothing")
     args = p.parse_args(argv)
+    if args.findings_only:
+        write_findings(json.loads(Path(args.out).read_text()), Path(args.out).parent)
+        return 0
 
     import jax
     import jax.numpy as jnp
@@ -102,7 +110,30 @@ def main(argv=None) -> int:
               f"(chance {r['az_err_chance']:.1f}°) swd {r['swd']:.1f}", flush=True)
         out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out, json.dumps(rec, indent=1).encode())
+    write_findings(rec, out.parent)
     return 0
+
+
+def write_findings(rec: dict, folder: Path) -> None:
+    """findings.json / .md of a trajectory record (see the module docstring)."""
+    from nvs_jax import results
+    from nvs_jax.io import atomic_write_bytes
+
+    found, lines = [], ["| step | Δ err ° (≤ 9.5 wanted) | bg nearer (≤ 0.10 wanted) | relief (real "
+                        f"{rec['real_relief_median']:.3f}) | az err − chance ° [95 %], p | verdict |", "|---|---|---|---|---|---|"]
+    for step in sorted(rec["steps"], key=int):
+        r, per = rec["steps"][step], rec["steps"][step]["per_example"]
+        f = results.finding(f"step {step} follows its camera beyond chance", np.asarray(per["az_err"])[None],
+                            np.asarray(per["az_err_chance"])[None], direction="min", chance=True)
+        found.append({**f, "step": int(step), "pose_rec_err_deg": r["pose_rec_err_deg"], "bg_nearer": r["bg_nearer"],
+                      "relief_median": r["relief_median"], "real_relief_median": rec["real_relief_median"],
+                      "geometry": bool(r["pose_rec_err_deg"] <= 28.65 / 3 and r["bg_nearer"] <= 0.10)})
+    found = results.adjust(found)
+    for f in found:
+        lines.append(f"| {f['step']} | {f['pose_rec_err_deg']:.1f} | {f['bg_nearer']:.2f} | {f['relief_median']:.4f} | "
+                     f"{f['mean']:+.3g} [{f['lo']:+.3g}, {f['hi']:+.3g}], p = {f['p']:.2g} | {f['verdict']} |")
+    atomic_write_bytes(folder / "findings.json", json.dumps(found, indent=1).encode())
+    atomic_write_bytes(folder / "findings.md", ("\n".join(lines) + "\n").encode())
 
 
 if __name__ == "__main__":
