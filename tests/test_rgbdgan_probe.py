@@ -17,10 +17,10 @@ def pairs():
     return {f: render_car_pairs(12, 0, 32, fraction=f)[:2] for f in FRACTIONS}
 
 
-def _scores(k, pr, name, ratio=0.5, depth_weight=2.0):
+def _scores(k, pr, name, ratio=0.5, depth_weight=2.0, **kw):
     d1, d2 = probe.probe_depths(k, pr)[name]
     with train.dtype_policy():
-        return probe.probe_scores(k, pr, d1, d2, depth_weight=depth_weight, contrast_ratio=ratio)
+        return probe.probe_scores(k, pr, d1, d2, depth_weight=depth_weight, contrast_ratio=ratio, **kw)
 
 
 def test_ground_truth_depth_scores_lowest(pairs):
@@ -45,10 +45,19 @@ def test_camera_contrast_removes_the_pull(pairs, depth):
     """The stylegan_contrast / pggan_contrast variants shape the images by the contrast term only (L_3D's
     RGB gradient stopped): it falls as the second image follows more of the camera change, at the flat
     initial depth and at the true depth, and a camera-ignoring pair pays the most (breaks if its hinge is
-    reversed or L_still is computed from one image)."""
+    reversed or L_still is computed from one image). On the probe only: in training the term is met
+    without the images following the camera (its L_still counts pixels its L_warp cannot see; README)."""
     c = [_scores(*pairs[f], depth)["contrast"] for f in FRACTIONS]
     assert c[0] > 2 * c[1] and c[1] >= c[2], c
     assert c[0] > 5e-3
+
+
+def test_valid_pixel_contrast_keeps_the_pull_at_the_flat_depth(pairs):
+    """Measured over the same (valid) pixels, the contrast rises as the second image follows the camera at
+    the flat initial depth: no image change is explained by a flat depth's warp, so the valid-pixel form
+    gives the images no reason to follow the camera before the depth does (why it was not trained)."""
+    c = [_scores(*pairs[f], "flat", contrast_mean="valid", occlusion_tolerance=0.01)["contrast"] for f in FRACTIONS]
+    assert c[0] < c[1] < c[2], c
 
 
 def test_probe_arguments_are_checked():

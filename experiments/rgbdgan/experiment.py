@@ -119,6 +119,7 @@ CLAIMS = tuple(
              per_seed=True)
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
+              "rgbdgan_stylegan_contrast",
               "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
