@@ -637,9 +637,13 @@ def report(experiment: Experiment, *, out=None, steps: int | None = None, figure
 
 def write_figures(experiment: Experiment, records: dict, out: Path) -> None:
     """``grid.png`` from the records' ``samples.npz`` (first task, first seed: its targets, then each
-    row's predictions) and ``curves.png`` from their ``curve.csv``; a figure is left as it is when no
-    record carries what it needs (say so)."""
+    row's predictions) and ``curves.png`` from their ``curve.csv``; a figure is left as it is (and the
+    report says so) unless every learned row's records carry what it needs, so that a figure drawn from
+    part of the table never replaces one drawn from all of it."""
     task = experiment.tasks[0].name
+    learned = {r.name for r in experiment.rows}
+    first = [rs[0]["_dir"] for (t, name), rs in records.items() if t == task and name in learned and rs]
+    lacking = [d for d in first if not (d / "samples.npz").is_file()]
     grid = {}
     for name in experiment.labels:
         recs = records.get((task, name), [])
@@ -651,17 +655,21 @@ def write_figures(experiment: Experiment, records: dict, out: Path) -> None:
                         grid[k] = z[k].astype(np.float32) / 255
                 if "prediction" in z:
                     grid[experiment.labels[name]] = z["prediction"].astype(np.float32) / 255
-    if len(grid) > 1:
+    if lacking:
+        print(f"grid.png: {len(lacking)} of {len(first)} rows carry no samples.npz (e.g. {lacking[0]}); "
+              f"{out / 'grid.png'} left as it is", flush=True)
+    elif len(grid) > 1:
         from nvs_jax import visual
 
         visual.save_png(out / "grid.png", visual.image_grid(grid))
         _write(out / "grid_rows.txt", ", ".join(grid) + f" ({task}, seed {experiment.seeds[0]})\n")
     else:
         print(f"grid.png: no record carries samples.npz; {out / 'grid.png'} left as it is", flush=True)
-    curves = [(name, r, r["_dir"] / "curve.csv") for (t, name), rs in records.items() for r in rs
-              if (r["_dir"] / "curve.csv").is_file()]
-    if not curves:
-        print(f"curves.png: no record carries curve.csv; {out / 'curves.png'} left as it is", flush=True)
+    runs = [(name, r, r["_dir"] / "curve.csv") for (t, name), rs in records.items() if name in learned for r in rs]
+    curves = [c for c in runs if c[2].is_file()]
+    if not curves or len(curves) < len(runs):
+        print(f"curves.png: {len(runs) - len(curves)} of {len(runs)} runs carry no curve.csv; "
+              f"{out / 'curves.png'} left as it is", flush=True)
         return
     import matplotlib
 

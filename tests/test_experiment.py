@@ -106,6 +106,21 @@ def test_report_needs_the_records_alone_and_keeps_figures_it_cannot_draw(tmp_pat
     assert [f["claim"] for f in rep["findings"]] == ["fast beats grey"]  # the slow row has no record
 
 
+def test_a_figure_is_not_redrawn_from_part_of_the_table(tmp_path):
+    """Records that predate curves and samples beside one that has them: curves.png and grid.png stay as
+    they were (breaks if the figures are drawn from the runs that happen to carry their data)."""
+    e = toy_experiment(seeds=(0,))
+    out = tmp_path / "results"
+    ex.run(e, out=out, workdirs=tmp_path / "work", rows=["fast", "slow"])
+    for f in (out / "runs/slow/seed0/curve.csv", out / "runs/slow/seed0/samples.npz"):
+        f.unlink()  # an older record
+    for name in ("grid.png", "curves.png"):
+        (out / name).write_bytes(b"the figure of the whole table")
+    ex.report(e, out=out)
+    for name in ("grid.png", "curves.png"):
+        assert (out / name).read_bytes() == b"the figure of the whole table"
+
+
 def test_experiment_rejects_bad_specs():
     with pytest.raises(ValueError, match="names 'nothing'"):
         toy_experiment(claims=(ex.Claim("x", "fast", "nothing", ("colour_err",)),))
@@ -133,3 +148,22 @@ def test_two_lanes_split_the_jobs_and_pin_one_core_each(tmp_path):
             assert json.loads(rec.read_text())["machine"]["usable_cpus"] == 1  # pinned
     with pytest.raises(FileNotFoundError, match="no experiment file"):
         ex.load(tmp_path / "missing.py")
+
+
+@pytest.mark.parametrize("paper", ["synsin", "deepvoxels", "rgbdgan"])
+def test_each_paper_spec_loads_and_measures_the_columns_it_tabulates(paper):
+    """Each spec declares rows, claims on its rows and, where its table has columns the model's evaluator
+    does not produce (RGBD-GAN's camera-control measures), the measure that produces them (breaks if a
+    spec drops its measure: new runs would be recorded without the table's columns)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / paper / "experiment.py"
+    spec = importlib.util.spec_from_file_location(f"{paper}_spec", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    e = mod.EXPERIMENT
+    names = {r.name for r in e.rows} | {r.name for r in e.references}
+    assert e.rows and all(c.a in names and c.b in names for c in e.claims)
+    if paper == "rgbdgan":
+        assert e.measure is mod.measure

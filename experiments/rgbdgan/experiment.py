@@ -110,6 +110,10 @@ ROWS = (
     variant("rgbdgan_deepvoxels_softmax", "DeepVoxels (softmax) + 3D loss"),
     # beyond the paper (issue of the geometry study): L_3D shapes the depth only, the camera-contrast term the images
     variant("rgbdgan_stylegan_contrast", "StyleGAN + 3D loss on depth + camera contrast (beyond the paper)"),
+    # beyond the paper: the mapping and camera MLPs at G's learning rate (the official 1e-5 is 100x below it)
+    ex.Row("rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan",
+           "StyleGAN + 3D loss, mapping and camera MLPs at G's rate (beyond the paper)",
+           {"tensorboard": False, "lr_mapping": 1e-3}),
 )
 CLAIMS = tuple(
     ex.Claim(f"the 3D loss improves camera control ({g})", f"rgbdgan_{g}", f"rgbdgan_{g}_no3d",
@@ -119,7 +123,7 @@ CLAIMS = tuple(
              per_seed=True)
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
-              "rgbdgan_stylegan_contrast",
+              "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping",
               "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
@@ -128,12 +132,14 @@ CLAIMS = tuple(
     ex.Claim("occlusion-aware masking matters", "rgbdgan_stylegan", "rgbdgan_stylegan_no_occlusion", (AZ, "cons_gap")),
     ex.Claim("the camera contrast improves geometry over the 3D loss alone", "rgbdgan_stylegan_contrast",
              "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
+    ex.Claim("a faster camera pathway improves geometry over the official rate", "rgbdgan_stylegan_fast_mapping",
+             "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
 )
 
 EXPERIMENT = ex.Experiment(
     name="rgbdgan", title="RGBD-GAN on the procedural car category, cpu preset",
     rows=ROWS, references=(ex.Reference("ref_real", "real images (the regressor's floor)", real_reference),),
-    claims=CLAIMS, steps=3000, seeds=(0, 1, 2), split="test",
+    claims=CLAIMS, measure=measure, steps=3000, seeds=(0, 1, 2), split="test",
     tasks=(ex.Task("category cars (32², 48 generated objects)", path=str(HERE / "data"),
                    generate=dict(family="category", size=32, seed=0)),),
     columns=(ex.Column("swd", "SWD×10³", 1), ex.Column(AZ, "azimuth err mod 180°", 1),
