@@ -473,6 +473,10 @@ def batch(cfg, ds, indices, *, rng):
     evaluation splits add ``tgt_c2w`` -- the data's cameras, so evaluation generates at the split's
     camera distribution. Training poses and depth are never put in a training batch."""
     del cfg, rng
+    if ds.pairs is not None:  # items would be pairs, not images: a silent subset of the frames
+        raise ValueError(f"RGBD-GAN draws single images, but this split has {len(ds.pairs)} (source, target) pairs "
+                         f"of its {len(ds.images)} frames (a category dataset generated with --views > 1); train the "
+                         "GAN on data generated with --views 1")
     idx = np.asarray(indices, np.int64)
     out = {"image": ds.images[idx], "intrinsics": ds.intrinsics[idx], "seed": idx.astype(np.int32)}
     if ds.meta.get("split", "train") != "train":

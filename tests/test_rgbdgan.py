@@ -257,6 +257,16 @@ def _tiny_category(n, split, seed=0):
                    None, {"family": "category", "split": split})
 
 
+def test_a_split_of_pairs_is_refused_by_name():
+    """A category split with pairs.json (--views > 1) holds pairs as its items: the GAN's batch refuses it
+    instead of reading the pair indices as frames (breaks if the check goes)."""
+    import dataclasses as dc
+
+    ds = dc.replace(_tiny_category(4, "train"), pairs=np.array([[0, 1], [1, 0]], np.int32))
+    with pytest.raises(ValueError, match="--views 1"):
+        rgbdgan.batch(_cfg(), ds, np.arange(2), rng=np.random.default_rng(0))
+
+
 def test_smoke_fit_predict_and_evaluate(tmp_path):
     """A smoke run through train.fit: finite losses, the no-3D variant leaves the depth head at its
     initial value (D sees RGB only), the evaluator scores SWD at the val split's cameras, predict is
