@@ -11,7 +11,7 @@ import pytest
 
 from nvs_jax.render import _splat_select as splat_select
 from nvs_jax.render import splat as splat_mod
-from nvs_jax.render.splat import SplatResult, choose_points_per_pixel, splat_points
+from nvs_jax.render.splat import SplatOptions, SplatResult, choose_points_per_pixel, splat_points
 
 H, W = 9, 13
 K_OFF = np.array([[9.0, 0.0, 5.3], [0.0, 8.0, 3.6], [0.0, 0.0, 1.0]], np.float32)  # off-centre cx, cy
@@ -169,8 +169,8 @@ def test_forward_radius_falloff_channels(radius, falloff, c, image_size):
 
 def test_selection_methods_and_key_pair_path_agree(monkeypatch):
     pts, feat = scene(31, 2, seed=3)
-    outs = [splat_points(pts, feat, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=5, selection=s)
-            for s in ("scan", "sort", "peel")]
+    outs = [splat_points(pts, feat, K_OFF, image_size=(H, W), radius=3.0, points_per_pixel=5,
+                         options=SplatOptions(selection=s)) for s in ("scan", "sort", "peel")]
     for other in outs[1:]:
         for x, y in zip(outs[0], other):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -180,7 +180,7 @@ def test_selection_methods_and_key_pair_path_agree(monkeypatch):
     pts2, feat2 = scene(33, 2, seed=3)  # a new shape, so the function is traced again
     rng = np.random.default_rng(3)
     cots = rng.normal(size=(H, W, 2)), rng.normal(size=(H, W)), rng.normal(size=(H, W))
-    kw = dict(radius=3.0, points_per_pixel=7, selection="sort")
+    kw = dict(radius=3.0, points_per_pixel=7, options=SplatOptions(selection="sort"))
     res, *g_pairs = splat_and_grads(pts2, feat2, cots, **kw)  # traced (and compiled) while patched
     assert_matches(res, reference_splat(pts2, feat2, K_OFF, (H, W), radius=3.0, k=7))
     monkeypatch.undo()
@@ -213,10 +213,10 @@ def test_tiles_selection_matches_reference_and_sort():
     ]
     for compositor, gamma, k, r, m, t, cap, blk, grads in cases:
         kw = dict(image_size=(H, W), radius=r, falloff=m, points_per_pixel=k, gamma=gamma, compositor=compositor)
-        tiled = dict(selection="tiles", tile_size=t, tile_capacity=cap, tile_block=blk)
+        tiled = dict(options=SplatOptions(selection="tiles", tile_size=t, tile_capacity=cap, tile_block=blk))
         if grads:
             res, *g_tiles = splat_and_grads(pts, feat, cots, **kw, **tiled)
-            _, *g_sort = splat_and_grads(pts, feat, cots, **kw, selection="sort")
+            _, *g_sort = splat_and_grads(pts, feat, cots, **kw, options=SplatOptions(selection="sort"))
             for a, b in zip(g_tiles, g_sort):
                 a = np.asarray(a)
                 assert np.all(np.isfinite(a)) and np.all(a[3] == 0.0)
@@ -231,7 +231,7 @@ def test_tiles_selection_matches_reference_and_sort():
     # vmap equals a loop, and so do its gradients (under vmap the block loops run one image after
     # another); the loop reuses the first case's compilation.
     tiles = dict(image_size=(H, W), radius=2.5, falloff=None, points_per_pixel=16, gamma=1.0, compositor="alpha",
-                 selection="tiles", tile_size=4, tile_capacity=3, tile_block=2)
+                 options=SplatOptions(selection="tiles", tile_size=4, tile_capacity=3, tile_block=2))
     other = scene(40, 3, seed=13)
     batch = np.stack([pts, other[0]]), np.stack([feat, other[1]])
 
@@ -262,10 +262,8 @@ def test_tiles_selection_matches_reference_and_sort():
     np.testing.assert_allclose(np.asarray(res.depth, np.float64), ref[1], atol=1e-5, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(res.alpha, np.float64), ref[2], atol=1e-5)
     with pytest.raises(ValueError, match="transmittance_tol"):
-        splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", transmittance_tol=0.1)
-    for name in ("tile_capacity", "tile_block"):
-        with pytest.raises(ValueError, match=name):
-            splat_points(pts, feat, K_OFF, image_size=(H, W), selection="tiles", **{name: 0})
+        splat_points(pts, feat, K_OFF, image_size=(H, W), options=SplatOptions(selection="tiles"),
+                     transmittance_tol=0.1)
 
 
 def test_synsin_clamp_and_transmittance_tol():
@@ -511,6 +509,32 @@ def test_no_recompilation_on_second_call():
     wrapped(pts, feat)
     wrapped(pts * 1.01, feat)
     assert len(traces) == 1 and out.features.shape == (H, W, 3)
+
+
+def test_options_are_static_values_and_checked():
+    # Equal options built twice (NumPy integers included) and None (the defaults) hit one compilation
+    # each, with identical outputs: the options are hashed by value, not by identity.
+    pts, feat = scene(26, 3, seed=10)
+    kw = dict(image_size=(H, W), radius=2.0, points_per_pixel=4)
+    scan = splat_points(pts, feat, K_OFF, **kw, options=SplatOptions(selection="scan", tile_size=4))
+    before = splat_mod._splat._cache_size()
+    again = splat_points(pts, feat, K_OFF, **kw, options=SplatOptions(selection="scan", tile_size=np.int64(4)))
+    assert splat_mod._splat._cache_size() == before
+    default = splat_points(pts, feat, K_OFF, **kw)
+    before = splat_mod._splat._cache_size()
+    none = splat_points(pts, feat, K_OFF, **kw, options=None)
+    assert splat_mod._splat._cache_size() == before
+    for a, b in zip((*scan, *default), (*again, *none)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for x, y in zip(scan, default):  # and "auto" (peel at K <= 2, else scan on CPU) agrees with scan
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for fields, name in ((dict(selection="fast"), "selection"), (dict(tile_size=0), "tile_size"),
+                         (dict(tile_capacity=2.5), "tile_capacity"), (dict(tile_block=True), "tile_block"),
+                         (dict(tile_block="512"), "tile_block")):
+        with pytest.raises(ValueError, match=rf"SplatOptions\.{name}"):
+            SplatOptions(**fields)
+    with pytest.raises(ValueError, match="options"):
+        splat_points(pts, feat, K_OFF, **kw, options={"selection": "scan"})
 
 
 @pytest.mark.parametrize("kwargs,match", [

@@ -21,6 +21,7 @@ aliased bytes: ``live_bytes`` of `nvs_jax.train.compiled_memory`), the peak a ru
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -33,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera, results, train
-from nvs_jax.render.splat import choose_points_per_pixel, splat_points
+from nvs_jax.render.splat import SplatOptions, choose_points_per_pixel, splat_points
 
 HERE = Path(__file__).resolve().parent
 
@@ -102,9 +103,9 @@ def memory_bytes(fn, *args):
     return None if m is None else m["live_bytes"]
 
 
-def make_fns(kmat, image_size, batch=None, **opts):
+def make_fns(kmat, image_size, batch=None, options=None, **opts):
     def render(p, f):
-        return splat_points(p, f, kmat, image_size=image_size, **opts)
+        return splat_points(p, f, kmat, image_size=image_size, options=options, **opts)
 
     if batch:
         render_b = jax.vmap(render)
@@ -120,9 +121,9 @@ def make_fns(kmat, image_size, batch=None, **opts):
     return fwd, fwdbwd
 
 
-def measure(pts, feat, kmat, image_size, *, batch=None, backward=True, reps=5, **opts):
-    fwd, fwdbwd = make_fns(kmat, image_size, batch=batch, **opts)
-    row = dict(opts)
+def measure(pts, feat, kmat, image_size, *, batch=None, backward=True, reps=5, options=None, **opts):
+    fwd, fwdbwd = make_fns(kmat, image_size, batch=batch, options=options, **opts)
+    row = dict(opts, **(dataclasses.asdict(options) if options is not None else {}))
     row.update(n=int(pts.shape[-2]), c=int(feat.shape[-1]), image=list(image_size), batch=batch or 1)
     row["fwd_s"], row["fwd_first_s"], row["fwd_reps"] = time_fn(fwd, pts, feat, reps=reps)
     row["fwd_mem"] = memory_bytes(fwd, pts, feat)
@@ -227,7 +228,7 @@ def section_scaling(quick):
     pts, feat, kmat = uniform_cloud(65536, (256, 256), 64)
     paper = dict(radius=4.0, points_per_pixel=128, gamma=1.0, compositor="alpha")
     for sel in ("auto", "scan"):  # auto = the tiled path on CPU at this K; scan = the slot table
-        row = measure(pts, feat, kmat, (256, 256), reps=3, selection=sel, **paper)
+        row = measure(pts, feat, kmat, (256, 256), reps=3, options=SplatOptions(selection=sel), **paper)
         row["sweep"] = "paper"
         rows.append(row)
     if not quick:
@@ -276,8 +277,8 @@ def section_pareto(quick, size=256):
         settings = [(k, None, "auto") for k in (1, 4, 16, 64)] + [(64, None, "tiles"), (16, 1e-2, "auto")]
     pts0, f0 = clouds[0]
     for k, tol, sel in settings:
-        opts = dict(radius=radius, points_per_pixel=k, transmittance_tol=tol, selection=sel)
-        fwd, fwdbwd = make_fns(kmat, image_size, **opts)
+        fwd, fwdbwd = make_fns(kmat, image_size, radius=radius, points_per_pixel=k, transmittance_tol=tol,
+                               options=SplatOptions(selection=sel))
         t_b = time_fn(fwdbwd, pts0, f0, reps=2)[0]
         errs = []
         for (p, f), ref in zip(clouds, refs):
@@ -288,8 +289,8 @@ def section_pareto(quick, size=256):
         print("  ", row, flush=True)
         rows.append(row)
     t_exh = time_fn(make_fns(kmat, image_size, radius=radius, points_per_pixel=k_exh)[1], pts0, f0, reps=2)[0]
-    t_exh_tiles = time_fn(make_fns(kmat, image_size, radius=radius, points_per_pixel=k_exh, selection="tiles")[1],
-                          pts0, f0, reps=2)[0]
+    t_exh_tiles = time_fn(make_fns(kmat, image_size, radius=radius, points_per_pixel=k_exh,
+                                   options=SplatOptions(selection="tiles"))[1], pts0, f0, reps=2)[0]
     chosen = {}
     for tol in (1e-2, 1e-3):
         k, errors = choose_points_per_pixel(clouds, kmat, image_size=image_size, candidates=ks, exhaustive=k_exh,
@@ -359,9 +360,9 @@ def section_selection(quick):
                     continue  # both grow with K or stay slow; enough points to show the trend
                 if sel == "tiles8" and (quick or k not in (16, 128)):
                     continue
-                opts = dict(tiles.get(sel, {}), selection="tiles" if sel in tiles else sel)
-                fwd, fwdbwd = make_fns(kmat, (256, 256), radius=4.0, points_per_pixel=k, **opts)
-                row = dict(k=k, c=c, selection=sel, **{k_: v for k_, v in opts.items() if k_ != "selection"})
+                options = SplatOptions(selection="tiles" if sel in tiles else sel, **tiles.get(sel, {}))
+                fwd, fwdbwd = make_fns(kmat, (256, 256), radius=4.0, points_per_pixel=k, options=options)
+                row = dict(k=k, c=c, selection=sel, **tiles.get(sel, {}))
                 row["fwd_s"] = time_fn(fwd, pts, feat, reps=3)[0]
                 row["fwdbwd_s"] = time_fn(fwdbwd, pts, feat, reps=3)[0]
                 rows.append(row)
@@ -445,10 +446,11 @@ def section_gpu():
     pb = np.stack([uniform_cloud(65536, (256, 256), 64, seed=s)[0] for s in range(6)])
     fb = np.stack([uniform_cloud(65536, (256, 256), 64, seed=s)[1] for s in range(6)])
     rows.append(measure(pb, fb, kmat, (256, 256), batch=6, reps=10, **paper))
-    rows.append(measure(pts, feat, kmat, (256, 256), reps=10, selection="tiles", **paper))
+    rows.append(measure(pts, feat, kmat, (256, 256), reps=10, options=SplatOptions(selection="tiles"), **paper))
     for k in (1, 4, 16, 64):
         for sel in ("sort", "scan", "tiles"):
-            rows.append(measure(pts, feat, kmat, (256, 256), reps=10, radius=4.0, points_per_pixel=k, selection=sel))
+            rows.append(measure(pts, feat, kmat, (256, 256), reps=10, radius=4.0, points_per_pixel=k,
+                                options=SplatOptions(selection=sel)))
     res["scaling"] = rows
     res["baselines"] = section_baselines(quick=True)
     return res

@@ -6,11 +6,11 @@ Times, as medians in one process, (a) streaming memory bandwidth (sum of a 256 M
 gather-multiply-accumulate of K rows of C features per pixel that any slot-based composite must do
 (the floor of the compositing stage), (c) the selection stage alone (fragments + ranking scan +
 slot table), and (d) the whole slot-table forward, for K = 16 and K = 128; then the tiled path
-(``selection="tiles"``, 4 x 4 tiles, 32 candidates per work item): (e) its work items (the static
-bound and the number a uniform cloud fills), (f) the three batched products per work item that its
-forward and backward do ([Q, P] x [P, C] and the two transposed products of the backward) with their
-GFLOP/s, (g) the gather of every item's candidate feature rows, and (h) its whole forward and
-forward+backward.
+(``SplatOptions(selection="tiles")``, 4 x 4 tiles, 32 candidates per work item): (e) its work items
+(the static bound and the number a uniform cloud fills), (f) the three batched products per work
+item that its forward and backward do ([Q, P] x [P, C] and the two transposed products of the
+backward) with their GFLOP/s, (g) the gather of every item's candidate feature rows, and (h) its
+whole forward and forward+backward.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nvs_jax import camera
+from nvs_jax.render import _splat_select
 from nvs_jax.render import splat as S
 
 HERE = Path(__file__).resolve().parent
@@ -82,11 +83,11 @@ def main():
             dv = v_s[:, None, None] - ii.astype(jnp.float32)
             cov = (du * du + dv * dv <= R * R) & (jj >= 0) & (jj < W) & (ii >= 0) & (ii < H)
             pix = jnp.where(cov, ii * W + jj, H * W).reshape(-1)
-            return S._select_scan(u_s, v_s, jnp.ones((N,), bool), ii, jj, cov, pix, H * W, N, k, R)
+            return _splat_select.select_scan(u_s, v_s, jnp.ones((N,), bool), ii, jj, cov, pix, H * W, N, k, R)
 
         out[f"k{k}_selection_s"] = med(jax.jit(select), pts, reps=3)
         fwd = jax.jit(lambda p, f, k=k: S.splat_points(p, f, kmat, image_size=(H, W), radius=R, points_per_pixel=k,
-                                                      selection="scan"))
+                                                      options=S.SplatOptions(selection="scan")))
         out[f"k{k}_forward_s"] = med(fwd, pts, feat, reps=3)
         print({a: b for a, b in out.items() if a.startswith(f"k{k}")}, flush=True)
     out["tiles"] = tiles_bounds(pts, feat, kmat, uv, rng)
@@ -118,8 +119,8 @@ def tiles_bounds(pts, feat, kmat, uv, rng, t=4, cap=32, blk=512, k=128):
                slot_fill=float(pairs.sum() / (items_used * cap)))
     big = jnp.asarray(rng.uniform(size=(2048, 2048)).astype(np.float32))
     res["large_matmul_GFLOPs"] = 2 * 2048 ** 3 / med(jax.jit(lambda x: x @ x), big) / 1e9
-    kw = dict(image_size=(H, W), radius=R, points_per_pixel=k, selection="tiles", tile_size=t, tile_capacity=cap,
-              tile_block=blk)
+    kw = dict(image_size=(H, W), radius=R, points_per_pixel=k,
+              options=S.SplatOptions(selection="tiles", tile_size=t, tile_capacity=cap, tile_block=blk))
     res["forward_s"] = med(jax.jit(lambda p, f_: S.splat_points(p, f_, kmat, **kw)), pts, feat, reps=5)
 
     def loss(p, f_):

@@ -22,23 +22,23 @@ How it runs, with static shapes under ``jit`` / ``vmap`` / ``grad``:
 2. *Fragments.* Every point is paired with the pixels of its ``floor(2 r) + 1`` square window (the
    most pixel centres a disk of radius r can contain per axis), so the work follows the radius.
 3. *Select* (no gradient). Points are ranked by z once; a fragment's key is (pixel, z-rank) and
-   each pixel keeps its K smallest keys. Three exact ways, chosen by ``selection``: ``"scan"``
-   ranks fragments with a running per-pixel count over z-ordered chunks of points (no sort; the
-   CPU default up to K = 32), ``"sort"`` sorts all fragment keys once (the default on
+   each pixel keeps its K smallest keys. Three exact ways, chosen by `SplatOptions`' ``selection``:
+   ``"scan"`` ranks fragments with a running per-pixel count over z-ordered chunks of points (no
+   sort; the CPU default up to K = 32), ``"sort"`` sorts all fragment keys once (the default on
    accelerators), ``"peel"`` takes K rounds of a per-pixel scatter-min (cheapest for small K).
    K = 1 and gamma = 0 are one scatter-min.
 4. *Composite* (differentiable). The kept [H*W, K] slot table is used to gather the points again,
    recompute u, v, d, rho through a ``jax.custom_vjp`` influence kernel, and composite with a
    running product (a scan of multiplications: exact gradients where 1 - w = 0).
 
-``selection="tiles"`` replaces 2-4 by a tiled pass in the manner of tile-based rasterisers: (point,
-tile) pairs sorted once by (tile, z-rank), each tile's z-ordered candidate list composited densely
-against the tile's pixels in fixed-size work items (an overflowing tile takes several items, combined
-exactly, so no point is ever dropped), and the features gathered once per candidate and tile rather
-than once per covered pixel. Work items run in blocks, and the blocks past the last item a cloud
-fills are skipped by a `lax.cond`; a hand-written VJP keeps each tile's output, its running
-transmittance and their adjoints in the loop carry, so nothing of size items x C is ever stored.
-Its cost hardly depends on K, so it is the CPU default for K > 32.
+``SplatOptions(selection="tiles")`` replaces 2-4 by a tiled pass in the manner of tile-based
+rasterisers: (point, tile) pairs sorted once by (tile, z-rank), each tile's z-ordered candidate list
+composited densely against the tile's pixels in fixed-size work items (an overflowing tile takes
+several items, combined exactly, so no point is ever dropped), and the features gathered once per
+candidate and tile rather than once per covered pixel. Work items run in blocks, and the blocks past
+the last item a cloud fills are skipped by a `lax.cond`; a hand-written VJP keeps each tile's output,
+its running transmittance and their adjoints in the loop carry, so nothing of size items x C is ever
+stored. Its cost hardly depends on K, so it is the CPU default for K > 32.
 
 This module holds the op, its checks, the influence kernel with its ``jax.custom_vjp`` and the
 differentiable composite; the selections live in the private `nvs_jax.render._splat_select` (scan,
@@ -51,6 +51,7 @@ the exhaustive K within a stated tolerance.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import Iterable, NamedTuple, Sequence
@@ -65,6 +66,7 @@ from nvs_jax.render._splat_tiles import composite_tiles
 
 __all__ = [
     "SplatResult",
+    "SplatOptions",
     "COMPOSITORS",
     "SYNSIN_CLAMP",
     "splat_points",
@@ -101,6 +103,40 @@ class SplatResult(NamedTuple):
     features: jax.Array
     depth: jax.Array
     alpha: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SplatOptions:
+    """How `splat_points` computes its result: these fields change the speed, never the result.
+
+    selection: how the K nearest covering points of a pixel are found: ``"scan"`` (a running
+      per-pixel count over z-ordered chunks of points), ``"sort"`` (one sort of all fragment keys),
+      ``"peel"`` (K scatter-min rounds), ``"tiles"`` (selection and compositing tile by tile, no
+      [H W, K] slot table; the fastest for large K on CPU; not with ``transmittance_tol``) or
+      ``"auto"`` (peel for K <= 2; on CPU tiles for K > 32, else scan; sort elsewhere).
+    tile_size, tile_capacity: ``"tiles"`` only: tiles of tile_size^2 pixels, processed in work
+      items of tile_capacity candidate points (a tile with more gets several items: nothing is
+      dropped).
+    tile_block: ``"tiles"`` only: work items per block; blocks past the last item a cloud fills are
+      skipped (forward and backward).
+
+    Frozen and hashable: `splat_points` passes it to ``jit`` as a static argument. Bad values raise
+    ``ValueError`` naming the field.
+    """
+
+    selection: str = "auto"
+    tile_size: int = 4
+    tile_capacity: int = 32
+    tile_block: int = 512
+
+    def __post_init__(self):
+        if self.selection not in _SELECTIONS:
+            raise ValueError(f"SplatOptions.selection must be one of {_SELECTIONS}, got {self.selection!r}")
+        for name in ("tile_size", "tile_capacity", "tile_block"):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
+                raise ValueError(f"SplatOptions.{name} must be a positive integer, got {x!r}")
+            object.__setattr__(self, name, int(x))  # stored as a Python int (a NumPy one is accepted)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -150,7 +186,7 @@ _influence.defvjp(_influence_fwd, _influence_bwd)
 
 
 def _check_inputs(points, features, intrinsics, image_size, radius, points_per_pixel, gamma, falloff,
-                  compositor, near, transmittance_tol, selection, tile_size, tile_capacity, tile_block):
+                  compositor, near, transmittance_tol, options):
     p_shape, f_shape = np.shape(points), np.shape(features)
     if len(p_shape) != 2 or p_shape[1] != 3:
         raise ValueError(f"points must have shape [N, 3] (unbatched; vmap for a batch), got {p_shape}")
@@ -185,15 +221,14 @@ def _check_inputs(points, features, intrinsics, image_size, radius, points_per_p
         transmittance_tol = float(transmittance_tol)
         if not (0.0 <= transmittance_tol < 1.0):
             raise ValueError(f"transmittance_tol must be in [0, 1), got {transmittance_tol}")
-    if selection not in _SELECTIONS:
-        raise ValueError(f"selection must be one of {_SELECTIONS}, got {selection!r}")
-    for name, x in (("tile_size", tile_size), ("tile_capacity", tile_capacity), ("tile_block", tile_block)):
-        if isinstance(x, bool) or int(x) != x or x < 1:
-            raise ValueError(f"{name} must be a positive integer, got {x!r}")
-    if selection == "tiles" and transmittance_tol is not None:
-        raise ValueError("transmittance_tol needs the per-pixel slot table: use it with selection "
+    if options is None:
+        options = SplatOptions()
+    if not isinstance(options, SplatOptions):
+        raise ValueError(f"options must be a SplatOptions (or None for the defaults), got {type(options).__name__}")
+    if options.selection == "tiles" and transmittance_tol is not None:
+        raise ValueError("transmittance_tol needs the per-pixel slot table: use it with SplatOptions.selection "
                          "'scan', 'sort' or 'peel', not 'tiles'")
-    return (h, w), radius, int(points_per_pixel), gamma, falloff, near, transmittance_tol
+    return (h, w), radius, int(points_per_pixel), gamma, falloff, near, transmittance_tol, options
 
 
 # --------------------------------------------------------------------------------------------------
@@ -203,8 +238,8 @@ def _check_inputs(points, features, intrinsics, image_size, radius, points_per_p
 def splat_points(points, features, intrinsics, *, image_size: Sequence[int], radius: float = 4.0,
                  points_per_pixel: int = 8, gamma: float = 1.0, falloff: float | None = None,
                  compositor: str = "alpha", near: float = 1e-2, synsin_clamp: bool = False,
-                 transmittance_tol: float | None = None, selection: str = "auto", tile_size: int = 4,
-                 tile_capacity: int = 32, tile_block: int = 512) -> SplatResult:
+                 transmittance_tol: float | None = None,
+                 options: SplatOptions | None = SplatOptions()) -> SplatResult:
     """Render a camera-frame point cloud of features (SynSin Eq. 1-2). Unbatched: vmap for a batch.
 
     Args:
@@ -223,16 +258,8 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
         no clamp.
       transmittance_tol: alpha compositing only: a point whose transmittance prod_{l<k} (1 - w_l)
         is below this value contributes nothing (and neither do the points behind it).
-      selection: how the K nearest are found: ``"scan"``, ``"sort"``, ``"peel"`` (K scatter-min
-        rounds), ``"tiles"`` (selection and compositing tile by tile, no [H W, K] slot table; the
-        fastest for large K on CPU; not with ``transmittance_tol``) or ``"auto"`` (peel for K <= 2;
-        on CPU tiles for K > 32, else scan; sort elsewhere). The result does not depend
-        on it.
-      tile_size, tile_capacity: ``"tiles"`` only: tiles of tile_size^2 pixels, processed in work
-        items of tile_capacity candidate points (a tile with more gets several items: nothing is
-        dropped). They change the speed, never the result.
-      tile_block: ``"tiles"`` only: work items per block; blocks past the last item a cloud fills are
-        skipped (forward and backward). Speed only, never the result.
+      options: a `SplatOptions`, how the K nearest are found and tiled (``None``: the defaults).
+        They change the speed, never the result.
 
     Returns:
       SplatResult(features [H, W, C], depth [H, W], alpha [H, W]); uncovered pixels are all zero.
@@ -242,23 +269,23 @@ def splat_points(points, features, intrinsics, *, image_size: Sequence[int], rad
     their order carry no gradient. Options are static under ``jit``; shapes are checked eagerly and
     bad ones raise ``ValueError`` naming the argument.
     """
-    image_size, radius, k, gamma, falloff, near, tol = _check_inputs(
+    image_size, radius, k, gamma, falloff, near, tol, options = _check_inputs(
         points, features, intrinsics, image_size, radius, points_per_pixel, gamma, falloff, compositor,
-        near, transmittance_tol, selection, tile_size, tile_capacity, tile_block)
+        near, transmittance_tol, options)
     return _splat(points, features, intrinsics, image_size=image_size, radius=radius, points_per_pixel=k,
                   gamma=gamma, falloff=falloff, compositor=compositor, near=near,
-                  synsin_clamp=bool(synsin_clamp), transmittance_tol=tol, selection=selection,
-                  tile_size=int(tile_size), tile_capacity=int(tile_capacity), tile_block=int(tile_block))
+                  synsin_clamp=bool(synsin_clamp), transmittance_tol=tol, options=options)
 
 
 _STATIC = ("image_size", "radius", "points_per_pixel", "gamma", "falloff", "compositor", "near",
-           "synsin_clamp", "transmittance_tol", "selection", "tile_size", "tile_capacity", "tile_block")
+           "synsin_clamp", "transmittance_tol", "options")
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel, gamma, falloff,
-           compositor, near, synsin_clamp, transmittance_tol, selection, tile_size, tile_capacity, tile_block):
+           compositor, near, synsin_clamp, transmittance_tol, options):
     h, w = image_size
+    selection = options.selection
     n, c = features.shape
     geo_dtype = jnp.promote_types(points.dtype, jnp.float32)
     if n == 0:
@@ -299,8 +326,8 @@ def _splat(points, features, intrinsics, *, image_size, radius, points_per_pixel
     if selection == "tiles":  # selection and compositing at once, with no slot table
         out_f, out_z, coverage = composite_tiles(
             u_s, v_s, valid_s, order, pts_pad, feat_pad, kmat, image_size=image_size, k=k, radius=radius,
-            falloff=falloff, gamma=gamma, compositor=compositor, clamp=synsin_clamp, tile=tile_size,
-            capacity=tile_capacity, block=tile_block, weights=_weights, norm_eps=_NORM_EPS)
+            falloff=falloff, gamma=gamma, compositor=compositor, clamp=synsin_clamp, tile=options.tile_size,
+            capacity=options.tile_capacity, block=options.tile_block, weights=_weights, norm_eps=_NORM_EPS)
         return SplatResult(out_f.astype(features.dtype), out_z, coverage)
 
     # 2. Fragments: sorted point s x window pixel.
