@@ -50,8 +50,9 @@ view), cx = cy = 32; grid R = 32, voxel Δ = 1.1 · 0.5 / 32, i.e. the cube's si
 width W / fx = 0.5 of the view at the camera's distance 1 (``grid_side_for_intrinsics``): 0.55;
 D = ceil(√3 R) = 56 planes at z = near + k Δ, near = √3 / 4 = 0.433, far = near + 55 Δ = 1.378.
 Here the planes are ``linspace(near, far, D)`` (`sample_frustum`), the same planes for those values;
-the "cpu" and "smoke" presets use the project's category data (40° field of view at distance 1):
-side 1.1 · 2 tan 20° = 0.80, and [near, far] = the grid's bounding sphere, 1 ∓ (√3/2) side.
+these are `VoxelSynthesis`' defaults. The model (`nvs_jax.rgbdgan.RGBDGANConfig.voxel_synthesis`)
+renders the project's category data (40° field of view at distance 1) at every preset: side
+1.1 · 2 tan 20° = 0.80, and [near, far] = the grid's bounding sphere, 1 ∓ (√3/2) side.
 
 Official bugs and quirks not reproduced (each fix is deliberate):
 
@@ -81,7 +82,6 @@ convolutions go through `nvs_jax.nets.conv3d` (depth-sliced 2D convolutions on C
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Sequence
 
@@ -97,8 +97,6 @@ from nvs_jax.render import voxels
 __all__ = [
     "OCCLUSION_MODES",
     "HOLOGAN_DEPTHS",
-    "VoxelGeneratorConfig",
-    "voxel_generator_config",
     "grid_side_for_intrinsics",
     "bounding_range",
     "plane_depths",
@@ -370,7 +368,9 @@ class VoxelSynthesis(nn.Module):
     ``occlusion`` (one of ``OCCLUSION_MODES``), ``image_size`` (square, divisible by 4),
     ``grid_side`` (the cube centred at the origin), ``near`` / ``far`` (the frustum's plane range),
     ``occlusion_width`` (4), ``opacity_threshold`` (4), ``hologan_width`` (32), ``hologan_depth``,
-    ``use_noise``. Defaults: the paper preset (`voxel_generator_config`).
+    ``use_noise``. Defaults: the official 64² generator and geometry (see the module docstring); the
+    model sets its preset's sizes and the grid of its field of view
+    (`nvs_jax.rgbdgan.RGBDGANConfig.voxel_synthesis`).
 
     Parameters: ``volume`` (`VolumeGenerator`), ``occlusion`` (the occlusion net of the mode) and
     ``renderer`` (`StyleRenderer`); all trained by the generator's optimiser.
@@ -477,70 +477,3 @@ class VoxelSynthesis(nn.Module):
         if return_aux:
             return rgb, depth, aux
         return rgb, depth
-
-
-# --------------------------------------------------------------------------------------------------
-# Presets
-
-
-@dataclasses.dataclass(frozen=True)
-class VoxelGeneratorConfig:
-    """A preset of the DeepVoxels-based generator: `VoxelSynthesis`'s fields plus the mapping network's
-    size (``style_dim`` = W = z's size, ``mapping_layers``) that the wiring builds around it."""
-
-    image_size: int
-    volume_widths: tuple
-    feature_channels: int
-    num_depth: int
-    render_widths: tuple
-    grid_side: float
-    near: float
-    far: float
-    occlusion: str = "opacity"
-    hologan_width: int = 32
-    hologan_depth: str = "official"
-    style_dim: int = 256
-    mapping_layers: int = 8
-
-    def synthesis(self) -> VoxelSynthesis:
-        return VoxelSynthesis(volume_widths=self.volume_widths, feature_channels=self.feature_channels,
-                              num_depth=self.num_depth, render_widths=self.render_widths, occlusion=self.occlusion,
-                              image_size=self.image_size, grid_side=self.grid_side, near=self.near, far=self.far,
-                              hologan_width=self.hologan_width, hologan_depth=self.hologan_depth)
-
-
-def _data_geometry():
-    side = 1.1 * 2.0 * math.tan(math.radians(20.0))  # the category data's 40° field of view at distance 1
-    near, far = bounding_range(side)
-    return dict(grid_side=side, near=near, far=far)
-
-
-_PRESETS = {
-    # Official: ch = 256 -> volume (ch/4, ch/4, ch/8, ch/8) at 4³..32³, 32 features, D = ceil(√3·32) = 56,
-    # renderer hidden 256 -> (512, 1024, 1024, 512, 256), 64² images, the official camera geometry.
-    "paper": dict(image_size=64, volume_widths=(64, 64, 32, 32), feature_channels=32, num_depth=56,
-                  render_widths=(512, 1024, 1024, 512, 256), grid_side=0.55, near=math.sqrt(3.0) / 4.0,
-                  far=math.sqrt(3.0) / 4.0 + 55 * 0.55 / 32, style_dim=256, mapping_layers=8),
-    # CPU: 32², a 16³ × 16 volume, D = ceil(√3·16) = 28, a narrow renderer.
-    "cpu": dict(image_size=32, volume_widths=(32, 32, 16), feature_channels=16, num_depth=28,
-                render_widths=(64, 128, 128, 64, 32), hologan_width=16, style_dim=64, mapping_layers=4,
-                **_data_geometry()),
-    # Smoke: 16², an 8³ × 8 volume, D = ceil(√3·8) = 14, widths 8.
-    "smoke": dict(image_size=16, volume_widths=(8, 8), feature_channels=8, num_depth=14,
-                  render_widths=(8, 8, 8, 8, 8), hologan_width=8, style_dim=8, mapping_layers=2,
-                  **_data_geometry()),
-}
-
-
-def voxel_generator_config(preset: str = "paper", **overrides) -> VoxelGeneratorConfig:
-    """The `VoxelGeneratorConfig` of ``preset`` ("smoke", "cpu" or "paper") with ``overrides``.
-
-    The paper preset's geometry is the official one (for fx = 2 W); with other intrinsics pass
-    ``grid_side=grid_side_for_intrinsics(K, (S, S))`` and ``near, far = bounding_range(side)``.
-    """
-    if preset not in _PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(_PRESETS)}")
-    cfg = VoxelGeneratorConfig(**{**_PRESETS[preset], **overrides})
-    if cfg.occlusion not in OCCLUSION_MODES:
-        raise ValueError(f"occlusion must be one of {OCCLUSION_MODES}, got {cfg.occlusion!r}")
-    return cfg
