@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Set everything up, then run the main job, all under out/ (or the directory given as $1):
 #   1. render the three synthetic dataset families at 64x64 and write a contact sheet for each;
-#   2. short runs of SynSin and its Im2Im baseline (appearance flow, SynSin's losses; room), DeepVoxels
-#      (object) and RGBD-GAN (category), each scored on its held-out split, one report table with image
-#      grids (nvs-jax report), a DeepVoxels spiral and an RGBD-GAN turntable GIF.
+#   2. short runs of DeepVoxels (object) and RGBD-GAN (category) through the command line, each scored on
+#      its held-out split, a DeepVoxels spiral and an RGBD-GAN turntable GIF;
+#   3. the cross-model benchmark at a small size: SynSin, DeepVoxels and RGBD-GAN and the reference rows
+#      on the same two unseen cars, one table and one sample grid (experiments/compare/).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 bash setup.sh
@@ -25,12 +26,13 @@ run() {  # model, data family
   $NVS train "$1" --data "$OUT/data/$2" --workdir "$OUT/runs/$1" --preset cpu steps="$STEPS" tensorboard=false
   $NVS evaluate "$1" --workdir "$OUT/runs/$1" --data "$OUT/data/$2" --split test
 }
-run synsin room
-run im2im room
 run deepvoxels object
 run rgbdgan_pggan category
 $NVS render deepvoxels --workdir "$OUT/runs/deepvoxels" --path spiral --frames 24 --out "$OUT/deepvoxels_spiral.gif"
 $NVS render rgbdgan_pggan --workdir "$OUT/runs/rgbdgan_pggan" --path orbit --frames 24 --out "$OUT/rgbdgan_turntable.gif"
-$NVS report "$OUT"/runs/{synsin,im2im,deepvoxels,rgbdgan_pggan}/eval_test --out "$OUT/report.md"
-cat "$OUT/report.md"
-echo "main job done: datasets in $OUT/data, contact sheets $OUT/contact_sheet_*.png, report $OUT/report.md, GIFs $OUT/*.gif"
+
+# The benchmark: every model and reference on the same unseen cars (one seed, a few minutes; the full
+# run and its findings are in experiments/compare/README.md).
+NVS_COMPARE_ROOT="$OUT/compare" NVS_DEMO_STEPS="$STEPS" .venv/bin/python experiments/compare/demo.py run --lanes 2
+echo "main job done: datasets in $OUT/data, contact sheets $OUT/contact_sheet_*.png, GIFs $OUT/*.gif,"
+echo "benchmark table $OUT/compare/results/results.md, sample grid $OUT/compare/results/grid.png"

@@ -53,6 +53,10 @@ class Row:
     metric; ``prepare``: the training data this row sees (``(train Dataset) -> Dataset``: a view subset,
     pose noise); ``train``: a training procedure other than one `nvs_jax.train.fit`
     (``(spec, train_ds, workdir, train_cfg, model_cfg, val_ds) -> (FitResult, train_ds, extra meta)``);
+    ``score``: how the trained row is measured instead of the trainer's evaluator on the experiment's
+    split (``(workdir, task, split, train_ds, seed) -> Measured``, its ``meta["step"]`` the step scored:
+    a task the model reaches through more than its ``predict``, as a GAN through inversion);
+    ``steps``: the row's own step budget (default: the experiment's; ``--steps`` does not change it);
     ``main``: part of the main comparison."""
 
     name: str
@@ -63,6 +67,8 @@ class Row:
     paper: Mapping[str, float] = dataclasses.field(default_factory=dict)
     prepare: Callable | None = None
     train: Callable | None = None
+    score: Callable | None = None
+    steps: int | None = None
     main: bool = False
 
 
@@ -154,7 +160,9 @@ class Experiment:
     of the examples' indices (pooled indices: task j's example i is ``j·POOL + i``) -> labels for
     `nvs_jax.results.compare`; ``pool``: one table over every task as well as one per task;
     ``measure(scored, task, train_ds) -> Measured`` instead of the evaluator's per-example values;
-    ``curve``: the logged keys drawn in ``curves.png``; ``out`` and ``workdirs``: default folders."""
+    ``curve``: the logged keys drawn in ``curves.png``; ``figures(experiment, records, out)``: the
+    experiment's own figures and tables, drawn by `report` after the shared ones (from the records
+    alone); ``out`` and ``workdirs``: default folders."""
 
     name: str
     title: str
@@ -176,6 +184,7 @@ class Experiment:
     workdirs: str = "out/runs"
     samples: int = 4
     step_digits: int = 3
+    figures: Callable | None = None
 
     def __post_init__(self):
         names = [r.name for r in self.rows] + [r.name for r in self.references]
@@ -272,15 +281,20 @@ def train_row(experiment: Experiment, task: Task, row: Row, seed: int, *, out, w
         fitted = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset=row.preset,
                            data_path=task.path)
     train_time = time.perf_counter() - t0
-    data = task.dataset(experiment.split, train_cfg.image_size) if task.load is not None else task.path
-    scored = train.score_run(workdir, data, experiment.split, model=row.model, checkpoint="latest",
-                             keep_predictions=experiment.samples if seed == experiment.seeds[0] else 0,
-                             mesh=train.make_mesh(train_cfg.num_devices), sources=train_ds)
-    m = experiment.measure(scored, task, train_ds) if experiment.measure is not None else _evaluated(scored)
+    if row.score is not None:
+        m = row.score(workdir, task, experiment.split, train_ds, seed)
+        step = int(m.meta.pop("step", steps))
+    else:
+        data = task.dataset(experiment.split, train_cfg.image_size) if task.load is not None else task.path
+        scored = train.score_run(workdir, data, experiment.split, model=row.model, checkpoint="latest",
+                                 keep_predictions=experiment.samples if seed == experiment.seeds[0] else 0,
+                                 mesh=train.make_mesh(train_cfg.num_devices), sources=train_ds)
+        m = experiment.measure(scored, task, train_ds) if experiment.measure is not None else _evaluated(scored)
+        step = scored.step
     rec = record_dir(out, task, row.name, seed)
     written = results.write_record(
         rec, model=row.name, per_example=m.per_example, directions=m.directions, summary=m.summary,
-        pairs=m.pairs, unsummarised=m.unsummarised, preset=row.preset, step=scored.step, split=experiment.split,
+        pairs=m.pairs, unsummarised=m.unsummarised, preset=row.preset, step=step, split=experiment.split,
         seed=seed, task=task.name, data=str(Path(task.path).absolute()) if task.path else task.name,
         registry_model=row.model, overrides=dict(row.overrides), training_views=len(train_ds.images),
         train_time_s=train_time, steps_per_second=float(fitted.steps_per_second),
@@ -289,12 +303,16 @@ def train_row(experiment: Experiment, task: Task, row: Row, seed: int, *, out, w
     if curve is not None:
         _write(rec / "curve.csv", curve)
     if m.samples and seed == experiment.seeds[0]:
-        import io
-
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **{k: (np.clip(v, 0, 1) * 255).round().astype(np.uint8) for k, v in m.samples.items()})
-        _write(rec / "samples.npz", buf.getvalue())
+        _write_samples(rec, m.samples)
     return written
+
+
+def _write_samples(rec: Path, samples: Mapping[str, np.ndarray]) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **{k: (np.clip(v, 0, 1) * 255).round().astype(np.uint8) for k, v in samples.items()})
+    _write(rec / "samples.npz", buf.getvalue())
 
 
 def write_references(experiment: Experiment, out) -> None:
@@ -309,6 +327,8 @@ def write_references(experiment: Experiment, out) -> None:
                                  summary=m.summary, pairs=m.pairs, unsummarised=m.unsummarised, preset="none",
                                  step=0, split=experiment.split, seed=0, task=task.name,
                                  data=str(Path(task.path).absolute()) if task.path else task.name, **m.meta)
+            if m.samples:
+                _write_samples(rec, m.samples)
 
 
 def _recorded(rec: Path, split: str, steps: int | None) -> bool:
@@ -374,7 +394,8 @@ def run(experiment: Experiment, *, out=None, workdirs=None, rows: Sequence[str] 
             continue
         rec = record_dir(out, task, row.name, seed)
         where = f"{task.folder + ' ' if task.folder else ''}{row.name} seed {seed}"
-        if _recorded(rec, experiment.split, steps):
+        row_steps = row.steps or steps
+        if _recorded(rec, experiment.split, row_steps):
             print(f"== {where}: recorded", flush=True)
             continue
         if (rec / "diverged.json").is_file():
@@ -384,7 +405,7 @@ def run(experiment: Experiment, *, out=None, workdirs=None, rows: Sequence[str] 
         work = workdirs / task.folder / row.name / f"seed{seed}"
         try:
             written.append(train_row(experiment, task, row, seed, out=out, workdir=work, progress=progress,
-                                     steps=steps))
+                                     steps=row_steps))
         except train.NonFiniteError as e:  # a result, recorded: the other rows go on
             _write(rec / "diverged.json", json.dumps({"row": row.name, "task": task.name, "seed": seed,
                                                       "error": str(e)}, indent=1))
@@ -400,14 +421,14 @@ def load_records(experiment: Experiment, out=None, steps: int | None = None) -> 
     ``steps`` only)."""
     out = Path(out or experiment.out)
     steps = experiment.steps if steps is None else steps
-    learned = {r.name for r in experiment.rows}
+    learned = {r.name: r.steps or steps for r in experiment.rows}
     found = {}
     for task in experiment.tasks:
         for name in experiment.labels:
             folder = out / "runs" / task.folder / name
             recs = []
             for d in sorted(folder.glob("seed*")) if folder.is_dir() else []:
-                if _recorded(d, experiment.split, steps if name in learned else None):
+                if _recorded(d, experiment.split, learned.get(name)):
                     r = results.read_record(d)
                     r["_dir"] = d
                     recs.append(r)
@@ -632,6 +653,8 @@ def report(experiment: Experiment, *, out=None, steps: int | None = None, figure
                                                        "split": experiment.split, "tables": tables}), indent=1) + "\n")
     if figures:
         write_figures(experiment, records, out)
+        if experiment.figures is not None:
+            experiment.figures(experiment, records, out)
     return {"tables": tables, "findings": found}
 
 

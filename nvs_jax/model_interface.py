@@ -189,6 +189,9 @@ class ModelSpec:
       name:        registry name (``nvs-jax train NAME``).
       family:      data family it trains on: ``"room"`` (pairs), ``"object"`` (posed views of one
                    scene) or ``"category"`` (single views of many instances).
+      other_families: further families whose data it reads as it reads its own (SynSin: a ``category``
+                   dataset generated with several views per instance holds pairs of one car, as a
+                   ``room`` dataset holds pairs of one room).
       config:      the frozen dataclass of its hyperparameters.
       presets:     ``{"smoke" | "cpu" | "paper" | ...: (train overrides dict, model config)}`` — the
                    dict holds `nvs_jax.train.TrainConfig` fields that differ from its defaults.
@@ -218,6 +221,7 @@ class ModelSpec:
     batch: Callable = default_batch
     evaluator: Callable = default_evaluator
     needs_pairs: bool = False
+    other_families: tuple[str, ...] = ()
     eval_sources: bool = False
     configure: Callable | None = None
     description: str = ""

@@ -601,7 +601,7 @@ def variant_config(variant: str, preset: str = "paper", **overrides) -> SynSinCo
 for _variant in VARIANTS:
     _name = "synsin" if _variant == "synsin" else f"synsin_{_variant}"
     register(ModelSpec(
-        name=_name, family="room", config=SynSinConfig,
+        name=_name, family="room", other_families=("category",), config=SynSinConfig,
         presets={p: (schedule("room", sched), variant_config(_variant, p)) for p, (_, sched) in PRESETS.items()},
         init=init, optimizers=optimizers, train_step=train_step, predict=predict, inputs=INPUTS,
         evaluator=evaluator, needs_pairs=True,

@@ -29,7 +29,7 @@ from nvs_jax.train.loop import (  # noqa: F401
     GUARD_LAG, DataFamilyError, Evaluation, FitResult, NonFiniteError, Scored, best_metric, check_data, check_finite_config,
     check_scene, check_unlocked, compiled_memory, lock_workdir,
     eval_batch, eval_batch_size, evaluate_dataset, fit, load_run, make_eval_step, make_init, make_predict,
-    make_train_step, model_optimizers, init_state, step_function, padded_batches, restore_state, score_run, strip_inputs, train_batch)
+    make_train_step, model_optimizers, init_state, step_function, padded_batches, predict_dataset, restore_state, score_run, strip_inputs, train_batch)
 from nvs_jax.train.sharding import (  # noqa: F401
     check_batch_size, make_mesh, maybe_initialize_distributed, put_batch, shardings)
 from nvs_jax.train.state import (  # noqa: F401
@@ -41,7 +41,7 @@ __all__ = [
     "create_state", "apply_gradients", "resolve_config", "apply_overrides", "parse_overrides", "config_to_dict",
     "config_from_dict", "config_keys", "schedule", "SCHEDULES", "check_data", "make_mesh", "put_batch",
     "make_train_step", "make_eval_step", "make_predict", "make_init", "Checkpoints", "fit", "FitResult", "load_run",
-    "restore_state", "score_run", "compiled_memory", "Scored", "evaluate_dataset", "Evaluation", "image_grid", "save_png",
+    "restore_state", "score_run", "predict_dataset", "compiled_memory", "Scored", "evaluate_dataset", "Evaluation", "image_grid", "save_png",
     "visual_rows", "maybe_initialize_distributed", "dtype_policy", "root_keys", "step_key", "strip_inputs",
     "train_batch", "eval_batch", "init_state", "step_function", "padded_batches", "model_optimizers", "best_metric", "KEY_IMPL",
 ]

@@ -71,7 +71,7 @@ def check_data(spec: models_lib.ModelSpec, ds: Dataset, where: str = "data", *, 
     """`DataFamilyError` unless ``ds`` is a dataset ``spec`` trains on (its family, pairs if it needs them);
     with ``batch_size``, `ConfigError` unless ``ds`` holds at least one batch (the training data)."""
     fam = ds.family
-    if fam != spec.family and fam != "external":
+    if fam != spec.family and fam not in spec.other_families and fam != "external":
         raise DataFamilyError(f"{where} holds a {fam!r} dataset; model {spec.name!r} needs a {spec.family!r} dataset "
                               f"(nvs-jax generate {spec.family} DIR)")
     if spec.needs_pairs and ds.pairs is None:
@@ -355,6 +355,39 @@ def evaluate_dataset(spec, model_cfg, state, ds: Dataset, batch_size: int, mesh,
     per = {"index": np.concatenate(index) if index else np.zeros(0, np.int64), **per}
     directions = {k: evaluator.directions[k] for k in summary if k in evaluator.directions}
     return Evaluation(dict(summary), per, kept_pred, kept_batch, directions)
+
+
+def predict_dataset(workdir, ds: Dataset, *, checkpoint: str | int = "latest", sources: Dataset | None = None,
+                    mesh=None) -> tuple[dict[str, np.ndarray], dict]:
+    """Every prediction of the run in ``workdir`` on the items of ``ds`` (at the run's image size), in
+    order, on the host: ``({"image": [N, H, W, 3], "depth": [N, H, W], ...}, info)`` with ``info``
+    ``{"step", "seconds_per_item"}`` — the median wall time of a batch after the first (which compiles),
+    divided by the batch size (the first batch's when there is only one). ``sources``: as in `score_run`."""
+    import time
+
+    spec, train_cfg, model_cfg, _ = load_run(workdir)
+    ds = _sized(ds, train_cfg.image_size)
+    check_data(spec, ds, "the data to predict")
+    check_scene(spec, workdir, ds, "the data to predict")
+    if spec.eval_sources:
+        if sources is None:
+            raise ConfigError(f"model {spec.name!r} takes its source views from the training split: pass sources=")
+        sources = _sized(sources, train_cfg.image_size)
+    mesh = make_mesh(0) if mesh is None else mesh
+    bs = eval_batch_size(train_cfg, mesh)
+    example = eval_batch(spec, model_cfg, ds, np.zeros(bs, np.int64), train_cfg.seed, sources)
+    state = restore_state(spec, train_cfg, model_cfg, workdir, example, mesh, checkpoint)
+    predict = make_predict(spec, model_cfg, mesh)
+    parts, times = [], []
+    for idx, count in padded_batches(len(ds), bs):
+        host = eval_batch(spec, model_cfg, ds, idx, train_cfg.seed, sources)
+        t0 = time.perf_counter()
+        pred = jax.block_until_ready(predict(state, put_batch(host, mesh)))
+        times.append((time.perf_counter() - t0) / bs)
+        parts.append({k: np.asarray(jax.device_get(v))[:count] for k, v in pred.items()})
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    per = float(np.median(times[1:] if len(times) > 1 else times))
+    return out, {"step": int(jax.device_get(state.step)), "seconds_per_item": per}
 
 
 def best_metric(spec, model_cfg, train_cfg: TrainConfig) -> tuple[str, str]:
