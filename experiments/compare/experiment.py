@@ -14,7 +14,8 @@ for every row — at 17.5°–180° from view 0.
 
 Rows, each through its own paper's recipe at the cpu preset, 32² (RGBD-GAN's resolution):
 
-* SynSin, trained on pairs of the training cars (3,000 steps), predicts each target from the source;
+* SynSin, trained on pairs of the training cars (3,000 steps), predicts each target from the source
+  (and, as a diagnostic, the same network given the source's ground-truth depth);
 * DeepVoxels, fitted per car on its 1 or 3 source views (`DV_STEPS` steps per car), renders the targets;
 * RGBD-GAN (StyleGAN-like), trained on single images of the training cars (3,000 steps), reaches the
   task by inversion — beyond its paper: its latent z is fitted so that G(z, source camera) matches the
@@ -241,6 +242,8 @@ def gan_train(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clean_ds):
 
 ROWS = (
     ex.Row("synsin", "synsin", "SynSin (trained on car pairs)", overrides=SYNSIN, score=synsin_score, main=True),
+    ex.Row("synsin_gt_depth", "synsin_gt_depth", "SynSin w/ GT depth (diagnostic)", overrides=SYNSIN,
+           score=synsin_score),
     ex.Row("deepvoxels_src1", "deepvoxels", "DeepVoxels (fitted per car, 1 source)", overrides=DEEPVOXELS,
            train=deepvoxels_train(1), score=deepvoxels_score(1), steps=DV_STEPS, main=True),
     ex.Row("deepvoxels_src3", "deepvoxels", "DeepVoxels (fitted per car, 3 sources)", overrides=DEEPVOXELS,
@@ -279,7 +282,10 @@ CLAIMS = tuple(
        claim("DeepVoxels' RGBD is as consistent as the ground truth's", "deepvoxels_src1", "ref_gt_rgbd",
              ("consistency",)),
        claim("RGBD-GAN's RGBD is as consistent as the ground truth's", "rgbdgan", "ref_gt_rgbd", ("consistency",)),
-       claim("SynSin's depth beats DeepVoxels'", "synsin", "deepvoxels_src1", ("abs_rel", "abs_rel_med"))])
+       claim("SynSin's depth beats DeepVoxels'", "synsin", "deepvoxels_src1", ("abs_rel", "abs_rel_med")),
+       claim("GT depth helps SynSin (its depth is the bottleneck)", "synsin_gt_depth", "synsin", IMAGE + BINNED),
+       claim("SynSin w/ GT depth beats the GT-depth splat", "synsin_gt_depth", "ref_gt_depth_splat_fill",
+             IMAGE + BINNED)])
 
 TASK = ex.Task("cars (32², 12 unseen cars × 21 targets)", path=DATA,
                generate=dict(family="category", size=32, scenes=200, views=2, pair_azimuth=45, orbit=12, seed=0))
@@ -391,7 +397,8 @@ def sized(root, *, scenes: int, orbit: int, steps: int, dv_steps: int, smoke: bo
     root = Path(root)
     over = {r.name: dict(r.overrides) for r in ROWS}
     if smoke:
-        over = {"synsin": {**SYNSIN, "image_size": 16, "depth_features": "4,8,8"},
+        small = {**SYNSIN, "image_size": 16, "depth_features": "4,8,8"}
+        over = {"synsin": small, "synsin_gt_depth": small,
                 "deepvoxels_src1": {**DEEPVOXELS, "image_size": 16, "feature_size": 8},
                 "deepvoxels_src3": {**DEEPVOXELS, "image_size": 16, "feature_size": 8}, "rgbdgan": {"image_size": 16}}
     rows = tuple(dataclasses.replace(r, preset="smoke" if smoke else r.preset, overrides=over[r.name],
