@@ -1,11 +1,16 @@
 """`nvs_jax.profiling`: XLA's counted flops and bytes of a matmul against the closed form, the roofline on
-hand-computed numbers (both bounds), the timer and the peak at tiny sizes."""
+hand-computed numbers (both bounds), the timer and the peak at tiny sizes, and the roofline script of
+the cross-model benchmark run end to end at its smoke size."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +18,9 @@ import numpy as np
 import pytest
 
 from nvs_jax import profiling
+
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def _normal(i, shape):
     return jnp.asarray(np.random.default_rng(i).standard_normal(shape), jnp.float32)
@@ -143,3 +151,29 @@ def test_machine_peak_at_tiny_sizes():
     assert p["cpu_devices"] == len(jax.devices("cpu"))
     with pytest.raises(ValueError, match="copy_mib"):
         profiling.machine_peak(copy_mib=0)
+
+
+# --------------------------------------------------------------------------------------------------
+# the benchmark script
+
+
+@pytest.mark.slow
+def test_machine_script_smoke(tmp_path):
+    # ~70 s of one core, nearly all of it XLA compiling three models' init, train step and predict
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "machine"
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments/compare/machine.py"), "--smoke", "--out", str(out)],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rec = json.loads((out / "machine.json").read_text())
+    assert (out / "machine.png").stat().st_size > 0
+    assert rec["cores"] == sorted(os.sched_getaffinity(0))
+    assert rec["peak"]["flops_per_s"] > 0 and rec["peak"]["bytes_per_s"] > 0
+    rows = {(r["model"], r["kind"]): r for r in rec["rows"]}
+    assert set(rows) == {(m, k) for m in ("synsin", "deepvoxels", "rgbdgan_stylegan")
+                         for k in ("train_step", "render_view")}
+    for r in rows.values():
+        assert r["cost"]["flops"] > 0 and r["cost"]["bytes_accessed"] > 0
+        assert r["time"]["median_s"] > 0 and r["roofline"]["bound"] in ("compute", "memory")
+    for m in ("synsin", "deepvoxels", "rgbdgan_stylegan"):  # a train step does more than rendering one view
+        assert rows[(m, "train_step")]["cost"]["flops"] > rows[(m, "render_view")]["cost"]["flops"]
