@@ -21,7 +21,8 @@ Rows, each through its own paper's recipe at the cpu preset, 32² (RGBD-GAN's re
   task by inversion — beyond its paper: its latent z is fitted so that G(z, source camera) matches the
   source (`nvs_jax.rgbdgan_inversion`, 4 Adam starts × 200 steps), then G(z*, target camera) renders
   each target;
-* references: copy the source; the nearest of 3 sources; the source's mean colour; the source's RGB
+* references: copy the source (its RGBD); the nearest of 3 sources; the source's mean colour with a flat
+  depth at the orbit's centre; the source's RGB
   splatted into the target with its ground-truth depth (`nvs_jax.render.splat`) and the source's
   background colour as fill; and, for the consistency column only, the targets' ground-truth RGBD.
 
@@ -103,11 +104,14 @@ def reference(kind: str, sources: int = 1):
             keep = {k: m.per_example[k] for k in ("index", "consistency", "offset")}
             return ex.Measured(keep, {"consistency": "min"}, pairs=t.pairs.pairs, meta={"reference": True},
                                unsummarised=("offset",))
-        depth = None
         if kind == "gt_depth_splat_fill":
             image, depth = splat_with_depth(b, SPLAT_RADIUS)
         else:
             image = np.asarray(view_references.synsin_reference(b, kind, 0.0))
+            # copying the source copies its RGBD; the mean colour comes with a flat depth at the orbit's
+            # centre (the camera distance): the depth a model that knows nothing of the shape renders
+            depth = (np.asarray(b["src_depth"]) if kind == "copy_input" else
+                     np.full(b["tgt_depth"].shape, float(t.pairs.meta.get("camera_distance", 1.0)), np.float32))
         sec = (time.perf_counter() - t0) / len(t.pairs)
         return measured(t, image, depth, meta={"reference": True, "seconds_per_view": sec})
 
@@ -252,9 +256,9 @@ ROWS = (
            score=gan_score, main=True),
 )
 REFERENCES = (
-    ex.Reference("ref_copy_source", "copy the source", reference("copy_input")),
+    ex.Reference("ref_copy_source", "copy the source (RGBD)", reference("copy_input")),
     ex.Reference("ref_nearest_of_3", "the nearest of 3 sources", reference("copy_input", 3)),
-    ex.Reference("ref_mean_colour", "the source's mean colour", reference("mean_colour")),
+    ex.Reference("ref_mean_colour", "the source's mean colour, flat depth", reference("mean_colour")),
     ex.Reference("ref_gt_depth_splat_fill", "GT-depth splat of the source + background fill",
                  reference("gt_depth_splat_fill")),
     ex.Reference("ref_gt_rgbd", "the targets' ground-truth RGBD (consistency only)", reference("gt_rgbd")),
@@ -265,25 +269,24 @@ def claim(text, a, b, metrics=IMAGE):
     return ex.Claim(text, a, b, metrics)
 
 
-SMALL, MEDIUM, LARGE = ("psnr_obj_b15", "psnr_obj_b30"), ("psnr_obj_b60", "psnr_obj_b90"), \
-    ("psnr_obj_b135", "psnr_obj_b180")
 LEARNED = ("synsin", "deepvoxels_src1", "rgbdgan")
+SHORT = {"synsin": "SynSin", "deepvoxels_src1": "DeepVoxels (1 source)", "deepvoxels_src3": "DeepVoxels (3 sources)",
+         "rgbdgan": "RGBD-GAN + inversion"}
+RGBD = ("abs_rel", "abs_rel_med", "consistency")
 CLAIMS = tuple(
-    [claim(f"{a} beats copying the source", a, "ref_copy_source", IMAGE + BINNED) for a in LEARNED + ("deepvoxels_src3",)]
-    + [claim(f"{a} beats the GT-depth splat", a, "ref_gt_depth_splat_fill", IMAGE + BINNED) for a in LEARNED]
-    + [claim("SynSin beats DeepVoxels (1 source)", "synsin", "deepvoxels_src1", IMAGE + BINNED + ("abs_rel",)),
-       claim("SynSin beats RGBD-GAN + inversion", "synsin", "rgbdgan", IMAGE + BINNED + ("abs_rel_med",)),
-       claim("DeepVoxels (1 source) beats RGBD-GAN + inversion", "deepvoxels_src1", "rgbdgan",
-             IMAGE + BINNED + ("abs_rel_med",)),
-       claim("two more sources help DeepVoxels", "deepvoxels_src3", "deepvoxels_src1", IMAGE + BINNED + ("abs_rel",)),
+    [claim(f"{SHORT[a]} beats copying the source", a, "ref_copy_source", IMAGE + BINNED)
+     for a in LEARNED + ("deepvoxels_src3",)]
+    + [claim(f"{SHORT[a]} beats the GT-depth splat", a, "ref_gt_depth_splat_fill", IMAGE + BINNED) for a in LEARNED]
+    + [claim(f"{SHORT[a]} beats {SHORT[b]}", a, b, IMAGE + BINNED + RGBD)
+       for a, b in (("synsin", "deepvoxels_src1"), ("synsin", "rgbdgan"), ("deepvoxels_src1", "rgbdgan"))]
+    + [claim("two more sources help DeepVoxels", "deepvoxels_src3", "deepvoxels_src1", IMAGE + BINNED + RGBD),
        claim("DeepVoxels (3 sources) beats the nearest of its sources", "deepvoxels_src3", "ref_nearest_of_3",
-             IMAGE + BINNED),
-       claim("SynSin's RGBD is as consistent as the ground truth's", "synsin", "ref_gt_rgbd", ("consistency",)),
-       claim("DeepVoxels' RGBD is as consistent as the ground truth's", "deepvoxels_src1", "ref_gt_rgbd",
-             ("consistency",)),
-       claim("RGBD-GAN's RGBD is as consistent as the ground truth's", "rgbdgan", "ref_gt_rgbd", ("consistency",)),
-       claim("SynSin's depth beats DeepVoxels'", "synsin", "deepvoxels_src1", ("abs_rel", "abs_rel_med")),
-       claim("GT depth helps SynSin (its depth is the bottleneck)", "synsin_gt_depth", "synsin", IMAGE + BINNED),
+             IMAGE + BINNED)]
+    + [claim(f"the ground truth's RGBD is more self-consistent than {SHORT[a]}'s", "ref_gt_rgbd", a,
+             ("consistency",)) for a in LEARNED]
+    + [claim(f"{SHORT[a]}'s depth beats a flat depth", a, "ref_mean_colour", ("abs_rel", "abs_rel_med"))
+       for a in LEARNED]
+    + [claim("GT depth helps SynSin (its depth is the bottleneck)", "synsin_gt_depth", "synsin", IMAGE + BINNED),
        claim("SynSin w/ GT depth beats the GT-depth splat", "synsin_gt_depth", "ref_gt_depth_splat_fill",
              IMAGE + BINNED)])
 
@@ -372,6 +375,43 @@ def figures(experiment, records, out):
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("PSNR over the car's pixels (dB)")
     save_figure(fig, Path(out) / "cost_error.png")
+    _samples_figure(experiment, records, Path(out))
+
+
+def _samples_figure(experiment, records, out: Path) -> None:
+    """``samples.png``: car 0's targets at `SAMPLE_VIEWS` (30°, 60°, 90°, 180° from the source), the
+    source, the truth and every row's prediction (first seed), labelled and enlarged."""
+    import matplotlib.pyplot as plt
+
+    from nvs_jax.visual import save_figure
+
+    rows = {}
+    for name in experiment.labels:
+        recs = records.get((experiment.tasks[0].name, name), [])
+        f = recs[0]["_dir"] / "samples.npz" if recs else None
+        if f is None or not f.is_file():
+            continue
+        with np.load(f) as z:
+            for k, label in (("input", "source"), ("target", "target")):
+                if k in z and label not in rows:
+                    rows[label] = z[k]
+            if "prediction" in z:
+                rows[experiment.labels[name]] = z["prediction"]
+    if len(rows) < 3:
+        return
+    n = len(SAMPLE_VIEWS)
+    fig, axes = plt.subplots(len(rows), n, figsize=(1.3 * n + 2.6, 1.3 * len(rows)), squeeze=False)
+    for r, (label, images) in enumerate(rows.items()):
+        for c in range(n):
+            ax = axes[r][c]
+            ax.imshow(images[c], interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"{30 * SAMPLE_VIEWS[c]}°", fontsize=8)
+        axes[r][0].set_ylabel(label, rotation=0, ha="right", va="center", fontsize=7)
+    fig.suptitle("car 0: the source, the targets and each row's prediction (seed 0)", fontsize=9)
+    save_figure(fig, out / "samples.png")
 
 
 EXPERIMENT = ex.Experiment(
