@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PAPERS = ("synsin", "deepvoxels", "rgbdgan")
+PAPERS = ("synsin", "deepvoxels", "rgbdgan", "compare")
 NUM = r"[+\-−]\d[\d.]*(?:e[+\-]?\d+)?"
 QUOTE = re.compile(rf"({NUM}) \[({NUM}), ({NUM})\]")
 
