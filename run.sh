@@ -33,6 +33,6 @@ $NVS render rgbdgan_pggan --workdir "$OUT/runs/rgbdgan_pggan" --path orbit --fra
 
 # The benchmark: every model and reference on the same unseen cars (one seed, a few minutes; the full
 # run and its findings are in experiments/compare/README.md).
-NVS_COMPARE_ROOT="$OUT/compare" NVS_DEMO_STEPS="$STEPS" .venv/bin/python experiments/compare/demo.py run --lanes 2
+NVS_COMPARE_ROOT="$OUT/compare" NVS_DEMO_STEPS="$STEPS" .venv/bin/python experiments/compare/demo.py run --main --lanes 2
 echo "main job done: datasets in $OUT/data, contact sheets $OUT/contact_sheet_*.png, GIFs $OUT/*.gif,"
 echo "benchmark table $OUT/compare/results/results.md, sample grid $OUT/compare/results/grid.png"

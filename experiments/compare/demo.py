@@ -1,7 +1,7 @@
 """The benchmark at the main job's size (`experiment.demo`): the three models and the references on the
 same two unseen cars, one table and one sample grid, in a few minutes on 2 cores.
 
-    NVS_COMPARE_ROOT=out/compare NVS_DEMO_STEPS=150 .venv/bin/python experiments/compare/demo.py run --lanes 2
+    NVS_COMPARE_ROOT=out/compare NVS_DEMO_STEPS=150 .venv/bin/python experiments/compare/demo.py run --main --lanes 2
 
 Everything (data, work dirs, records, table, figures) is written under ``$NVS_COMPARE_ROOT`` (default
 ``out/compare``); ``NVS_DEMO_STEPS`` sets SynSin's and the GAN's steps (default 150).

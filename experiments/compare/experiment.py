@@ -358,10 +358,11 @@ def figures(experiment, records, out):
     ax.legend(fontsize=7)
     save_figure(fig, Path(out) / "offsets.png")
     learned = [r.name for r in experiment.rows if r.name in table]
-    best = [max(learned, key=lambda n: table[n]["psnr_obj"][k]) if learned else None
-            for k in range(len(bm.OFFSET_LABELS))]
-    atomic_write_bytes(Path(out) / "offsets.json", json.dumps(
-        {"rows": table, "best_learned_by_offset": dict(zip(map(str, bm.OFFSET_LABELS), best))}, indent=1).encode())
+    main = [r.name for r in experiment.rows if r.main and r.name in table]
+    best = {what: dict(zip(map(str, bm.OFFSET_LABELS), [
+        max(names, key=lambda n: table[n]["psnr_obj"][k]) if names else None for k in range(len(bm.OFFSET_LABELS))]))
+        for what, names in (("best_main_row_by_offset", main), ("best_learned_by_offset", learned))}
+    atomic_write_bytes(Path(out) / "offsets.json", json.dumps({"rows": table, **best}, indent=1).encode())
     groups = (("15–30°", (0, 1)), ("60–90°", (2, 3)), ("135–180°", (4, 5)))
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), sharey=True)
     for ax, (title, ks) in zip(axes, groups):
