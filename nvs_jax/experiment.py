@@ -130,8 +130,15 @@ class Task:
         return load_dataset(self.path, split, image_size=image_size or None)
 
     def ensure(self, progress: bool = True) -> None:
-        if self.load is not None or self.path is None or (Path(self.path) / "meta.json").is_file():
+        """Generate the task's data when it is missing, or when the stored dataset has fewer orbit
+        instances than ``generate`` asks for (`nvs_jax.data.generate` renders the new ones)."""
+        if self.load is not None or self.path is None:
             return
+        meta = Path(self.path) / "meta.json"
+        if meta.is_file():
+            stored = json.loads(meta.read_text()).get("request", {})
+            if not int(self.generate.get("orbit") or 0) > int(stored.get("orbit") or 0):
+                return
         from nvs_jax.data import generate
 
         generate(out=self.path, progress=progress, **self.generate)
@@ -162,7 +169,10 @@ class Experiment:
     ``measure(scored, task, train_ds) -> Measured`` instead of the evaluator's per-example values;
     ``curve``: the logged keys drawn in ``curves.png``; ``figures(experiment, records, out)``: the
     experiment's own figures and tables, drawn by `report` after the shared ones (from the records
-    alone); ``out`` and ``workdirs``: default folders."""
+    alone); ``out`` and ``workdirs``: default folders; ``subsets``: ``(name, index -> bool mask)`` of
+    examples that some rows score alone (a costly row run on part of the task): each table is repeated
+    on every subset, each row restricted to its examples there, and the claims between rows that scored
+    different examples are tested on the subset (`groups`)."""
 
     name: str
     title: str
@@ -185,6 +195,7 @@ class Experiment:
     samples: int = 4
     step_digits: int = 3
     figures: Callable | None = None
+    subsets: tuple[tuple[str, Callable], ...] = ()
 
     def __post_init__(self):
         names = [r.name for r in self.rows] + [r.name for r in self.references]
@@ -281,6 +292,8 @@ def train_row(experiment: Experiment, task: Task, row: Row, seed: int, *, out, w
         fitted = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset=row.preset,
                            data_path=task.path)
     train_time = time.perf_counter() - t0
+    rec = record_dir(out, task, row.name, seed)
+    carried = _carried(rec, steps, fitted, extra)
     if row.score is not None:
         m = row.score(workdir, task, experiment.split, train_ds, seed)
         step = int(m.meta.pop("step", steps))
@@ -291,20 +304,38 @@ def train_row(experiment: Experiment, task: Task, row: Row, seed: int, *, out, w
                                  mesh=train.make_mesh(train_cfg.num_devices), sources=train_ds)
         m = experiment.measure(scored, task, train_ds) if experiment.measure is not None else _evaluated(scored)
         step = scored.step
-    rec = record_dir(out, task, row.name, seed)
+    training = {"train_time_s": train_time, "steps_per_second": float(fitted.steps_per_second),
+                "resumed_from": int(fitted.start_step), **extra}
     written = results.write_record(
         rec, model=row.name, per_example=m.per_example, directions=m.directions, summary=m.summary,
         pairs=m.pairs, unsummarised=m.unsummarised, preset=row.preset, step=step, split=experiment.split,
         seed=seed, task=task.name, data=str(Path(task.path).absolute()) if task.path else task.name,
         registry_model=row.model, overrides=dict(row.overrides), training_views=len(train_ds.images),
-        train_time_s=train_time, steps_per_second=float(fitted.steps_per_second),
-        resumed_from=int(fitted.start_step), **extra, **m.meta)
+        **(training | carried), **m.meta)
     curve = _curve(workdir, experiment.curve)
     if curve is not None:
         _write(rec / "curve.csv", curve)
     if m.samples and seed == experiment.seeds[0]:
         _write_samples(rec, m.samples)
     return written
+
+
+TRAINING_KEYS = ("train_time_s", "steps_per_second", "resumed_from")
+
+
+def _carried(rec: Path, steps: int, fitted, extra: Mapping) -> dict:
+    """What a rescore keeps of the earlier record at ``rec``: when the run was finished already (it
+    resumed at ``steps`` and trained nothing), the training's time, rate and resume point and the row's
+    own training meta (``extra``'s keys) are the earlier record's, since a resume that trains nothing
+    measures none of them; ``rescored``: the earlier record's task. Empty when anything was trained."""
+    f = rec / "metrics.json"
+    if int(fitted.start_step) < steps or not f.is_file():
+        return {}
+    prior = json.loads(f.read_text())
+    if prior.get("step") != steps or "train_time_s" not in prior:
+        return {}
+    keep = {k: prior[k] for k in (*TRAINING_KEYS, *extra) if k in prior}
+    return keep | {"rescored": {"task": prior.get("task"), "num_examples": prior.get("num_examples")}}
 
 
 def _write_samples(rec: Path, samples: Mapping[str, np.ndarray]) -> None:
@@ -320,7 +351,7 @@ def write_references(experiment: Experiment, out) -> None:
     for task in experiment.tasks:
         for ref in experiment.references:
             rec = record_dir(out, task, ref.name, 0)
-            if _recorded(rec, experiment.split, None) or ref.compute is None:
+            if _recorded(rec, experiment.split, None, task.name) or ref.compute is None:
                 continue
             m = ref.compute(task, experiment.split)
             results.write_record(rec, model=ref.name, per_example=m.per_example, directions=m.directions,
@@ -331,12 +362,16 @@ def write_references(experiment: Experiment, out) -> None:
                 _write_samples(rec, m.samples)
 
 
-def _recorded(rec: Path, split: str, steps: int | None) -> bool:
+def _recorded(rec: Path, split: str, steps: int | None, task: str | None = None) -> bool:
+    """Whether ``rec`` holds a record of ``split`` at ``steps`` (any, if None) on the task named
+    ``task``: a record of another task (the task grew, e.g. more held-out instances) is stale, and its
+    row is scored again (`train_row` resumes the finished run, so only the scoring is redone)."""
     f = rec / "metrics.json"
     if not f.is_file():
         return False
     d = json.loads(f.read_text())
-    return d.get("split", split) == split and (steps is None or d.get("step") == steps)
+    return (d.get("split", split) == split and (steps is None or d.get("step") == steps)
+            and (task is None or d.get("task", task) == task))
 
 
 def jobs(experiment: Experiment, rows: Sequence[str] | None = None, seeds: Sequence[int] | None = None):
@@ -395,7 +430,7 @@ def run(experiment: Experiment, *, out=None, workdirs=None, rows: Sequence[str] 
         rec = record_dir(out, task, row.name, seed)
         where = f"{task.folder + ' ' if task.folder else ''}{row.name} seed {seed}"
         row_steps = row.steps or steps
-        if _recorded(rec, experiment.split, row_steps):
+        if _recorded(rec, experiment.split, row_steps, task.name):
             print(f"== {where}: recorded", flush=True)
             continue
         if (rec / "diverged.json").is_file():
@@ -428,7 +463,7 @@ def load_records(experiment: Experiment, out=None, steps: int | None = None) -> 
             folder = out / "runs" / task.folder / name
             recs = []
             for d in sorted(folder.glob("seed*")) if folder.is_dir() else []:
-                if _recorded(d, experiment.split, learned.get(name)):
+                if _recorded(d, experiment.split, learned.get(name), task.name):
                     r = results.read_record(d)
                     r["_dir"] = d
                     recs.append(r)
@@ -469,7 +504,21 @@ def groups(experiment: Experiment, records: dict) -> list[tuple[str, dict, dict]
     for t in experiment.tasks:
         recs = {row: records[(t.name, row)] for row in experiment.labels if (t.name, row) in records}
         out.append((t.name, {row: [r["per_example_values"] for r in rs] for row, rs in recs.items()}, recs))
+    for label, keep in experiment.subsets:
+        for group, per, recs in list(out):
+            sub = {row: [restrict(p, keep) for p in ps] for row, ps in per.items()}
+            sub = {row: ps for row, ps in sub.items() if all(p["index"].size for p in ps)}
+            out.append((f"{group}, {label}", sub, {row: recs[row] for row in sub}))
     return out
+
+
+def restrict(per_example: Mapping[str, np.ndarray], keep: Callable) -> dict:
+    """``per_example``'s rows whose dataset index is in the subset ``keep`` (index [N] -> bool mask [N])."""
+    index = np.asarray(per_example["index"])
+    mask = np.asarray(keep(index), bool)
+    if mask.shape != index.shape:
+        raise ValueError(f"a subset's mask has shape {mask.shape}, the examples' index {index.shape}")
+    return {k: np.asarray(v)[mask] if np.shape(v) == index.shape else v for k, v in per_example.items()}
 
 
 def _directions(recs: dict) -> dict:
@@ -504,7 +553,7 @@ def table(experiment: Experiment, per: dict, recs: dict) -> list[dict]:
         sps = [r.get("steps_per_second") for r in recs[name] if r.get("steps_per_second")]
         tts = [r.get("train_time_s") for r in recs[name] if r.get("train_time_s")]
         rows.append({"row": name, "label": experiment.labels[name], "learned": name in learned,
-                     "seeds": len(per[name]), "metrics": stats, "paper": dict(experiment.paper.get(name, {})),
+                     "seeds": len(per[name]), "examples": int(np.asarray(per[name][0]["index"]).size), "metrics": stats, "paper": dict(experiment.paper.get(name, {})),
                      "training_views": recs[name][0].get("training_views"),
                      "step_time_s": float(np.median([1.0 / s for s in sps])) if sps else None,
                      "train_time_s": float(np.median(tts)) if tts else None})
@@ -529,7 +578,9 @@ def table_markdown(experiment: Experiment, rows: list[dict], directions: Mapping
     on_paper = list(dict.fromkeys(k for c in cols for r in rows if c.metric in r["paper"] for k in [c.metric]))
     on_paper += list(dict.fromkeys(k for r in rows for k in r["paper"] if k not in header))
     has_paper = bool(on_paper)
-    head = (["row", "seeds"] + [c.header for c in cols] + ["step time", "train time"] +
+    counts = {r.get("examples") for r in rows}
+    scored = len(counts) > 1  # rows scored on part of the task: say on how much
+    head = (["row", "seeds"] + (["examples"] if scored else []) + [c.header for c in cols] + ["step time", "train time"] +
             ([f"paper: {' / '.join(header.get(k, k) for k in on_paper)}"] if has_paper else []))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -550,7 +601,8 @@ def table_markdown(experiment: Experiment, rows: list[dict], directions: Mapping
         if has_paper:
             cells.append(" / ".join(f"{r['paper'][k]:g}" if k in r["paper"] else "—" for k in on_paper)
                          if r["paper"] else "—")
-        lines.append(f"| {r['label']} | {r['seeds'] if r['learned'] else '—'} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['label']} | {r['seeds'] if r['learned'] else '—'} | "
+                     + (f"{r.get('examples')} | " if scored else "") + " | ".join(cells) + " |")
     return lines
 
 
@@ -565,9 +617,11 @@ def seeds_markdown(experiment: Experiment, rows: list[dict]) -> list[str]:
     return lines
 
 
-def findings(experiment: Experiment, per: dict, recs: dict, group: str, *, per_task_only: bool = False) -> list[dict]:
+def findings(experiment: Experiment, per: dict, recs: dict, group: str, *, per_task_only: bool = False,
+             skip=frozenset()) -> list[dict]:
     """Every claim on every metric over one table's rows (`nvs_jax.results.claim_findings`), with the
-    experiment's clusters and strata; chance claims per seed too where asked."""
+    experiment's clusters and strata; chance claims per seed too where asked; ``skip``: (claim text,
+    metric) pairs left out (tested on a larger table already)."""
     directions = _directions(recs)
     kw = {"clusters": experiment.clusters, "strata": experiment.strata, "learned": {r.name for r in experiment.rows}}
     out = []
@@ -575,6 +629,8 @@ def findings(experiment: Experiment, per: dict, recs: dict, group: str, *, per_t
         if per_task_only and not c.per_task:
             continue
         for m in c.metrics:
+            if (c.text, m) in skip:
+                continue
             mb = c.chance[m] if c.chance else m
             d = directions.get(m, "max")
             rows, seeds = per, {name: [r.get("seed", i) for i, r in enumerate(recs[name])] for name in recs}
@@ -628,15 +684,20 @@ def report(experiment: Experiment, *, out=None, steps: int | None = None, figure
     records = load_records(experiment, out, steps)
     lines = [f"# {experiment.title}", ""] + ([experiment.note, ""] if experiment.note else [])
     tables, found = {}, []
-    for i, (group, per, recs) in enumerate(groups(experiment, records)):
+    grouped = groups(experiment, records)
+    whole = [g for g, _, _ in grouped[:len(grouped) // (1 + len(experiment.subsets))]]
+    base_of = {f"{g}, {label}": g for label, _ in experiment.subsets for g in whole} | {g: g for g in whole}
+    for group, per, recs in grouped:
         rows = table(experiment, per, recs)
         if not rows:
             continue
         tables[group] = rows
         lines += [f"## {group}", ""] + table_markdown(experiment, rows, _directions(recs)) + [""]
         lines += seeds_markdown(experiment, rows) + [""]
-        pooled_task = experiment.pool and len(experiment.tasks) > 1 and i > 0
-        found += findings(experiment, per, recs, group, per_task_only=pooled_task)
+        base = base_of[group]
+        pooled_task = experiment.pool and len(experiment.tasks) > 1 and base != "all"
+        skip = {(f["claim"], f["metric_a"]) for f in found if f["group"] == base} if base != group else frozenset()
+        found += findings(experiment, per, recs, group, per_task_only=pooled_task, skip=skip)
     diverged = sorted(out.glob("runs/**/diverged.json"))
     if diverged:
         lines += ["**Runs that diverged** (the trainer stopped at a non-finite loss; no record):", ""]

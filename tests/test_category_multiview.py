@@ -295,6 +295,25 @@ def test_orbit_is_reproducible_resumable_and_added_to_a_finished_dataset(tmp_pat
         generate("category", old, **kw, orbit=2)
 
 
+def test_an_orbit_grows_by_its_new_instances_only(tmp_path):
+    """More orbit instances on a finished dataset (the same layout) render the new instances' views
+    alone, leave every file already written as it was, and give the dataset a fresh run writes; fewer
+    instances, or another layout, are another dataset."""
+    kw = dict(size=16, scenes=2, seed=9, progress=False, orbit_azimuths=4, orbit_elevations=1)
+    fresh = _files(generate("category", tmp_path / "fresh", **kw, orbit=3))
+    grown = generate("category", tmp_path / "grown", **kw, orbit=1)
+    stamps = {p: p.stat().st_mtime_ns for p in grown.rglob("*") if p.is_file() and p.suffix in (".png", ".npy")}
+    rendered = []
+    generate("category", grown, **kw, orbit=3, _on_frame=rendered.append)
+    assert [(f.split, f.index) for f in rendered] == [("orbit", i) for i in range(4, 12)]
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())
+    assert _files(grown) == fresh
+    assert len(load_dataset(grown, "orbit").images) == 12
+    for bad in (dict(kw, orbit=2), dict(kw, orbit=4, orbit_azimuths=6)):
+        with pytest.raises(DatasetError, match="different dataset"):
+            generate("category", grown, **bad)
+
+
 # --------------------------------------------------------------------------------------------------
 # Bad arguments: one line naming the argument, nothing written
 

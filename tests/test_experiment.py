@@ -93,6 +93,56 @@ def test_run_records_each_row_and_seed_resumes_and_reports(tmp_path):
     assert (out / "grid.png").is_file() and (out / "curves.png").is_file()
 
 
+def test_a_grown_task_is_rescored_keeping_what_the_training_measured(tmp_path):
+    """A record of another task (the task grew) is stale: the finished run resumes, trains nothing and
+    is scored again; its time, rate and resume point stay those the training measured."""
+    import dataclasses
+
+    e = toy_experiment(seeds=(0,))
+    out, work = tmp_path / "results", tmp_path / "work"
+    ex.run(e, out=out, workdirs=work, rows=["fast"])
+    first = json.loads((out / "runs/fast/seed0/metrics.json").read_text())
+    grown = dataclasses.replace(e, tasks=(dataclasses.replace(e.tasks[0], name="toy, grown"),))
+    assert ex.load_records(grown, out) == {}  # the old task's records are not the grown task's
+    again = ex.run(grown, out=out, workdirs=work, rows=["fast"])
+    assert len(again) == 1
+    rec = json.loads((out / "runs/fast/seed0/metrics.json").read_text())
+    assert rec["task"] == "toy, grown" and rec["rescored"] == {"task": "toy", "num_examples": 10}
+    for k in ex.TRAINING_KEYS:
+        assert rec[k] == first[k], k
+    assert json.loads((out / "runs/ref_grey/seed0/metrics.json").read_text())["task"] == "toy, grown"
+    assert ex.run(grown, out=out, workdirs=work, rows=["fast"]) == []  # now recorded
+
+
+def test_a_row_on_part_of_the_task_is_compared_on_the_subset(tmp_path):
+    """A row that scores only some examples: the whole table says how many each row scored; the table
+    is repeated on the subset; a claim between rows that scored different examples is tested there
+    alone, and one tested on the whole table is not tested again."""
+    def grey_part(task, split):
+        m = grey(task, split)
+        return ex.Measured({k: v[:6] for k, v in m.per_example.items()}, m.directions)
+
+    e = toy_experiment(seeds=(0,), references=(ex.Reference("ref_grey", "grey", grey),
+                                               ex.Reference("ref_part", "grey on 6", grey_part)),
+                       claims=(ex.Claim("fast beats grey", "fast", "ref_grey", ("colour_err",)),
+                               ex.Claim("fast beats grey on 6", "fast", "ref_part", ("colour_err",))),
+                       subsets=(("the first 6", lambda index: index < 6),))
+    out = tmp_path / "results"
+    ex.run(e, out=out, workdirs=tmp_path / "work", rows=["fast"])
+    rep = ex.report(e, out=out)
+    assert list(rep["tables"]) == ["toy", "toy, the first 6"]
+    whole = {r["row"]: r for r in rep["tables"]["toy"]}
+    part = {r["row"]: r for r in rep["tables"]["toy, the first 6"]}
+    assert whole["ref_part"]["examples"] == part["fast"]["examples"] == 6 and whole["fast"]["examples"] == 10
+    fast = results.read_record(out / "runs/fast/seed0")["per_example_values"]
+    assert part["fast"]["metrics"]["colour_err"]["mean"] == pytest.approx(np.mean(fast["colour_err"][:6]))
+    assert part["ref_part"]["metrics"]["colour_err"]["mean"] == whole["ref_part"]["metrics"]["colour_err"]["mean"]
+    md = (out / "results.md").read_text()
+    assert "| row | seeds | examples |" in md.split("## toy, the first 6")[0]
+    found = [(f["claim"], f["group"], f["clusters"]) for f in rep["findings"]]
+    assert found == [("fast beats grey", "toy", 5), ("fast beats grey on 6", "toy, the first 6", 3)]
+
+
 def test_report_needs_the_records_alone_and_keeps_figures_it_cannot_draw(tmp_path):
     e = toy_experiment(seeds=(0,))
     out = tmp_path / "results"

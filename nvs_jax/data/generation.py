@@ -388,6 +388,16 @@ def _same_request(stored, request: dict) -> bool:
     return {k: v for k, v in request.items() if k in stored or k not in _ADDED_KEYS} == stored
 
 
+def _grows_orbit(stored, request: dict) -> bool:
+    """Whether ``request`` asks for ``stored``'s dataset with more orbit instances and nothing else
+    changed: the orbit's instance ids and cameras are per instance (`plan`), so its first instances'
+    frames are the same and the rerun renders the new ones only."""
+    if not isinstance(stored, dict) or not isinstance(stored.get("orbit"), int):
+        return False
+    return (isinstance(request.get("orbit"), int) and request["orbit"] > stored["orbit"]
+            and _same_request(stored, {**request, "orbit": stored["orbit"]}))
+
+
 def _write_if_changed(path: Path, data: bytes) -> None:
     """Atomically write ``data`` unless ``path`` holds it already (a rerun leaves finished files alone)."""
     if path.is_file() and path.read_bytes() == data:
@@ -418,7 +428,8 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
       pair_azimuth: category with views > 1: the largest relative azimuth (degrees, in (0, 180]) of a
         pair, and the range around view 0 the other views are drawn in (default `PAIR_AZIMUTH_DEG`).
       orbit: category: instances of the held-out multi-view split ``orbit`` (default 0: none). A
-        finished dataset without one gains it when the command is run again with ``orbit``.
+        finished dataset without one gains it when the command is run again with ``orbit``, and one
+        with fewer orbit instances (all else the same) gains the new instances.
       orbit_azimuths, orbit_elevations: the orbit of each of those instances (default 12 x 2).
       progress: show a progress bar.
 
@@ -438,10 +449,11 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
     adding = []  # splits a finished dataset lacks: an older nvs_jax wrote it, or it had no orbit
     if meta_path.exists():
         meta = read_json(meta_path)
-        if not (meta.get("complete") and _same_request(meta.get("request"), request)):
+        grows = bool(meta.get("complete")) and _grows_orbit(meta.get("request"), request)
+        if not (meta.get("complete") and (grows or _same_request(meta.get("request"), request))):
             raise DatasetError(f"{meta_path}: {out} already holds a different dataset "
                                f"({meta.get('request')}); choose another directory")
-        adding = [s for s in p["frames"] if s not in meta.get("splits", [])]
+        adding = [s for s in p["frames"] if s not in meta.get("splits", []) or (grows and s == "orbit")]
         if not adding:
             return out
     elif job_path.exists() and not any(x != job_path for x in out.iterdir()):
@@ -468,7 +480,7 @@ def generate(family: str, out, *, size: int = 64, seed: int = 0, scenes: int | N
             if not _frame_done(out / f.split, f"{f.index:05d}")]
     total = sum(len(v) for v in p["frames"].values())
     if adding and progress:
-        print(f"{out} has no split {', '.join(adding)}: rendering it")
+        print(f"{out}: rendering the views it lacks of {', '.join(adding)}")
 
     from nvs_jax.data.render import ImageTooLarge, Renderer
 
