@@ -23,14 +23,35 @@ import numpy as np
 __all__ = ["synsin_reference", "score_pairs", "deepvoxels_reference"]
 
 
-def synsin_reference(batch, kind: str, radius: float):
-    """The ``[B, H, W, 3]`` prediction of reference ``kind`` for a batch of room pairs (``src_image``,
-    ``src_depth``, ``intrinsics``, ``tgt_from_src``); ``radius``: the splat's footprint in pixels."""
+def splat_source(batch, radius: float):
+    """The source's RGB splatted into the target camera with its ground-truth depth: batch of pairs
+    (``src_image``, ``src_depth`` (0 = no surface: no point), ``intrinsics``, ``tgt_from_src``),
+    footprint ``radius`` px, K = 16, γ = 1, alpha compositing; the batched `splat_points` result."""
     import jax
     import jax.numpy as jnp
 
     from nvs_jax import camera
     from nvs_jax.render.splat import splat_points
+
+    src, depth = jnp.asarray(batch["src_image"]), jnp.asarray(batch["src_depth"])
+    h, w = src.shape[1:3]
+    pts = camera.unproject_depth(depth, jnp.asarray(batch["intrinsics"]))
+    pts = camera.transform_points(jnp.asarray(batch["tgt_from_src"])[:, None, None], pts)
+
+    def one(p, f, k, d):
+        keep = (d > 0).reshape(-1)
+        p = jnp.where(keep[:, None], p.reshape(-1, 3), jnp.nan)
+        return splat_points(p, f.reshape(-1, 3), k, image_size=(h, w), radius=radius, points_per_pixel=16,
+                            gamma=1.0, compositor="alpha")
+
+    return jax.vmap(one)(pts, src, jnp.asarray(batch["intrinsics"]), depth)
+
+
+def synsin_reference(batch, kind: str, radius: float):
+    """The ``[B, H, W, 3]`` prediction of reference ``kind`` for a batch of room pairs (``src_image``,
+    ``src_depth``, ``intrinsics``, ``tgt_from_src``); ``radius``: the splat's footprint in pixels."""
+    import jax
+    import jax.numpy as jnp
 
     src = jnp.asarray(batch["src_image"])
     mean = jnp.mean(src, axis=(1, 2), keepdims=True)
@@ -41,16 +62,7 @@ def synsin_reference(batch, kind: str, radius: float):
     if not kind.startswith("gt_depth_splat_fill"):
         raise ValueError(f"kind: unknown reference {kind!r}")
     b, h, w, _ = src.shape
-    pts = camera.unproject_depth(jnp.asarray(batch["src_depth"]), jnp.asarray(batch["intrinsics"]))
-    pts = camera.transform_points(jnp.asarray(batch["tgt_from_src"])[:, None, None], pts)
-
-    def one(p, f, k, d):
-        keep = (d > 0).reshape(-1)  # no surface: no point
-        p = jnp.where(keep[:, None], p.reshape(-1, 3), jnp.nan)
-        return splat_points(p, f.reshape(-1, 3), k, image_size=(h, w), radius=radius, points_per_pixel=16,
-                            gamma=1.0, compositor="alpha")
-
-    res = jax.vmap(one)(pts, src, jnp.asarray(batch["intrinsics"]), jnp.asarray(batch["src_depth"]))
+    res = splat_source(batch, radius)
     image = res.features + (1.0 - res.alpha[..., None]) * mean
     if kind == "gt_depth_splat_fill":
         return image

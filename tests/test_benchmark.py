@@ -209,3 +209,29 @@ def test_the_whole_benchmark_runs_at_smoke_size(tmp_path):
     offsets = json.loads((res / "offsets.json").read_text())
     assert set(offsets["rows"]) == names - {"ref_gt_rgbd"}
     assert out["findings"]
+
+
+def test_offset_curves_compare_the_rows_on_the_cars_they_all_scored(tmp_path):
+    """A costly row scored on part of the cars (DeepVoxels on the first `DV_CARS`): the curves and the
+    best row by offset are drawn on the cars every row scored, and the other rows on all theirs too."""
+    mod = _spec()
+    e = mod.EXPERIMENT
+    offsets = np.array([17.5, 30.0, 60.0, 90.0, 135.0, 180.0])
+    assert (bm.offset_bins(offsets) == np.arange(6)).all()
+
+    def rec(cars, psnr):
+        index = np.concatenate([c * mod.TARGETS + np.arange(6) for c in cars])
+        return {"seed": 0, "_dir": tmp_path / "none", "per_example_values": {
+            "index": index, "offset": np.tile(offsets, len(cars)), "psnr_obj": np.asarray(psnr(index // mod.TARGETS), float)}}
+
+    task = e.tasks[0].name
+    records = {(task, "synsin"): [rec(range(4), lambda c: np.where(c < 2, 20.0, 10.0))],
+               (task, "deepvoxels_src1"): [rec(range(2), lambda c: np.full(c.shape, 16.0))]}
+    mod.figures(e, records, tmp_path)
+    got = json.loads((tmp_path / "offsets.json").read_text())
+    assert got["cars"] == [0, 1] and got["all_cars"] == 4
+    np.testing.assert_allclose(got["rows"]["synsin"]["psnr_obj"], 20.0)  # on cars 0-1 only
+    np.testing.assert_allclose(got["rows_all_cars"]["synsin"]["psnr_obj"], 15.0)
+    assert set(got["rows_all_cars"]) == {"synsin"}
+    assert set(got["best_main_row_by_offset"].values()) == {"synsin"}
+    assert (tmp_path / "offsets.png").is_file() and (tmp_path / "cost_error.png").is_file()

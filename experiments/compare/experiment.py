@@ -49,6 +49,10 @@ DATA = "out/data/compare_cars"
 HELD = 3  # the views of the 3-source layout are never targets, so every row scores the same targets
 TARGETS = 2 * 12 - HELD  # per car
 DV_STEPS = 800
+# DeepVoxels is fitted per car, and its fits dominate the cost: it runs on the first DV_CARS unseen cars;
+# every table and claim is repeated on them (`SUBSET`), where every row scored the same targets
+DV_CARS = 12
+SUBSET = (f"the {DV_CARS} cars DeepVoxels is fitted on", lambda index: np.asarray(index) // TARGETS < DV_CARS)
 SAMPLE_VIEWS = (1, 2, 3, 6)  # car 0's targets in the grid: 30°, 60°, 90°, 180° from view 0
 IMAGE = ("psnr", "psnr_obj", "ssim", "ssim_obj")
 BINNED = tuple(f"psnr_obj_b{o}" for o in bm.OFFSET_LABELS)
@@ -61,9 +65,18 @@ SYNSIN = {**SIZE, "min_depth": 0.5, "max_depth": 1.5, "depth_features": "16,32,6
 DEEPVOXELS = {**SIZE, "feature_size": 16, "grid_side": 0.8, "num_devices": 1}
 
 
-def task_of(task, sources: int = 1):
+def task_of(task, sources: int = 1, cars: int | None = None):
+    """The benchmark on ``task``'s orbit split with ``sources`` source views, on its first ``cars``
+    cars (default all)."""
     ds = task.dataset("orbit")
-    return bm.orbit_task(ds, sources, held=HELD)
+    n = bm.orbit_layout(ds)[0]
+    return bm.orbit_task(ds, sources, None if cars is None else range(min(cars, n)), held=HELD)
+
+
+def example_index(t) -> np.ndarray:
+    """Each pair's example index: car i's j-th target is i·TARGETS + j, whichever cars ``t`` holds."""
+    first = np.searchsorted(t.instance, t.instance, side="left")  # instances are in orbit order
+    return t.instance * TARGETS + (np.arange(len(t.instance)) - first)
 
 
 def measured(t, image, depth, *, extra=None, meta=None, consistency=True, source=None):
@@ -78,7 +91,7 @@ def measured(t, image, depth, *, extra=None, meta=None, consistency=True, source
         per[f"psnr_obj_b{label}"] = np.where(t.bin_first == k, per["psnr_obj"], np.nan)
     per["offset"] = t.offset_first
     per.update(extra or {})
-    per["index"] = np.arange(len(t.pairs))
+    per["index"] = example_index(t)
     directions = {k: ("min" if k.startswith(("abs_rel", "consistency", "seconds")) else "max")
                   for k in per if k not in ("offset", "index")}
     sel = [int(np.flatnonzero((t.instance == 0) & (t.target_view == v))[0]) for v in SAMPLE_VIEWS]
@@ -123,26 +136,12 @@ def splat_with_depth(b, radius: float):
     K = 16, γ = 1, alpha compositing, as `view_references`), the uncovered pixels filled with the
     source's background colour (the mean over its no-surface pixels: the cars stand in empty space), and
     the splatted depth."""
-    import jax
-    import jax.numpy as jnp
+    from nvs_jax.view_references import splat_source
 
-    from nvs_jax import camera
-    from nvs_jax.render.splat import splat_points
-
-    h, w = b["src_image"].shape[1:3]
     src, sd = np.asarray(b["src_image"]), np.asarray(b["src_depth"])
     bg = (sd == 0)[..., None]  # the source's background colour: the fill of the uncovered pixels
     fill = (np.sum(src * bg, axis=(1, 2)) / np.maximum(np.sum(bg, axis=(1, 2)), 1))[:, None, None]
-    pts = camera.unproject_depth(jnp.asarray(b["src_depth"]), jnp.asarray(b["intrinsics"]))
-    pts = camera.transform_points(jnp.asarray(b["tgt_from_src"])[:, None, None], pts)
-
-    def one(p, f, k, d):
-        keep = (d > 0).reshape(-1)  # no surface: no point
-        p = jnp.where(keep[:, None], p.reshape(-1, 3), jnp.nan)
-        return splat_points(p, f.reshape(-1, 3), k, image_size=(h, w), radius=radius, points_per_pixel=16,
-                            gamma=1.0, compositor="alpha")
-
-    r = jax.vmap(one)(pts, jnp.asarray(src), jnp.asarray(b["intrinsics"]), jnp.asarray(sd))
+    r = splat_source(b, radius)
     image = np.asarray(r.features + (1.0 - r.alpha[..., None]) * fill)
     # depth where the splat covers at least half a pixel, normalised by the coverage; none elsewhere
     depth = np.where(np.asarray(r.alpha) > 0.5, np.asarray(r.depth) / np.maximum(np.asarray(r.alpha), 1e-6), 0.0)
@@ -169,15 +168,17 @@ def deepvoxels_train(sources: int):
 
         from nvs_jax.data import load_dataset
 
-        t = bm.orbit_task(load_dataset(train_ds.meta["dataset_root"], "orbit"), sources, held=HELD)
-        seconds, rates = [], []
+        ds = load_dataset(train_ds.meta["dataset_root"], "orbit")
+        t = bm.orbit_task(ds, sources, range(min(DV_CARS, bm.orbit_layout(ds)[0])), held=HELD)
+        seconds, rates, starts = [], [], []
         for i in t.instances:
             fit_ds = bm.instance_views(t.pairs, i, t.sources)
             t0 = time.perf_counter()
             r = train.fit(spec, fit_ds, Path(workdir) / f"car{i:02d}", train_cfg, model_cfg, preset="cpu")
             seconds.append(time.perf_counter() - t0)
             rates.append(r.steps_per_second)
-        fitted = train.FitResult(None, Path(workdir), 0, float(np.median(rates)))
+            starts.append(r.start_step)
+        fitted = train.FitResult(None, Path(workdir), int(min(starts)), float(np.median(rates)))
         return fitted, fit_ds, {"fit_seconds_per_car": float(np.median(seconds)), "fit_steps": train_cfg.steps,
                                 "source_views": len(t.sources)}
 
@@ -188,7 +189,7 @@ def deepvoxels_score(sources: int):
     def score(workdir, task, split, train_ds, seed):
         from nvs_jax import train
 
-        t = task_of(task, sources)
+        t = task_of(task, sources, DV_CARS)
         images, depths, secs, step = [], [], [], 0
         for i in t.instances:
             sel = np.flatnonzero(t.instance == i)
@@ -290,12 +291,18 @@ CLAIMS = tuple(
        claim("SynSin w/ GT depth beats the GT-depth splat", "synsin_gt_depth", "ref_gt_depth_splat_fill",
              IMAGE + BINNED)])
 
-TASK = ex.Task("cars (32², 12 unseen cars × 21 targets)", path=DATA,
-               generate=dict(family="category", size=32, scenes=200, views=2, pair_azimuth=45, orbit=12, seed=0))
+TASK = ex.Task("cars (32², 24 unseen cars × 21 targets)", path=DATA,
+               generate=dict(family="category", size=32, scenes=200, views=2, pair_azimuth=45, orbit=24, seed=0))
 
 
-def _curves(experiment, records):
-    """Per learned or reference row: {"label", "bins" [B, seeds, cars] mean PSNR obj per car, "seconds"}."""
+def _cars(recs) -> set:
+    """The cars every record of one row scored."""
+    return set.intersection(*(set((np.asarray(r["per_example_values"]["index"]) // TARGETS).tolist()) for r in recs))
+
+
+def _curves(experiment, records, cars=None):
+    """Per learned or reference row: {"label", "bins" [B, seeds, cars] mean PSNR obj per car, "records"},
+    on the cars in ``cars`` (default: each row's own)."""
     out = {}
     for (task, name), recs in records.items():
         if not recs or "psnr_obj" not in recs[0]["per_example_values"]:
@@ -303,9 +310,10 @@ def _curves(experiment, records):
         per_seed = []
         for r in recs:
             pe = r["per_example_values"]
-            cars = np.asarray(pe["index"]) // TARGETS
-            bins = bm.offset_bins(np.asarray(pe["offset"]))
-            per_seed.append(bm.by_offset(pe["psnr_obj"], bins, cars))
+            car = np.asarray(pe["index"]) // TARGETS
+            keep = np.isin(car, sorted(cars)) if cars is not None else np.ones(car.shape, bool)
+            bins = bm.offset_bins(np.asarray(pe["offset"])[keep])
+            per_seed.append(bm.by_offset(np.asarray(pe["psnr_obj"])[keep], bins, car[keep]))
         out[name] = {"label": experiment.labels[name], "bins": np.stack(per_seed, 1), "records": recs}
     return out
 
@@ -323,8 +331,10 @@ def _seconds_per_car(name, recs):
 
 def figures(experiment, records, out):
     """``offsets.png`` / ``offsets.json``: PSNR over the car's pixels by offset from the source, per row
-    (mean over seeds and cars, 95 % t-interval over cars); ``cost_error.png``: that PSNR at small, medium
-    and large offsets against the wall time per car."""
+    (mean over seeds and cars, 95 % t-interval over cars), on the cars every row scored (``rows``; the
+    best row by offset is chosen there) and, where a costly row scored only part of them, every other
+    row on all the cars too (``rows_all_cars``); ``cost_error.png``: that PSNR at small, medium and large
+    offsets on the common cars against the wall time per car."""
     import json
 
     import matplotlib
@@ -336,33 +346,49 @@ def figures(experiment, records, out):
     from nvs_jax.io import atomic_write_bytes
     from nvs_jax.visual import save_figure
 
-    curves = _curves(experiment, records)
-    if not curves:
+    scored = {k: _cars(recs) for k, recs in records.items() if recs and "psnr_obj" in recs[0]["per_example_values"]}
+    if not scored:
         return
-    table = {}
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    common = set.intersection(*scored.values())
+    every = set.union(*scored.values())
+    curves = _curves(experiment, records, common)  # every row on the same cars: the comparisons
+    panels = [(f"the {len(common)} cars every row scored", curves)]
+    if every != common:  # a costly row scored part of the cars: the rows that scored all of them, on all
+        whole = {k: recs for k, recs in records.items() if scored.get(k) == every}
+        panels.insert(0, (f"all {len(every)} cars", _curves(experiment, whole)))
+    tables = []
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 4.2), sharey=True, squeeze=False)
     x = np.asarray(bm.OFFSET_LABELS, float)
-    for name, c in curves.items():
-        cars = np.nanmean(c["bins"], axis=1)  # [B, cars], seeds averaged
-        n = np.sum(np.isfinite(cars), axis=1)
-        mean = np.nanmean(cars, axis=1)
-        half = stats.t.ppf(0.975, np.maximum(n - 1, 1)) * np.nanstd(cars, axis=1, ddof=1) / np.sqrt(np.maximum(n, 1))
-        table[name] = {"label": c["label"], "offsets": list(bm.OFFSET_LABELS), "psnr_obj": mean.tolist(),
-                       "half_width": half.tolist(), "cars": n.tolist(), "seeds": len(c["records"])}
-        ref = name.startswith("ref_")
-        ax.errorbar(x, mean, yerr=half, capsize=2, lw=1.0 if ref else 1.8, ls="--" if ref else "-",
-                    marker="o" if not ref else ".", label=c["label"])
-    ax.set(xlabel="offset from the source view (degrees, bin)", ylabel="PSNR over the car's pixels (dB)",
-           xticks=x, title="a novel view of an unseen car, by offset")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    for ax, (title, panel) in zip(axes[0], panels):
+        table = {}
+        for name, c in panel.items():
+            cars = np.nanmean(c["bins"], axis=1)  # [B, cars], seeds averaged
+            n = np.sum(np.isfinite(cars), axis=1)
+            mean = np.nanmean(cars, axis=1)
+            half = (stats.t.ppf(0.975, np.maximum(n - 1, 1)) * np.nanstd(cars, axis=1, ddof=1)
+                    / np.sqrt(np.maximum(n, 1)))
+            table[name] = {"label": c["label"], "offsets": list(bm.OFFSET_LABELS), "psnr_obj": mean.tolist(),
+                           "half_width": half.tolist(), "cars": n.tolist(), "seeds": len(c["records"])}
+            ref = name.startswith("ref_")
+            ax.errorbar(x, mean, yerr=half, capsize=2, lw=1.0 if ref else 1.8, ls="--" if ref else "-",
+                        marker="o" if not ref else ".", label=c["label"])
+        ax.set(xlabel="offset from the source view (degrees, bin)", xticks=x,
+               title=f"a novel view of an unseen car, by offset: {title}" if len(panels) > 1 else
+               "a novel view of an unseen car, by offset")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+        tables.append(table)
+    axes[0][0].set_ylabel("PSNR over the car's pixels (dB)")
     save_figure(fig, Path(out) / "offsets.png")
+    table = tables[-1]
     learned = [r.name for r in experiment.rows if r.name in table]
     main = [r.name for r in experiment.rows if r.main and r.name in table]
     best = {what: dict(zip(map(str, bm.OFFSET_LABELS), [
         max(names, key=lambda n: table[n]["psnr_obj"][k]) if names else None for k in range(len(bm.OFFSET_LABELS))]))
         for what, names in (("best_main_row_by_offset", main), ("best_learned_by_offset", learned))}
-    atomic_write_bytes(Path(out) / "offsets.json", json.dumps({"rows": table, **best}, indent=1).encode())
+    extra = {"rows_all_cars": tables[0], "all_cars": len(every)} if len(tables) > 1 else {}
+    atomic_write_bytes(Path(out) / "offsets.json", json.dumps(
+        {"rows": table, "cars": sorted(int(c) for c in common), **extra, **best}, indent=1).encode())
     groups = (("15–30°", (0, 1)), ("60–90°", (2, 3)), ("135–180°", (4, 5)))
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), sharey=True)
     for ax, (title, ks) in zip(axes, groups):
@@ -375,6 +401,7 @@ def figures(experiment, records, out):
         ax.set(xscale="log", xlabel="wall time to answer one car (s, log)", title=f"offset {title}")
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("PSNR over the car's pixels (dB)")
+    fig.suptitle(f"on the {len(common)} cars every row scored", fontsize=9)
     save_figure(fig, Path(out) / "cost_error.png")
     _samples_figure(experiment, records, Path(out))
 
@@ -427,7 +454,7 @@ EXPERIMENT = ex.Experiment(
     note="cpu presets at 32²: SynSin and RGBD-GAN 3,000 steps on the training cars, DeepVoxels 800 steps per "
          "unseen car. Object columns: the target's car pixels; PSNR obj <x>°: targets whose offset from the "
          "source is in that bin. AbsRel (med.): median-scaled per view. Findings resample cars.",
-    figures=figures, out=str(HERE / "results"), workdirs="out/compare_runs")
+    figures=figures, out=str(HERE / "results"), workdirs="out/compare_runs", subsets=(SUBSET,))
 
 
 
@@ -452,7 +479,8 @@ def sized(root, *, scenes: int, orbit: int, steps: int, dv_steps: int, smoke: bo
             f"{scenes - 2 * max(1, scenes // 10)} training cars, DeepVoxels {dv_steps} steps per unseen car. "
             "A demonstration of the benchmark, not its result (experiments/compare/README.md).")
     return dataclasses.replace(EXPERIMENT, rows=rows, tasks=(task,), steps=steps, seeds=(0,), note=note,
-                               out=str(root / "results"), workdirs=str(root / "runs"))
+                               out=str(root / "results"), workdirs=str(root / "runs"),
+                               subsets=(SUBSET,) if orbit > DV_CARS else ())
 
 
 def smoke(root) -> ex.Experiment:
