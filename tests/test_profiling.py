@@ -175,5 +175,6 @@ def test_machine_script_smoke(tmp_path):
     for r in rows.values():
         assert r["cost"]["flops"] > 0 and r["cost"]["bytes_accessed"] > 0
         assert r["time"]["median_s"] > 0 and r["roofline"]["bound"] in ("compute", "memory")
+        assert r["memory"]["peak_bytes"] >= r["memory"]["argument_size_in_bytes"] > 0
     for m in ("synsin", "deepvoxels", "rgbdgan_stylegan"):  # a train step does more than rendering one view
         assert rows[(m, "train_step")]["cost"]["flops"] > rows[(m, "render_view")]["cost"]["flops"]

@@ -144,7 +144,9 @@ def measure(model, preset, overrides, data, repeats):
         compile_s = time.perf_counter() - t
         cost = profiling.compiled_cost(compiled)
         timed = profiling.time_call(compiled, *args, repeats=repeats, warmup=1)
-        rows.append({**base, "kind": kind, "batch_size": int(b), "cost": cost, "time": timed, "compile_s": compile_s})
+        memory = train.compiled_memory(compiled)  # XLA's buffer plan: arguments, outputs, temporaries, peak
+        rows.append({**base, "kind": kind, "batch_size": int(b), "cost": cost, "time": timed, "compile_s": compile_s,
+                     "memory": memory})
         print(f"{model:18s} {kind:12s} {cost['flops'] / 1e9:9.3f} GFLOP {cost['bytes_accessed'] / 1e6:9.1f} MB "
               f"{1e3 * timed['median_s']:9.2f} ms  (compile {compile_s:.1f} s)", flush=True)
     return rows
@@ -211,13 +213,14 @@ def table(record) -> str:
              f"{p['bytes_per_s'] / 1e9:.1f} GB/s (x + 1 over {p['copy_mib']} MiB, in place; "
              f"{p['fresh_bytes_per_s'] / 1e9:.1f} GB/s into a new array); "
              f"ridge {p['flops_per_s'] / p['bytes_per_s']:.1f} flop/B; cores {record['cores']}",
-             "", "| model | kind | GFLOP | MB | ms | GFLOP/s | % peak compute | % peak bandwidth | bound |",
-             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+             "", "| model | kind | GFLOP | MB | ms | GFLOP/s | % peak compute | % peak bandwidth | bound | peak memory |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: |"]
     for r in record["rows"]:
         c, t, f = r["cost"], r["time"], r["roofline"]
         lines.append(f"| {r['model']} | {r['kind']} | {c['flops'] / 1e9:.3f} | {c['bytes_accessed'] / 1e6:.1f} | "
                      f"{1e3 * t['median_s']:.2f} | {f['flops_per_s'] / 1e9:.2f} | {100 * f['compute_share']:.2f} | "
-                     f"{100 * f['bandwidth_share']:.2f} | {f['bound']} |")
+                     f"{100 * f['bandwidth_share']:.2f} | {f['bound']} | "
+                     + (f"{r['memory']['peak_bytes'] / 2**20:.1f} MiB |" if r.get("memory") else "— |"))
     return "\n".join(lines)
 
 
