@@ -3,6 +3,7 @@ nearest training view, binned, with intervals, and the break-even gap of each le
 
     python experiments/deepvoxels/by_gap.py                                           # the 2,000-step records
     python experiments/deepvoxels/by_gap.py --records experiments/deepvoxels/results/steps6000 --steps 6000
+    python experiments/deepvoxels/by_gap.py --spec experiments/deepvoxels/sparse.py   # 10 views, six objects
 
 Reads only committed evaluation records, through the spec (`experiment.py`: `nvs_jax.experiment.load_records`
 and its pooled tables; per-view PSNR on the ``spiral`` split) and recomputes the cameras from the data generator's
@@ -42,11 +43,12 @@ EDGES = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0, float("inf"))
 METRIC = "psnr"
 
 
-def spec():
-    """The DeepVoxels experiment (`experiment.py`): its rows, labels, clusters, strata and records."""
+def spec(path=HERE / "experiment.py"):
+    """The DeepVoxels experiment (default `experiment.py`; `sparse.py` for the sparse-view table): its rows,
+    labels, clusters, strata and records."""
     from nvs_jax import experiment as ex
 
-    return ex.load(HERE / "experiment.py")
+    return ex.load(Path(path))
 
 
 def plan_poses(views: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -234,8 +236,10 @@ def findings_markdown(found: list[dict], res: dict) -> list[str]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--records", default=str(HERE / "results"), help="a results folder with runs/OBJECT/ROW/seedS")
-    p.add_argument("--views", type=int, default=48, help="training views the datasets were generated with")
+    p.add_argument("--spec", default=str(HERE / "experiment.py"), help="the experiment spec whose records these are")
+    p.add_argument("--records", default=None, help="a results folder with runs/OBJECT/ROW/seedS (default: the spec's)")
+    p.add_argument("--views", type=int, default=None,
+                   help="training views the datasets were generated with (default: the spec's tasks')")
     p.add_argument("--steps", type=int, default=None, help="learned rows' step (default: the spec's)")
     p.add_argument("--samples", type=int, default=2000, help="resampling draws of the break-even gap")
     args = p.parse_args(argv)
@@ -245,8 +249,14 @@ def main(argv=None) -> int:
     from nvs_jax import angular, pose_tools, results
     from nvs_jax import experiment as ex
 
-    exp = spec()
-    records = Path(args.records)
+    exp = spec(args.spec)
+    records = Path(args.records or exp.out)
+    if args.views is None:
+        generated = {t.generate.get("views") for t in exp.tasks}
+        if len(generated) != 1 or None in generated:
+            raise SystemExit(f"{args.spec}: its tasks generate different view counts {sorted(map(str, generated))}: "
+                             "pass --views")
+        args.views = int(generated.pop())
     steps = exp.steps if args.steps is None else args.steps
     recs = ex.load_records(exp, records, steps)
     if not recs:
