@@ -63,7 +63,11 @@ def parse_args(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--data", type=Path, default=Path("/tmp/dv_object64"))
-    ap.add_argument("--out", type=Path, default=HERE / "official.json")
+    ap.add_argument("--widths", choices=("cpu", "official"), default="cpu",
+                    help="ours at the cpu preset's widths, or at the official code's hard-coded ones (2D width cap "
+                         "8 · nf0, occlusion U-Net depth min(log2 D, log2 s)): the same widths in both")
+    ap.add_argument("--out", type=Path, default=None, help="default official.json (official_equal_widths.json "
+                                                           "with --widths official) next to this file")
     args = ap.parse_args(argv)
     if not (args.official / "deep_voxels.py").exists():
         ap.error(f"--official {args.official}: no deep_voxels.py there (an export of vsitzmann/deepvoxels?)")
@@ -72,7 +76,17 @@ def parse_args(argv=None):
                  "check out the submodule (vsitzmann/pytorch_prototyping) into that folder")
     if args.repeats < 1 or args.threads < 1:
         ap.error("--repeats and --threads must be >= 1")
+    if args.out is None:
+        args.out = HERE / ("official.json" if args.widths == "cpu" else "official_equal_widths.json")
     return args
+
+
+def official_widths(mc) -> dict:
+    """Our config's overrides that give the official code's hard-coded widths at ``mc``'s sizes: the 2D nets'
+    cap ``max_channels = 8 · nf0`` (FeatureExtractor, RenderingNet) and the occlusion U-Net's
+    ``num_down = min(log2 D, log2 s)`` levels (D = 2R planes, s the frustum side)."""
+    return {"max_features": 8 * mc.nf0,
+            "occlusion_levels": min(int(math.log2(2 * mc.grid_resolution)), int(math.log2(mc.feature_size)))}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -292,6 +306,9 @@ def main(argv=None):
     mods, notes = import_official(args.official)
     spec = models.get("deepvoxels")
     tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1"})
+    if args.widths == "official":
+        tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1",
+                                                    **{k: str(v) for k, v in official_widths(mc).items()}})
     if not (args.data / "meta.json").exists():
         generate("object", args.data, size=64, views=48, seed=0, progress=False)
     ds = load_dataset(args.data, "train", image_size=tc.image_size)
@@ -350,6 +367,7 @@ def main(argv=None):
     res = {
         "command": " ".join(["python", "experiments/bench_deepvoxels/official.py",
                              *(sys.argv[1:] if argv is None else argv)]),
+        "widths": args.widths,
         "official_step_s": med_official, "ours_step_s": med_ours, "ratio_official_over_ours": med_official / med_ours,
         "official_step_times_s": ts_official, "ours_step_times_s": ts_ours,
         "official_geometry_s": float(np.median(geometry[1:])), "official_geometry_times_s": geometry,
