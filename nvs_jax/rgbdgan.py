@@ -119,6 +119,11 @@ class RGBDGANConfig:
     0 (off) in every paper variant; contrast_ratio: how much better than "nothing moved" the warp must
     explain a pair's colours before the term is satisfied. rgb_grad_3d: False stops L_3D's gradient to
     the RGB channels (the depth keeps it) -- beyond the paper; the contrast term keeps its RGB gradient.
+    camera_gain: a factor on the camera code where it enters G (PGGAN: 10 θ, StyleGAN's camera MLP: 16 θ,
+      the official scales); 1 is the official embedding, a larger one makes the image move more with the
+      camera at initialisation (`nvs_jax.rgbdgan_probe.camera_motion`) -- beyond the paper.
+    camera_levels: how many of the StyleGAN synthesis levels, from 4², take their style from the camera
+      MLP's w_cam (official 2: 4² and 8²); more is beyond the paper.
     """
 
     generator: str = "stylegan"
@@ -145,6 +150,8 @@ class RGBDGANConfig:
     lambda_contrast: float = 0.0
     contrast_ratio: float = 0.5
     rgb_grad_3d: bool = True
+    camera_gain: float = 1.0
+    camera_levels: int = 2
     azimuth_range: tuple = (-math.pi, math.pi)
     elevation_range: tuple = rgbdgan_camera.RGBD_GAN_ELEVATION_RANGE
     camera_radius: float = 1.0
@@ -188,10 +195,13 @@ class RGBDGANConfig:
         if len(self.d_widths) < 1 or 4 * 2 ** (len(self.d_widths) - 1) != self.image_size:
             raise ValueError(f"d_widths must hold 1 + log2(image_size / 4) widths (the conv head needs a 4x4 map), "
                              f"got {len(self.d_widths)} for image_size {self.image_size}")
+        if self.generator == "stylegan" and not 0 <= self.camera_levels <= len(self.widths):
+            raise ValueError(f"camera_levels must be in [0, {len(self.widths)}] (the synthesis levels), "
+                             f"got {self.camera_levels}")
         for name in ("z_dim", "mapping_layers", "mapping_width", "eval_swd_patches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("lr_g", "lr_d", "lr_mapping", "clip_norm", "camera_radius"):
+        for name in ("lr_g", "lr_d", "lr_mapping", "clip_norm", "camera_radius", "camera_gain"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("r1_weight", "lambda_3d", "lambda_geo", "lambda_depth", "depth_min", "occlusion_tolerance",
@@ -295,11 +305,12 @@ class PGGANGenerator(nn.Module):
     """
 
     widths: Sequence[int]
+    camera_gain: float = 1.0  # `RGBDGANConfig.camera_gain`
 
     @nn.compact
     def __call__(self, z, theta):
         b = z.shape[0]
-        h = jnp.concatenate([style.pixel_norm(z), 10.0 * theta], axis=-1)
+        h = jnp.concatenate([style.pixel_norm(z), 10.0 * self.camera_gain * theta], axis=-1)
         c0 = self.widths[0]
         h = style.EqualizedDense(16 * c0, name="dense")(h).reshape(b, 4, 4, c0)
         h = style.l2_normalize(_lrelu(h))
@@ -320,11 +331,12 @@ class StyleMapping(nn.Module):
 
     width: int
     num_layers: int
+    camera_gain: float = 1.0  # `RGBDGANConfig.camera_gain`
 
     @nn.compact
     def __call__(self, z, theta):
         w = style.MappingNetwork(self.width, self.num_layers, name="mapping")(z)
-        h = jnp.concatenate([w, 16.0 * theta], axis=-1)
+        h = jnp.concatenate([w, 16.0 * self.camera_gain * theta], axis=-1)
         h = _lrelu(style.EqualizedDense(self.width, name="camera0")(h))
         w_cam = _lrelu(style.EqualizedDense(self.width, name="camera1")(h))
         return w, w_cam
@@ -334,12 +346,13 @@ class StyleSynthesis(nn.Module):
     """The StyleGAN-like synthesis network: (w, w_cam, noise keys [B]) -> (rgb, depth).
 
     A learned 4x4 constant, then per level (nearest ×2 from 8² on) two 3x3 equalised convolutions,
-    each followed by noise, a leaky ReLU and AdaIN; the styles of the 4² and 8² levels come from
-    w_cam, the finer ones from w. The noise of example b at layer l is drawn from
+    each followed by noise, a leaky ReLU and AdaIN; the styles of the first ``camera_levels`` levels
+    (official 2: 4² and 8²) come from w_cam, the finer ones from w. The noise of example b at layer l is drawn from
     ``fold_in(noise_keys[b], l)``, so it depends on that example's key alone.
     """
 
     widths: Sequence[int]
+    camera_levels: int = 2  # `RGBDGANConfig.camera_levels`
 
     @nn.compact
     def __call__(self, w, w_cam, noise_keys):
@@ -349,7 +362,7 @@ class StyleSynthesis(nn.Module):
         h = jnp.broadcast_to(const, (b, 4, 4, c0))
         layer = 0
         for i, c in enumerate(self.widths):
-            s = w_cam if i < 2 else w
+            s = w_cam if i < self.camera_levels else w
             if i > 0:
                 h = _upsample2(h)
             for j in range(2):
@@ -367,10 +380,11 @@ class StyleSynthesis(nn.Module):
 def _networks(cfg: RGBDGANConfig):
     d = style.ResNetDiscriminator(widths=cfg.d_widths, head="conv")
     if cfg.generator == "pggan":
-        return {"gen": PGGANGenerator(cfg.widths)}, d
+        return {"gen": PGGANGenerator(cfg.widths, cfg.camera_gain)}, d
     if cfg.generator == "deepvoxels":
         return {"gen": cfg.voxel_synthesis(), "map": style.MappingNetwork(cfg.mapping_width, cfg.mapping_layers)}, d
-    return {"gen": StyleSynthesis(cfg.widths), "map": StyleMapping(cfg.mapping_width, cfg.mapping_layers)}, d
+    return {"gen": StyleSynthesis(cfg.widths, cfg.camera_levels), "map": StyleMapping(cfg.mapping_width, cfg.mapping_layers,
+                                                                   cfg.camera_gain)}, d
 
 
 def generate(cfg: RGBDGANConfig, g_params, z, azimuth, elevation, noise_keys):

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sphere_depth", "probe_depths", "probe_scores"]
+__all__ = ["sphere_depth", "probe_depths", "probe_scores", "camera_motion"]
 
 FLAT_DEPTH = 1.0 / (1.0 + 1e-4)
 
@@ -65,3 +65,31 @@ def probe_scores(k, pairs, d1, d2, *, depth_weight: float = 1.0, contrast_ratio:
     if contrast_ratio is not None:
         out["contrast"] = float(rgbdgan.camera_contrast(*args, ratio=contrast_ratio, mean=contrast_mean, **kw))
     return out
+
+
+def camera_motion(cfg, g_params, *, key, n: int = 64, delta: float = 0.5) -> dict:
+    """How much a generator's image moves with its camera against how much it moves with its latent, over
+    ``n`` objects at cameras drawn from the config's prior: ``"camera"`` = mean |G(z, a + δ, e) − G(z, a, e)|
+    (RGB in the GAN's [-1, 1], azimuth changed by ``delta`` radians), ``"latent"`` = mean |G(z', a, e) −
+    G(z, a, e)| (another object, same camera) and their ``"ratio"``. At initialisation this is how strongly
+    the camera pathway reaches the image before any training (`RGBDGANConfig.camera_gain`); the official
+    embedding moves a 2D generator's image about half as much with 0.5 rad of azimuth as with a new z."""
+    import jax
+    import jax.numpy as jnp
+
+    from nvs_jax import rgbdgan
+
+    if n < 2:
+        raise ValueError(f"n must be >= 2 (the latent term compares two objects), got {n}")
+    k_az, k_el = jax.random.split(key)
+    lo, hi = cfg.elevation_range
+    az = jax.random.uniform(k_az, (n,), minval=cfg.azimuth_range[0], maxval=cfg.azimuth_range[1])
+    el = jax.random.uniform(k_el, (n,), minval=lo, maxval=hi)
+    z, nk = rgbdgan._latents(cfg, jnp.arange(n, dtype=jnp.int32))
+    z_other, nk_other = rgbdgan._latents(cfg, jnp.arange(n, 2 * n, dtype=jnp.int32))
+    gen = jax.jit(lambda z_, nk_, a, e: rgbdgan.generate(cfg, g_params, z_, a, e, nk_)[0])
+    base = gen(z, nk, az, el)
+    moved = gen(z, nk, az + delta, el)
+    other = gen(z_other, nk_other, az, el)
+    cam, lat = float(jnp.mean(jnp.abs(moved - base))), float(jnp.mean(jnp.abs(other - base)))
+    return {"camera": cam, "latent": lat, "ratio": cam / max(lat, 1e-12), "n": n, "delta": delta}

@@ -65,3 +65,35 @@ def test_probe_arguments_are_checked():
         render_car_pairs(1, 0, 8, fraction=1.5)
     with pytest.raises(ValueError, match="radius"):
         probe.sphere_depth(np.eye(3), 4, 0.5)
+
+
+def _motion(generator, **kw):
+    import jax.numpy as jnp
+
+    from nvs_jax import rgbdgan
+
+    cfg = rgbdgan.variant_config(generator, "smoke", **kw)
+    params, _ = rgbdgan.init(cfg, {"image": jnp.zeros((1, cfg.image_size, cfg.image_size, 3))}, key=jax.random.key(0))
+    g = {k: v for k, v in params.items() if k in ("gen", "map")}
+    return probe.camera_motion(cfg, g, key=jax.random.key(1), n=16)
+
+
+def test_camera_motion_measures_the_camera_pathway():
+    """`camera_motion` at init: an unconditional generator's image does not move with the camera (ratio
+    exactly 0); a larger camera embedding moves it more -- PGGAN's camera_gain, StyleGAN's camera_levels
+    (breaks if either knob does not reach the network, or if the measure compares the wrong renders)."""
+    assert _motion("stylegan_uncond")["camera"] == 0.0
+    official = _motion("stylegan")
+    assert 0.0 < official["ratio"] < _motion("stylegan", camera_levels=3)["ratio"]
+    assert _motion("pggan")["ratio"] * 2 < _motion("pggan", camera_gain=16.0)["ratio"]
+    with pytest.raises(ValueError, match="n must be"):
+        probe.camera_motion(None, None, key=jax.random.key(0), n=1)
+
+
+def test_camera_embedding_arguments_are_checked():
+    from nvs_jax import rgbdgan
+
+    with pytest.raises(ValueError, match="camera_levels"):
+        rgbdgan.variant_config("stylegan", "smoke", camera_levels=4)  # smoke has 3 levels
+    with pytest.raises(ValueError, match="camera_gain"):
+        rgbdgan.variant_config("pggan", "smoke", camera_gain=0.0)

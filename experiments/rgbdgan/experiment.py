@@ -114,6 +114,11 @@ ROWS = (
     ex.Row("rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan",
            "StyleGAN + 3D loss, mapping and camera MLPs at G's rate (beyond the paper)",
            {"tensorboard": False, "lr_mapping": 1e-3}),
+    # beyond the paper: the camera MLP styles all four synthesis levels (official: 4² and 8²), which at init
+    # moves the image as much with 0.5 rad of azimuth as with a new z (`camera_motion.py`; official ~0.55)
+    ex.Row("rgbdgan_stylegan_camera_all", "rgbdgan_stylegan",
+           "StyleGAN + 3D loss, the camera styles every level (beyond the paper)",
+           {"tensorboard": False, "camera_levels": 4}),
 )
 CLAIMS = tuple(
     ex.Claim(f"the 3D loss improves camera control ({g})", f"rgbdgan_{g}", f"rgbdgan_{g}_no3d",
@@ -123,7 +128,7 @@ CLAIMS = tuple(
              per_seed=True)
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
-              "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping",
+              "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan_camera_all",
               "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
@@ -134,6 +139,8 @@ CLAIMS = tuple(
              "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("a faster camera pathway improves geometry over the official rate", "rgbdgan_stylegan_fast_mapping",
              "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
+    ex.Claim("the camera styling every level improves geometry over the official embedding",
+             "rgbdgan_stylegan_camera_all", "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
 )
 
 EXPERIMENT = ex.Experiment(
