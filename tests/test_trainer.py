@@ -95,6 +95,23 @@ def test_best_checkpoint_follows_the_minimised_accumulated_metric(toy_reference)
         train.best_metric(toy_model.SPEC, mc, train.TrainConfig(best_metric="psnr"))
 
 
+def test_train_eval_logs_the_training_split_beside_val(tmp_path):
+    """``train_eval=true`` logs ``train/<metric>`` at every validation, on the first ``eval_batches`` batches
+    of the training split (the toy's colour gap is |mean colour of those images − w_ema|: it fails if the
+    val split, another state or another slice is scored); off by default."""
+    tc, mc = toy_config(num_devices=1, train_eval=True)
+    frames, val = toy_model.frames(), toy_model.frames(6, seed=1, split="val")
+    result = train.fit(toy_model.SPEC, frames, tmp_path / "run", tc, mc, val_ds=val)
+    recs = [json.loads(ln) for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    gaps = {r["step"]: r["train/colour_gap"] for r in recs if "train/colour_gap" in r}
+    assert sorted(gaps) == sorted(r["step"] for r in recs if "val/colour_gap" in r)
+    n = tc.eval_batches * tc.batch_size or len(frames.images)
+    w = np.asarray(jax.device_get(result.state.params["w_ema"]))
+    assert gaps[12] == pytest.approx(float(np.abs(frames.images[:n].mean(axis=(0, 1, 2)) - w).sum()), rel=1e-5)
+    assert gaps[12] != pytest.approx(float(np.abs(val.images.mean(axis=(0, 1, 2)) - w).sum()), rel=1e-3)
+    assert not train.TrainConfig().train_eval
+
+
 def test_toy_model_resumes_after_sigkill_to_the_identical_state(tmp_path, toy_reference):
     _, ref = toy_reference
     work = tmp_path / "killed"

@@ -27,7 +27,7 @@ __all__ = ["TrainConfig", "ConfigError", "SCHEDULES", "schedule", "parse_overrid
 SHARED_KEYS = ("image_size",)
 # Train fields a resumed run may change: they decide how long and how loudly it runs, not what it computes.
 RESUMABLE_KEYS = frozenset({"steps", "log_every", "image_every", "ckpt_every", "eval_every", "eval_batches",
-                            "keep", "progress", "tensorboard"})
+                            "train_eval", "keep", "progress", "tensorboard"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +44,9 @@ class TrainConfig:
         always written at the end).
       eval_batches: validation batches per evaluation (the first ones of the val split, in order;
         0 = the whole split).
+      train_eval: at each validation also score the first ``eval_batches`` batches of the training split,
+        logged as ``train/<metric>`` beside ``val/<metric>`` (the gap is the overfitting). A model whose
+        source for a target is its nearest training view is given the target itself there.
       keep: how many of the latest checkpoints to keep (the best one is kept apart).
       best_metric: validation metric that picks the best checkpoint, in the direction the model's
         evaluator declares for it ("" = the evaluator's primary metric).
@@ -63,6 +66,7 @@ class TrainConfig:
     ckpt_every: int = 500
     eval_every: int = 500
     eval_batches: int = 4
+    train_eval: bool = False
     keep: int = 3
     best_metric: str = ""
     num_devices: int = 0

@@ -638,6 +638,10 @@ def _loop(spec, model_cfg, cfg: TrainConfig, state, ckpt: Checkpoints, workdir: 
                                       limit=cfg.eval_batches * cfg.batch_size or None, sources=train_ds)
                 log.scalars(n, {f"val/{k}": v for k, v in ev.summary.items()})
                 ckpt.save_best(state, ev.summary.get(metric, float("nan")), direction)
+                if cfg.train_eval:
+                    ev = evaluate_dataset(spec, model_cfg, state, train_ds, cfg.batch_size, mesh, seed=cfg.seed,
+                                          limit=cfg.eval_batches * cfg.batch_size or None, sources=train_ds)
+                    log.scalars(n, {f"train/{k}": v for k, v in ev.summary.items()})
                 spent["validation"] += time.perf_counter() - t
             if cfg.image_every and (due(cfg.image_every) or n == cfg.steps):
                 check()
