@@ -18,6 +18,7 @@ baseline 1–2 min.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -29,7 +30,11 @@ OBJECTS = ("cube", "sphere", "vase", "chair", "pedestal", "mug")
 VIEWS = 10  # view_rule.json's "chosen_views"
 VAL_VIEWS = 8  # view_rule.py's VAL_VIEWS: the same val cameras as the rule scored
 
-ROWS = tuple(r for r in DENSE.rows if r.main)
+# DeepVoxels also scores 4 of its training views at each validation (`TrainConfig.train_eval`: the curve's
+# train/psnr beside val/psnr is its overfitting; seed 0 ran without it). The learned baselines would be
+# given the training target itself as their source there, so they do not.
+ROWS = tuple(dataclasses.replace(r, overrides={**r.overrides, "train_eval": True}) if r.name == "deepvoxels" else r
+             for r in DENSE.rows if r.main)
 REFERENCES = tuple(r for r in DENSE.references if r.name in ("ref_nn", "ref_mean_colour"))
 _NAMES = {r.name for r in ROWS + REFERENCES}
 CLAIMS = tuple(c for c in DENSE.claims if c.a in _NAMES and c.b in _NAMES) + tuple(
@@ -43,7 +48,7 @@ EXPERIMENT = ex.Experiment(
                         generate=dict(family="object", size=64, views=VIEWS, val_views=VAL_VIEWS, seed=0,
                                       object_name=o)) for o in OBJECTS),
     columns=DENSE.columns, clusters=DENSE.clusters, strata=DENSE.strata,
-    pool=True, curve=("loss", "val/psnr"),
+    pool=True, curve=("loss", "val/psnr", "train/psnr"),
     note=f"64², {VIEWS} training views per object (chosen on val by nearest neighbour alone, view_rule.py), the "
          "24-view spiral scored; cpu preset, batch 1. \"all\" pools the six objects. The paper's column is "
          "supplement Table 1 (bus, 512², 479 views): the ordering only.",
