@@ -217,3 +217,18 @@ def test_each_paper_spec_loads_and_measures_the_columns_it_tabulates(paper):
     assert e.rows and all(c.a in names and c.b in names for c in e.claims)
     if paper == "rgbdgan":
         assert e.measure is mod.measure
+
+
+def test_feature_resolution_spec_gives_the_wider_row_the_same_wall_time():
+    """`experiments/deepvoxels/features.py`: the 32² row's steps are 2,000 × the measured 16² / 32² step
+    time (`results/features/step_time.json`), it changes only ``feature_size``, and it is scored on val (a
+    choice made on val); DeepVoxels logs its training views there and in `sparse.py`."""
+    root = Path(__file__).resolve().parents[1] / "experiments" / "deepvoxels"
+    e = ex.load(root / "features.py")
+    times = json.loads((root / "results" / "features" / "step_time.json").read_text())["features"]
+    base, wide = (next(r for r in e.rows if r.name == n) for n in ("deepvoxels", "deepvoxels_f32"))
+    assert e.split == "val" and base.steps is None and e.steps == 2000
+    assert wide.steps == round(2000 * times["16"]["step_s"] / times["32"]["step_s"])
+    assert {k: v for k, v in wide.overrides.items() if base.overrides.get(k) != v} == {"feature_size": 32}
+    sparse = ex.load(root / "sparse.py")
+    assert [r.name for r in sparse.rows if r.overrides.get("train_eval")] == ["deepvoxels"]
