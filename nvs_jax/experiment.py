@@ -40,8 +40,8 @@ import numpy as np
 
 from nvs_jax import results
 
-__all__ = ["Row", "Reference", "Claim", "Column", "Task", "Experiment", "Measured", "run", "report", "load", "main",
-           "load_records"]
+__all__ = ["Row", "Reference", "Claim", "Column", "Task", "Experiment", "Measured", "run", "lanes_of", "report", "load",
+           "main", "load_records"]
 
 Value = bool | int | float | str
 
@@ -381,12 +381,26 @@ def jobs(experiment: Experiment, rows: Sequence[str] | None = None, seeds: Seque
             for r in experiment.rows if r.name in names]
 
 
+def lanes_of(job_list, lanes: int) -> list[int]:
+    """The lane of each job of `jobs` (a stable split, the same whatever is recorded): within each (seed,
+    task) block the rows go round the lanes, starting one lane further on in each block, so a row whose
+    runs are costly (DeepVoxels beside its cheap baselines) alternates between the lanes from task to task
+    instead of landing on one lane for every task."""
+    blocks: dict = {}
+    out = []
+    for seed, task, _ in job_list:
+        b = blocks.setdefault((seed, task.name), [len(blocks), 0])
+        out.append((b[0] + b[1]) % lanes)
+        b[1] += 1
+    return out
+
+
 def run(experiment: Experiment, *, out=None, workdirs=None, rows: Sequence[str] | None = None,
         seeds: Sequence[int] | None = None, steps: int | None = None, lanes: int = 1, lane: int | None = None,
         background: bool = False, progress: bool = False, spec_path: str | None = None) -> list:
     """Train and record every job without a record (`jobs`). ``lanes`` > 1 starts that many processes
-    of ``spec_path`` (the experiment file), lane i pinned to core i and taking jobs i, i + lanes, ... of
-    the full job list (a stable split: the same whatever is recorded); ``background``: do not wait for
+    of ``spec_path`` (the experiment file), lane i pinned to core i and taking the jobs `lanes_of` gives
+    it (a stable split: the same whatever is recorded); ``background``: do not wait for
     them (each writes ``WORKDIRS/lane<i>.log``). ``lane``: be that lane (the processes' own call).
     Returns the records written (empty for the parent of lanes)."""
     out = Path(out or experiment.out)
@@ -424,8 +438,9 @@ def run(experiment: Experiment, *, out=None, workdirs=None, rows: Sequence[str] 
     from nvs_jax import train
 
     written = []
-    for k, (seed, task, row) in enumerate(jobs(experiment, rows, seeds)):
-        if lane is not None and k % lanes != lane:
+    job_list = jobs(experiment, rows, seeds)
+    for (seed, task, row), job_lane in zip(job_list, lanes_of(job_list, lanes)):
+        if lane is not None and job_lane != lane:
             continue
         rec = record_dir(out, task, row.name, seed)
         where = f"{task.folder + ' ' if task.folder else ''}{row.name} seed {seed}"

@@ -232,3 +232,18 @@ def test_feature_resolution_spec_gives_the_wider_row_the_same_wall_time():
     assert {k: v for k, v in wide.overrides.items() if base.overrides.get(k) != v} == {"feature_size": 32}
     sparse = ex.load(root / "sparse.py")
     assert [r.name for r in sparse.rows if r.overrides.get("train_eval")] == ["deepvoxels"]
+
+
+def test_lanes_alternate_each_row_between_tasks():
+    """`lanes_of`: every job on exactly one lane, the lanes' job counts within one of each other, and a row
+    that is costly on every task (the first row here) spread over both lanes -- the plain k mod lanes split
+    put it on lane 0 for every task of an even row count (breaks if the block offset is dropped)."""
+    tasks = [ex.Task(f"t{i}", path=f"/nowhere/{i}") for i in range(6)]
+    rows = ("costly", "b", "c", "d")
+    job_list = [(s, t, r) for s in (0, 1) for t in tasks for r in rows]
+    lanes = ex.lanes_of(job_list, 2)
+    assert len(lanes) == len(job_list) and set(lanes) == {0, 1}
+    assert abs(lanes.count(0) - lanes.count(1)) <= 1
+    costly = [ln for (_, _, r), ln in zip(job_list, lanes) if r == "costly"]
+    assert costly.count(0) == costly.count(1) == 6
+    assert ex.lanes_of(job_list, 2) == lanes and set(ex.lanes_of(job_list, 3)) == {0, 1, 2}
