@@ -57,7 +57,9 @@ class Row:
     split (``(workdir, task, split, train_ds, seed) -> Measured``, its ``meta["step"]`` the step scored:
     a task the model reaches through more than its ``predict``, as a GAN through inversion);
     ``steps``: the row's own step budget (default: the experiment's; ``--steps`` does not change it);
-    ``main``: part of the main comparison."""
+    ``main``: part of the main comparison; ``records``: another experiment's ``out`` folder that trains
+    and records this row (the same tasks, split and steps): this experiment reads its records there
+    and never trains it, so a row two experiments share is trained once."""
 
     name: str
     model: str
@@ -70,6 +72,7 @@ class Row:
     score: Callable | None = None
     steps: int | None = None
     main: bool = False
+    records: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -445,6 +448,11 @@ def run(experiment: Experiment, *, out=None, workdirs=None, rows: Sequence[str] 
         rec = record_dir(out, task, row.name, seed)
         where = f"{task.folder + ' ' if task.folder else ''}{row.name} seed {seed}"
         row_steps = row.steps or steps
+        if row.records is not None:
+            state = "recorded" if _recorded(record_dir(row.records, task, row.name, seed), experiment.split,
+                                            row_steps, task.name) else "not recorded yet"
+            print(f"== {where}: trained by the experiment in {row.records} ({state})", flush=True)
+            continue
         if _recorded(rec, experiment.split, row_steps, task.name):
             print(f"== {where}: recorded", flush=True)
             continue
@@ -472,10 +480,11 @@ def load_records(experiment: Experiment, out=None, steps: int | None = None) -> 
     out = Path(out or experiment.out)
     steps = experiment.steps if steps is None else steps
     learned = {r.name: r.steps or steps for r in experiment.rows}
+    elsewhere = {r.name: Path(r.records) for r in experiment.rows if r.records is not None}
     found = {}
     for task in experiment.tasks:
         for name in experiment.labels:
-            folder = out / "runs" / task.folder / name
+            folder = elsewhere.get(name, out) / "runs" / task.folder / name
             recs = []
             for d in sorted(folder.glob("seed*")) if folder.is_dir() else []:
                 if _recorded(d, experiment.split, learned.get(name), task.name):

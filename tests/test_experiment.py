@@ -114,6 +114,29 @@ def test_a_grown_task_is_rescored_keeping_what_the_training_measured(tmp_path):
     assert ex.run(grown, out=out, workdirs=work, rows=["fast"]) == []  # now recorded
 
 
+def test_a_row_shared_with_another_experiment_is_read_there_and_never_trained(tmp_path):
+    """``Row.records``: the row's records are those its own experiment wrote; the borrowing experiment
+    trains only its other rows, and its claims pair the borrowed records with its own."""
+    import dataclasses
+
+    owner = toy_experiment(rows=toy_experiment().rows[:1], claims=())
+    ex.run(owner, out=tmp_path / "owner", workdirs=tmp_path / "work_owner")
+    shared = dataclasses.replace(owner.rows[0], records=str(tmp_path / "owner"))
+    e = toy_experiment(rows=(shared, toy_experiment().rows[1]))
+    out = tmp_path / "borrower"
+    written = ex.run(e, out=out, workdirs=tmp_path / "work")
+    assert sorted((r["model"], r["seed"]) for r in written) == [("slow", 0), ("slow", 1)]
+    assert not (out / "runs" / "fast").exists()
+    recs = ex.load_records(e, out)
+    assert [r["_dir"] for r in recs[("toy", "fast")]] == [tmp_path / "owner/runs/fast" / f"seed{s}" for s in (0, 1)]
+    found = ex.report(e, out=out)
+    assert {f["claim"] for f in json.loads((out / "findings.json").read_text())} == {"fast beats slow",
+                                                                                       "fast beats grey"}
+    rows = {r["row"]: r for r in found["tables"]["toy"]}
+    own = results.read_record(tmp_path / "owner/runs/fast/seed1")["metrics"]["colour_err"]["mean"]
+    assert rows["fast"]["metrics"]["colour_err"]["seeds"][1] == pytest.approx(own)
+
+
 def test_a_row_on_part_of_the_task_is_compared_on_the_subset(tmp_path):
     """A row that scores only some examples: the whole table says how many each row scored; the table
     is repeated on the subset; a claim between rows that scored different examples is tested there

@@ -1,0 +1,80 @@
+"""DeepVoxels' ablations at the 10-view regime of `sparse.py`: the occlusion net, the grid, the view count
+and rotational pose noise, each against DeepVoxels itself on three of its objects, three seeds.
+
+    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/sparse_ablations.py run --lanes 2
+    .venv/bin/python experiments/deepvoxels/sparse_ablations.py report
+
+The DeepVoxels row is `sparse.py`'s (its records are read from ``results/sparse``, never retrained
+here), so each ablation pairs with it by seed. Objects: cube, chair, mug (a box, thin legs, a curved
+handle; those `features.py` chose on val). The rows are the paper's ablations (Sec. 4, "Ablation
+studies": no occlusion network, coarser grids, fewer views) and its pose-noise study (supplement), at
+the cpu preset's 2,000 steps; the 5-view row takes 5 of the 10 views evenly in view order and is
+compared with nearest neighbour on the same 5 views as well as with DeepVoxels on all 10.
+
+Cost (measured in the records, 2-core machine): a DeepVoxels run ≈ 4–8 min per object and seed; the
+36 runs ≈ 1.5 h on two lanes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+from pathlib import Path
+
+from nvs_jax import experiment as ex
+
+HERE = Path(__file__).resolve().parent
+_spec = importlib.util.spec_from_file_location("deepvoxels_dense_spec", HERE / "experiment.py")
+DENSE = importlib.util.module_from_spec(_spec)  # the 48-view spec's module: its view subsets, noise, references
+_spec.loader.exec_module(DENSE)
+SPARSE = ex.load(HERE / "sparse.py")
+OBJECTS = ("cube", "chair", "mug")
+IMAGE = ("psnr", "ssim")
+
+_DV = next(r for r in SPARSE.rows if r.name == "deepvoxels")
+
+
+def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, **over):
+    prepare = DENSE.views(fraction, noise) if fraction < 1.0 or noise > 0 else None
+    return ex.Row(name, model, label, {**_DV.overrides, **over}, prepare=prepare)
+
+
+ROWS = (
+    dataclasses.replace(_DV, label="DeepVoxels (10 views, sparse.py's row)", records=SPARSE.out),
+    ablation("deepvoxels_no_occlusion", "DeepVoxels, no occlusion net", "deepvoxels_no_occlusion"),
+    ablation("deepvoxels_grid8", "DeepVoxels, grid 8³ (D 16)", grid_resolution=8),
+    ablation("deepvoxels_views5", "DeepVoxels, 5 of the 10 views", fraction=0.5),
+    ablation("deepvoxels_noise5", "DeepVoxels, training rotations ±5°", noise=5.0),
+)
+REFERENCES = (
+    next(r for r in SPARSE.references if r.name == "ref_nn"),
+    ex.Reference("ref_nn_views5", "nearest neighbour, 5 of the 10 views", DENSE.reference("nn", 0.5)),
+)
+
+
+def claim(text, a, b, metrics=IMAGE):
+    return ex.Claim(text, a, b, metrics, per_task=True)
+
+
+CLAIMS = (
+    claim("the occlusion net helps", "deepvoxels", "deepvoxels_no_occlusion", IMAGE + ("abs_rel",)),
+    claim("a finer grid helps (16³ vs 8³)", "deepvoxels", "deepvoxels_grid8", IMAGE + ("abs_rel",)),
+    claim("more views help (10 vs 5)", "deepvoxels", "deepvoxels_views5"),
+    claim("pose noise hurts (0 vs ±5°)", "deepvoxels", "deepvoxels_noise5"),
+    claim("DeepVoxels beats nearest neighbour", "deepvoxels", "ref_nn"),
+    claim("DeepVoxels on 5 views beats nearest neighbour on them", "deepvoxels_views5", "ref_nn_views5"),
+)
+
+EXPERIMENT = ex.Experiment(
+    name="deepvoxels_sparse_ablations", title="DeepVoxels' ablations at 10 training views, three objects, cpu preset",
+    rows=ROWS, references=REFERENCES, claims=CLAIMS, steps=SPARSE.steps, seeds=SPARSE.seeds, split=SPARSE.split,
+    tasks=tuple(t for t in SPARSE.tasks if t.name in OBJECTS),
+    columns=SPARSE.columns, clusters=SPARSE.clusters, strata=SPARSE.strata,
+    pool=True, curve=SPARSE.curve,
+    note="64², 10 training views per object (sparse.py's data), the 24-view spiral scored; cpu preset, batch 1. "
+         "\"all\" pools the three objects. The DeepVoxels row is sparse.py's records.",
+    out=str(HERE / "results" / "sparse_ablations"), workdirs="out/deepvoxels_sparse_ablations_runs")
+
+if __name__ == "__main__":
+    sys.exit(ex.main(EXPERIMENT, spec_path=__file__))
