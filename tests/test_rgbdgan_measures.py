@@ -220,6 +220,30 @@ def test_regressor_beats_the_shuffled_control_on_held_out_cars(cars, regressor):
         M.predict_pose(regressor, te["rgb"][:, :16, :16])
 
 
+def test_camera_following_passes_cars_that_turn_and_fails_cars_that_do_not(cars, regressor):
+    """`rgbdgan_curriculum.camera_following`, the curriculum's switch: 16 true renders at the commanded
+    cameras pass (error far below chance, p < 0.05); the same cars drawn at one azimuth whatever the
+    command fail (breaks if the readings and their chance level trade places or the commands reach the
+    render shuffled)."""
+    from nvs_jax import rgbdgan_curriculum as rc
+
+    def render(turn):
+        def fn(az, el, seeds):
+            assert np.all(seeds == np.arange(rc.FOLLOW_SEED, rc.FOLLOW_SEED + len(az)))
+            a = az if turn else np.zeros_like(az)
+            return np.concatenate([cars["render"](a[i:i + PAIRS], el[i:i + PAIRS])[0]
+                                   for i in range(0, len(az), PAIRS)])
+        return fn
+
+    lim = (-np.deg2rad(17.5), np.deg2rad(17.5))
+    follows = rc.camera_following(render(True), regressor, (-np.pi, np.pi), lim, n=16)
+    assert follows["passed"] and follows["p"] < 0.01 and follows["az_err"] < 0.6 * follows["chance"], follows
+    still = rc.camera_following(render(False), regressor, (-np.pi, np.pi), lim, n=16)
+    assert not still["passed"] and still["p"] > 0.05, still
+    with pytest.raises(ValueError, match="alpha"):
+        rc.camera_following(render(True), regressor, (-np.pi, np.pi), lim, n=4, alpha=0.0)
+
+
 # --------------------------------------------------------------------------------------------------
 # Consistency at ±Δ
 

@@ -1,5 +1,4 @@
-"""DeepVoxels' ablations at the 10-view regime of `sparse.py`: the occlusion net, the grid, the view count
-and rotational pose noise, each against DeepVoxels itself on three of its objects, three seeds.
+"""DeepVoxels' ablations at the 10-view regime of `sparse.py`: the occlusion net, the grid, and the view count, each against DeepVoxels itself on three of its objects, three seeds.
 
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/sparse_ablations.py run --lanes 2
     .venv/bin/python experiments/deepvoxels/sparse_ablations.py report
@@ -7,12 +6,11 @@ and rotational pose noise, each against DeepVoxels itself on three of its object
 The DeepVoxels row is `sparse.py`'s (its records are read from ``results/sparse``, never retrained
 here), so each ablation pairs with it by seed. Objects: cube, chair, mug (a box, thin legs, a curved
 handle; those `features.py` chose on val). The rows are the paper's ablations (Sec. 4, "Ablation
-studies": no occlusion network, coarser grids, fewer views) and its pose-noise study (supplement), at
-the cpu preset's 2,000 steps; the 5-view row takes 5 of the 10 views evenly in view order and is
+studies": no occlusion network, a coarser grid, fewer views) at the cpu preset's 2,000 steps; the 5-view row takes 5 of the 10 views evenly in view order and is
 compared with nearest neighbour on the same 5 views as well as with DeepVoxels on all 10.
 
 Cost (measured in the records, 2-core machine): a DeepVoxels run ≈ 4–8 min per object and seed; the
-36 runs ≈ 1.5 h on two lanes.
+27 runs ≈ 1.5 h on two lanes.
 """
 
 from __future__ import annotations
@@ -45,7 +43,6 @@ ROWS = (
     ablation("deepvoxels_no_occlusion", "DeepVoxels, no occlusion net", "deepvoxels_no_occlusion"),
     ablation("deepvoxels_grid8", "DeepVoxels, grid 8³ (D 16)", grid_resolution=8),
     ablation("deepvoxels_views5", "DeepVoxels, 5 of the 10 views", fraction=0.5),
-    ablation("deepvoxels_noise5", "DeepVoxels, training rotations ±5°", noise=5.0),
 )
 REFERENCES = (
     next(r for r in SPARSE.references if r.name == "ref_nn"),
@@ -61,7 +58,6 @@ CLAIMS = (
     claim("the occlusion net helps", "deepvoxels", "deepvoxels_no_occlusion", IMAGE + ("abs_rel",)),
     claim("a finer grid helps (16³ vs 8³)", "deepvoxels", "deepvoxels_grid8", IMAGE + ("abs_rel",)),
     claim("more views help (10 vs 5)", "deepvoxels", "deepvoxels_views5"),
-    claim("pose noise hurts (0 vs ±5°)", "deepvoxels", "deepvoxels_noise5"),
     claim("DeepVoxels beats nearest neighbour", "deepvoxels", "ref_nn"),
     claim("DeepVoxels on 5 views beats nearest neighbour on them", "deepvoxels_views5", "ref_nn_views5"),
 )

@@ -91,6 +91,31 @@ def real_reference(task, split):
                        unsummarised=rm.ANGLES, meta={"pose_regressor": rid})
 
 
+def curriculum_train(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clean_ds):
+    """`nvs_jax.rgbdgan_curriculum.fit`: the 3D loss off until the images follow the camera (checked
+    every 250 steps by the committed pose regressor's permutation test on objects the measures never
+    see), on from there."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from nvs_jax import camera, rgbdgan_curriculum as rc
+
+    regressor, _ = _regressor(EXPERIMENT.tasks[0])
+
+    def follows(state, cfg):
+        predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
+
+        def render(az, el, seeds):
+            c2w = camera.spherical_pose_jax(jnp.asarray(az), jnp.asarray(el), cfg.camera_radius)
+            return np.asarray(predict(state, {"tgt_c2w": c2w, "seed": jnp.asarray(seeds, jnp.int32)})["image"])
+        return rc.camera_following(render, regressor, cfg.azimuth_range, cfg.elevation_range)
+
+    fitted, meta = rc.fit(spec, train_ds, workdir, train_cfg, model_cfg, follows=follows, check_every=250,
+                          val_ds=val_ds, preset="cpu")
+    return fitted, train_ds, meta
+
+
 def variant(name, label, fid=None, main=False):
     return ex.Row(name, name, label, {"tensorboard": False}, paper={"fid": fid} if fid else {}, main=main)
 
@@ -119,6 +144,11 @@ ROWS = (
     ex.Row("rgbdgan_stylegan_camera_all", "rgbdgan_stylegan",
            "StyleGAN + 3D loss, the camera styles every level (beyond the paper)",
            {"tensorboard": False, "camera_levels": 4}),
+    # beyond the paper: the same embedding, L_3D shaping the depth only (no gradient to the RGB), switched on
+    # once the images follow the camera (`nvs_jax.rgbdgan_curriculum`)
+    ex.Row("rgbdgan_stylegan_curriculum", "rgbdgan_stylegan",
+           "StyleGAN, camera styles every level, 3D loss on depth from when the images follow the camera (beyond "
+           "the paper)", {"tensorboard": False, "camera_levels": 4, "rgb_grad_3d": False}, train=curriculum_train),
 )
 CLAIMS = tuple(
     ex.Claim(f"the 3D loss improves camera control ({g})", f"rgbdgan_{g}", f"rgbdgan_{g}_no3d",
@@ -129,7 +159,7 @@ CLAIMS = tuple(
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
               "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan_camera_all",
-              "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
+              "rgbdgan_stylegan_curriculum", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
     ex.Claim("the depth floor keeps the background behind", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor",
@@ -141,6 +171,8 @@ CLAIMS = tuple(
              "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("the camera styling every level improves geometry over the official embedding",
              "rgbdgan_stylegan_camera_all", "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
+    ex.Claim("the curriculum improves geometry over the camera styling every level", "rgbdgan_stylegan_curriculum",
+             "rgbdgan_stylegan_camera_all", (AZ, "pose_rec_err", "bg_nearer")),
 )
 
 EXPERIMENT = ex.Experiment(
