@@ -106,6 +106,12 @@ class DeepVoxelsConfig:
     gru_candidate: the integration GRU's candidate nonlinearity: "relu" (official; unbounded, so the
       persistent grid can run away: measured, the no-occlusion variant's grid norm went from 3 to 6e6
       between steps 250 and 450 on one cpu run) or "tanh" (the textbook ConvGRU's, bounded).
+    blocks: "compact" (the cpu preset's nets: one conv per U-Net level, a one-conv rendering tail) or
+      "official" (the official blocks, `UNet`'s ``official``: in-layers, prep and post convs, BN + ReLU
+      out-layers where the official U-Nets are not linear, a prep conv in each feature downsampling
+      block, a post conv in each rendering upsampling block and its nf0 -> nf0/2 -> 3 head).
+    occlusion_widths: "constant" (every level of the occlusion U-Net ``occlusion_features`` wide) or
+      "official" (doubling from it, capped at 4×: 4 -> 8 -> 16 at the official width).
     grid_from_data: when the training data is in the official layout (its ``intrinsics.txt`` gives a grid
       barycenter, a near plane and a scale), `configure` takes grid_center = barycenter, grid_side =
       scale (the official voxel size is scale / R) and near_plane from it.
@@ -138,6 +144,8 @@ class DeepVoxelsConfig:
     near_plane: float = 0.0
     grid_from_data: bool = True
     gru_candidate: str = "relu"
+    blocks: str = "compact"
+    occlusion_widths: str = "constant"
 
     def __post_init__(self):
         for name in ("image_size", "feature_size", "grid_resolution", "grid_features", "nf0", "max_features",
@@ -157,6 +165,10 @@ class DeepVoxelsConfig:
             raise ValueError(f"grid_resolution must be divisible by 4 (two inpainting levels), got {self.grid_resolution}")
         if self.num_depth < 0 or (self.num_depth and self.num_depth % 2):
             raise ValueError(f"num_depth must be 0 (= 2R) or a positive even int, got {self.num_depth}")
+        if self.blocks not in ("compact", "official"):
+            raise ValueError(f"blocks must be 'compact' or 'official', got {self.blocks!r}")
+        if self.occlusion_widths not in ("constant", "official"):
+            raise ValueError(f"occlusion_widths must be 'constant' or 'official', got {self.occlusion_widths!r}")
         if self.gru_candidate not in ("relu", "tanh"):
             raise ValueError(f"gru_candidate must be 'relu' or 'tanh', got {self.gru_candidate!r}")
         if not (np.isfinite(self.near_plane) and self.near_plane >= 0):
@@ -246,41 +258,65 @@ class UNet(nn.Module):
     """The pix2pix-style U-Net of the supplement's Fig. 6 in 2D or 3D: ``len(features)`` stride-2 4^dim
     conv levels (LeakyReLU 0.2; BN after all but the first and the innermost), up by bilinear x2 + 3×3 conv (2D) or
     a 4³ stride-2 transposed conv (3D), BN, ReLU, optional dropout, skips concatenated; a final 3^dim
-    conv of [up, input] to ``out_features`` (linear)."""
+    conv of [up, input] to ``out_features`` (linear).
+
+    ``official``: the blocks of the official ``Unet`` / ``Unet3d`` (pytorch_prototyping): a full-resolution
+    3^dim in-layer (BN, LeakyReLU) first, whose output the skips and the final conv see in place of the
+    input; BN on every level but the innermost (whose down and up convs have none, as its centre block);
+    in 2D a 3×3 prep conv (BN, LeakyReLU) before each down conv and a 3×3 post conv (BN, ReLU, dropout)
+    after each up conv. ``out_linear`` False ends in BN + ReLU (the official ``outermost_linear=False``).
+    Kept ours in both: bilinear upsampling in 2D (official: 4×4 transposed convs), and level i's down conv
+    giving ``features[i]`` channels (the official doubles once more below its in-layer)."""
 
     features: tuple[int, ...]
     out_features: int
     dim: int = 2
     dropout: float = 0.0
     impl: str = "auto"
+    official: bool = False
+    out_linear: bool = True
 
     @nn.compact
     def __call__(self, x, *, train):
-        skips, h = [], x
-        last = len(self.features) - 1
+        def drop(h):
+            return nn.Dropout(self.dropout, deterministic=_deterministic(train))(h) if self.dropout else h
+
+        skips, last = [], len(self.features) - 1
+        if self.official:
+            x = nn.leaky_relu(_bn(PadConv(self.features[0], 3, 1, self.dim, use_bias=False, impl=self.impl)(x),
+                                  train), 0.2)
+        h = x
         for i, f in enumerate(self.features):
-            h = PadConv(f, 4, 2, self.dim, use_bias=i in (0, last), impl=self.impl)(h)
-            # No norm on the outermost level (pix2pix) nor on the innermost, which reaches 1×1 in the 2D
-            # nets: at batch 1 its batch variance is 0, so the running variance that evaluation uses
-            # would be ~0 too and blow the bottleneck up by 1/sqrt(eps).
-            if 0 < i < last:
-                h = _bn(h, train)
-            h = nn.leaky_relu(h, 0.2)
+            if self.official:
+                norm = i < last
+                if self.dim == 2:
+                    h = PadConv(h.shape[-1], 3, 1, 2, use_bias=not norm)(h)
+                    h = nn.leaky_relu(_bn(h, train) if norm else h, 0.2)
+            else:
+                # No norm on the outermost level (pix2pix) nor on the innermost, which reaches 1×1 in the 2D
+                # nets: at batch 1 its batch variance is 0, so the running variance that evaluation uses
+                # would be ~0 too and blow the bottleneck up by 1/sqrt(eps).
+                norm = 0 < i < last
+            h = PadConv(f, 4, 2, self.dim, use_bias=not norm if self.official else i in (0, last), impl=self.impl)(h)
+            h = nn.leaky_relu(_bn(h, train) if norm else h, 0.2)
             skips.append(h)
         skips.pop()
-        for f in reversed((self.features[0],) + tuple(self.features[:-1])):
+        for j, f in enumerate(reversed((self.features[0],) + tuple(self.features[:-1]))):
+            norm = not (self.official and j == 0)  # the official centre block's up conv has no norm
             if self.dim == 2:
                 b, hh, ww, c = h.shape
                 h = jax.image.resize(h, (b, 2 * hh, 2 * ww, c), "bilinear")
-                h = PadConv(f, 3, 1, 2, use_bias=False)(h)
+                h = PadConv(f, 3, 1, 2, use_bias=not norm)(h)
             else:
-                h = ConvTranspose3D(f, use_bias=False, impl=self.impl)(h)
-            h = nn.relu(_bn(h, train))
-            if self.dropout:
-                h = nn.Dropout(self.dropout, deterministic=_deterministic(train))(h)
+                h = ConvTranspose3D(f, use_bias=not norm, impl=self.impl)(h)
+            h = drop(nn.relu(_bn(h, train) if norm else h))
+            if self.official and self.dim == 2:
+                h = drop(nn.relu(_bn(PadConv(f, 3, 1, 2, use_bias=False)(h), train)))
             if skips:
                 h = jnp.concatenate([h, skips.pop()], axis=-1)
-        return PadConv(self.out_features, 3, 1, self.dim, impl=self.impl)(jnp.concatenate([h, x], axis=-1))
+        out = PadConv(self.out_features, 3, 1, self.dim, use_bias=self.out_linear, impl=self.impl)(
+            jnp.concatenate([h, x], axis=-1))
+        return out if self.out_linear else drop(nn.relu(_bn(out, train)))
 
 
 def _widths(first: int, levels: int, cap: int) -> tuple[int, ...]:
@@ -296,12 +332,16 @@ class FeatureNet(nn.Module):
     @nn.compact
     def __call__(self, x, *, train):
         c = self.cfg
+        official = c.blocks == "official"
         n_down = _log2(c.image_size // c.feature_size)
         f = c.nf0
         for i in range(n_down):
             f = min(c.nf0 * 2 ** i, c.max_features)
+            if official:  # the official DownBlock's prep conv (to the block's width in the first block)
+                x = nn.leaky_relu(_bn(PadConv(f if i == 0 else x.shape[-1], 3, 1, use_bias=False)(x), train), 0.2)
             x = nn.leaky_relu(_bn(PadConv(f, 4, 2, use_bias=False)(x), train), 0.2)
-        return UNet(_widths(f, _log2(c.feature_size), c.max_features), c.grid_features)(x, train=train)
+        return UNet(_widths(f, _log2(c.feature_size), c.max_features), c.grid_features, official=official,
+                    out_linear=not official)(x, train=train)
 
 
 class RenderingNet(nn.Module):
@@ -313,15 +353,21 @@ class RenderingNet(nn.Module):
     @nn.compact
     def __call__(self, x, *, train):
         c = self.cfg
+        official = c.blocks == "official"
         n_up = _log2(c.image_size // c.feature_size)
         width = min(c.nf0 * 2 ** n_up, c.max_features)
         h = UNet(_widths(width, _log2(c.feature_size), c.max_features), 4 * c.nf0 if n_up else c.nf0,
-                 dropout=c.render_dropout)(x, train=train)
+                 dropout=c.render_dropout, official=official, out_linear=not (official and n_up))(x, train=train)
+        drop = lambda y: nn.Dropout(c.render_dropout, deterministic=_deterministic(train))(y)  # noqa: E731
         for _ in range(n_up):
-            h = nn.relu(h) if _ == 0 else h
+            h = nn.relu(h) if _ == 0 and not official else h
             b, hh, ww, ch = h.shape
             h = jax.image.resize(h, (b, 2 * hh, 2 * ww, ch), "bilinear")
             h = nn.relu(_bn(PadConv(c.nf0, 3, 1, use_bias=False)(h), train))
+            if official:  # the official UpBlock: dropout, a post conv, BN, ReLU, dropout
+                h = drop(nn.relu(_bn(PadConv(c.nf0, 3, 1, use_bias=False)(drop(h)), train)))
+        if official and n_up:  # the official head: nf0 -> nf0 / 2 (BN, ReLU) -> 3
+            h = nn.relu(_bn(PadConv(max(c.nf0 // 2, 1), 3, 1, use_bias=False)(h), train))
         return 0.5 * jnp.tanh(PadConv(3, 3, 1)(h))
 
 
@@ -375,7 +421,11 @@ class OcclusionNet(nn.Module):
         prep = nn.relu(_bn(PadConv(c.occlusion_features, 3, 1, 3, use_bias=False, impl=c.conv3d_impl)(
             jnp.concatenate([frustum, z], axis=-1)), train))
         levels = min(_log2(d) if _log2(d) is not None else 1, _log2(s), c.occlusion_levels)
-        feats = UNet((c.occlusion_features,) * levels, c.occlusion_features, dim=3, impl=c.conv3d_impl)(prep, train=train)
+        widths = (c.occlusion_features,) * levels if c.occlusion_widths == "constant" else \
+            tuple(min(c.occlusion_features * 2 ** (i + 1), 4 * c.occlusion_features) for i in range(levels))
+        official = c.blocks == "official"
+        feats = UNet(widths, c.occlusion_features, dim=3, impl=c.conv3d_impl, official=official,
+                     out_linear=not official)(prep, train=train)
         return PadConv(1, 3, 1, 3, impl=c.conv3d_impl)(jnp.concatenate([prep, feats, z], axis=-1))[..., 0]
 
 
@@ -423,7 +473,8 @@ class DeepVoxelsNet(nn.Module):
         c = self.cfg
         self.features = FeatureNet(c)
         self.gru = IntegrationGRU(c.grid_features, c.gru_dropout, c.conv3d_impl, c.gru_candidate)
-        self.inpaint = UNet((c.grid_features, 2 * c.grid_features), c.grid_features, dim=3, impl=c.conv3d_impl)
+        self.inpaint = UNet((c.grid_features, 2 * c.grid_features), c.grid_features, dim=3, impl=c.conv3d_impl,
+                            official=c.blocks == "official", out_linear=c.blocks != "official")
         self.occlusion = OcclusionNet(c) if c.use_occlusion else None
         self.collapse_net = None if c.use_occlusion else DepthCollapse(c)
         self.render_net = RenderingNet(c)

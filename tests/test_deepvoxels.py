@@ -243,6 +243,63 @@ def test_wiring(obj, name):
         assert ("d" in state.params) == (name == "dv_pix2pix")
 
 
+def _convs(params):
+    """(kernel shape, has bias) of each `PadConv` of a module, in creation order."""
+    names = sorted((n for n in params if n.startswith("PadConv")), key=lambda n: int(n.split("_")[-1]))
+    conv = [next(iter(params[n].values())) for n in names]  # its one conv (2D: nn.Conv; 3D: Conv3D)
+    return [(tuple(c["kernel"].shape), "bias" in c) for c in conv]
+
+
+def test_official_unet_blocks_are_the_official_layers():
+    """``official``: in-layer, prep + down per level, up + post per level, out-layer (BN + ReLU when not
+    linear), no norm (a bias) at the innermost level's down and up convs; the compact net keeps one conv
+    per level. Breaks if a prep, post or in-layer conv is dropped, or the centre block gets a norm."""
+    x = jnp.ones((1, 16, 16, 3))
+    keys = {"params": jax.random.key(0), "dropout": jax.random.key(1)}
+    compact = jax.eval_shape(lambda: dv.UNet((4, 8, 8), 2).init(keys, x, train=True))["params"]
+    assert _convs(compact) == [((4, 4, 3, 4), True), ((4, 4, 4, 8), False), ((4, 4, 8, 8), True),
+                               ((3, 3, 8, 8), False), ((3, 3, 16, 4), False), ((3, 3, 8, 4), False),
+                               ((3, 3, 7, 2), True)]
+    net = dv.UNet((4, 8, 8), 2, official=True, out_linear=False)
+    official = jax.eval_shape(lambda: net.init(keys, x, train=True))["params"]
+    assert _convs(official) == [
+        ((3, 3, 3, 4), False),                                            # in-layer
+        ((3, 3, 4, 4), False), ((4, 4, 4, 4), False),                     # level 0: prep, down
+        ((3, 3, 4, 4), False), ((4, 4, 4, 8), False),                     # level 1
+        ((3, 3, 8, 8), True), ((4, 4, 8, 8), True),                       # innermost: no norm
+        ((3, 3, 8, 8), True), ((3, 3, 8, 8), False),                      # its up (no norm), post
+        ((3, 3, 16, 4), False), ((3, 3, 4, 4), False),                    # up, post
+        ((3, 3, 8, 4), False), ((3, 3, 4, 4), False),                     # up, post
+        ((3, 3, 8, 2), False)]                                            # out-layer, then BN + ReLU
+    assert sum(n.startswith("BatchNorm") for n in official) == 11
+    v = net.init(keys, x, train=True)
+    ramp = jnp.broadcast_to(jnp.arange(16.0)[None, :, None, None] / 16, x.shape)
+    y = net.apply(v, x + ramp, train=True, rngs={"dropout": jax.random.key(2)}, mutable=["batch_stats"])[0]
+    assert float(y.min()) >= 0.0 and float(y.max()) > 0.0  # the non-linear out-layer
+    cfg = dv.DeepVoxelsConfig(image_size=32, feature_size=8, grid_resolution=8, grid_features=4, nf0=4,
+                              max_features=8, occlusion_widths="official")
+    occ = dv.OcclusionNet(cfg)
+    f = jnp.ones((1, 16, 8, 8, 4))
+    p = jax.eval_shape(lambda: occ.init(keys, f, train=True))["params"]
+    assert [k[0][-1] for k in _convs(p["UNet_0"])][:3] == [8, 16, 16]  # 4 -> 8 -> 16, capped at 4x
+    with pytest.raises(ValueError, match="blocks"):
+        dv.DeepVoxelsConfig(blocks="pytorch")
+    with pytest.raises(ValueError, match="occlusion_widths"):
+        dv.DeepVoxelsConfig(occlusion_widths="wide")
+
+
+@pytest.mark.parametrize("over", [{"blocks": "official"}, {"blocks": "official", "occlusion_widths": "official"}])
+def test_official_blocks_wire_through_the_model(obj, over):
+    spec = models.get("deepvoxels")
+    tc, mc = train.resolve_config(spec, "smoke", {"num_devices": "1", **over})
+    ds = load_dataset(obj, "train", image_size=tc.image_size)
+    state, new, m, pred = _abstract_step(spec, mc, train.train_batch(spec, mc, ds, tc, 0))
+    _, compact = train.resolve_config(spec, "smoke", {"num_devices": "1"})
+    state0, *_ = _abstract_step(spec, compact, train.train_batch(spec, compact, ds, tc, 0))
+    count = lambda s: sum(int(np.prod(x.shape)) for x in jax.tree.leaves(s.params["g"]))  # noqa: E731
+    assert count(state) > count(state0) and pred["image"].shape == (1, 16, 16, 3) and "depth" in pred
+
+
 def test_baseline_pose_codes():
     c2w = jnp.asarray(_poses(2), jnp.float32)
     code = dvb.pose_code(c2w, c2w)
