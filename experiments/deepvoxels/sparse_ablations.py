@@ -33,15 +33,15 @@ IMAGE = ("psnr", "ssim")
 _DV = next(r for r in SPARSE.rows if r.name == "deepvoxels")
 
 
-def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, **over):
+def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, paper=None, **over):
     prepare = DENSE.views(fraction, noise) if fraction < 1.0 or noise > 0 else None
-    return ex.Row(name, model, label, {**_DV.overrides, **over}, prepare=prepare)
+    return ex.Row(name, model, label, {**_DV.overrides, **over}, prepare=prepare, paper=paper or {})
 
 
 ROWS = (
     dataclasses.replace(_DV, label="DeepVoxels (10 views, sparse.py's row)", records=SPARSE.out),
     ablation("deepvoxels_no_occlusion", "DeepVoxels, no occlusion net", "deepvoxels_no_occlusion"),
-    ablation("deepvoxels_grid8", "DeepVoxels, grid 8³ (D 16)", grid_resolution=8),
+    ablation("deepvoxels_grid8", "DeepVoxels, grid 8³ (D 16)", grid_resolution=8, paper={"psnr": 30.13}),
     ablation("deepvoxels_views5", "DeepVoxels, 5 of the 10 views", fraction=0.5),
 )
 REFERENCES = (
