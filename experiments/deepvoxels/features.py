@@ -13,6 +13,8 @@ row gets 2,000 / 4.6 ≈ 430 steps. Scored on the val split (8 views per object,
 box, thin legs, a curved handle), seed 0; the official ratio (features at ⅛ of the image) would be 8²
 at 64², below the preset, and is not run.
 
+The 16² row also has seed 1 (`run --rows deepvoxels --seeds 1`), which `blocks.py` pairs with.
+
 Cost: ≈ 6 min a 16² run and ≈ 9 min a 32² run per object on one core; ≈ 25 min on two lanes.
 """
 
