@@ -65,7 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nvs_jax import camera, evaluation, losses
+from nvs_jax import camera, evaluation, losses, pose_tools
 from nvs_jax.model_interface import ModelSpec, TrainState, apply_gradients, register, schedule
 from nvs_jax.nets.conv3d import Conv3D, ConvTranspose3D
 from nvs_jax.render import voxels
@@ -115,6 +115,12 @@ class DeepVoxelsConfig:
     grid_from_data: when the training data is in the official layout (its ``intrinsics.txt`` gives a grid
       barycenter, a near plane and a scale), `configure` takes grid_center = barycenter, grid_side =
       scale (the official voxel size is scale / R) and near_plane from it.
+    pose_refine: beyond the paper, refine the training rotations jointly with the model: a rotation
+      vector per training view (``params["pose"]`` [V, 3], camera axes, zeros at the start) turns its
+      camera about its own centre, c2w[:3, :3] · R(v) (`pose_tools.turn_camera`), wherever the view is
+      a target (the render's gradient reaches v) or a source (lifted at the turned pose, no gradient).
+      The poses have their own Adam (``pose_lr``); their gradient is zero before the training fraction
+      ``pose_start``. ``num_views`` (V) is set by `configure` from the training data.
     """
 
     image_size: int = 512
@@ -146,6 +152,10 @@ class DeepVoxelsConfig:
     gru_candidate: str = "relu"
     blocks: str = "compact"
     occlusion_widths: str = "constant"
+    pose_refine: bool = False
+    pose_lr: float = 1e-3
+    pose_start: float = 0.0
+    num_views: int = 0
 
     def __post_init__(self):
         for name in ("image_size", "feature_size", "grid_resolution", "grid_features", "nf0", "max_features",
@@ -183,9 +193,13 @@ class DeepVoxelsConfig:
         for name in ("l1_weight", "gan_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr_g", "lr_d"):
-            if getattr(self, name) <= 0:
+        for name in ("lr_g", "lr_d", "pose_lr"):
+            if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 <= self.pose_start < 1.0:
+            raise ValueError(f"pose_start must lie in [0, 1), got {self.pose_start}")
+        if isinstance(self.num_views, bool) or not isinstance(self.num_views, int) or self.num_views < 0:
+            raise ValueError(f"num_views must be an int >= 0 (configure sets it from the data), got {self.num_views!r}")
 
     @property
     def depth_planes(self) -> int:
@@ -517,9 +531,9 @@ class DeepVoxelsNet(nn.Module):
         out["image"] = self.render_net(feats, train=train) + 0.5
         return out
 
-    def __call__(self, image, intrinsics, c2w, old, tgt_intrinsics, tgt_c2w, *, train):
+    def __call__(self, image, intrinsics, c2w, old, tgt_intrinsics, tgt_c2w, *, train, pose_gradient=False):
         new, update = self.integrate(image, intrinsics, c2w, old, train=train)
-        return self.render(new, tgt_intrinsics, tgt_c2w, train=train), new, update
+        return self.render(new, tgt_intrinsics, tgt_c2w, train=train, pose_gradient=pose_gradient), new, update
 
 
 class PatchGAN(nn.Module):
@@ -575,7 +589,8 @@ def neighbour_batch(cfg, ds, indices, *, rng, source_ds=None, pick: str = "unifo
     ``src_image``, ``src_c2w``, ``src_intrinsics`` — a view of ``source_ds`` (default ``ds``, the target
     excluded) uniform among the target's ``cfg.num_neighbours`` nearest by cosine of the view direction
     (``pick="nearest"``: the nearest one) — and ``tgt2_image``, ``tgt2_c2w``, ``tgt2_intrinsics``, a second
-    target of ``ds`` drawn uniformly among the other views; ``index`` [B]."""
+    target of ``ds`` drawn uniformly among the other views; ``index`` [B]; with ``cfg.pose_refine`` also
+    ``src_index`` and ``tgt2_index`` [B] (the views whose rotations the step refines)."""
     idx = np.asarray(indices, np.int64)
     same = source_ds is None
     src_ds = ds if same else source_ds
@@ -595,6 +610,8 @@ def neighbour_batch(cfg, ds, indices, *, rng, source_ds=None, pick: str = "unifo
            "src_image": src_ds.images[src], "src_c2w": src_ds.c2w[src], "src_intrinsics": src_ds.intrinsics[src],
            "tgt2_image": ds.images[second], "tgt2_c2w": ds.c2w[second], "tgt2_intrinsics": ds.intrinsics[second],
            "index": idx.astype(np.int32)}
+    if getattr(cfg, "pose_refine", False):
+        out["src_index"], out["tgt2_index"] = src.astype(np.int32), second.astype(np.int32)
     if ds.depths is not None:
         out["tgt_depth"] = ds.depths[idx]
     return out
@@ -604,8 +621,11 @@ def configure(cfg: DeepVoxelsConfig, ds) -> DeepVoxelsConfig:
     """``cfg`` with the grid the training data states: an official-layout dataset's ``intrinsics.txt``
     gives the grid barycenter (its centre), the scale (its side: the official voxel size is scale / R)
     and the near plane (the first frustum plane); with ``grid_from_data`` False, or other data, ``cfg``
-    unchanged. `nvs_jax.train.fit` applies it before training, so the run's config.json holds the grid."""
+    unchanged; with ``pose_refine``, ``num_views`` = the number of training views. `nvs_jax.train.fit`
+    applies it before training, so the run's config.json holds the grid."""
     meta = getattr(ds, "meta", {}) or {}
+    if cfg.pose_refine:  # one rotation per training view
+        cfg = dataclasses.replace(cfg, num_views=len(ds.c2w))
     if not cfg.grid_from_data or "grid_barycenter" not in meta:
         return cfg
     return dataclasses.replace(cfg, grid_center=tuple(float(x) for x in meta["grid_barycenter"]),
@@ -629,8 +649,12 @@ def _nets(cfg: DeepVoxelsConfig):
 
 
 def optimizers(cfg: DeepVoxelsConfig):
-    """Adam 4e-4 for the generator and for the discriminator (official defaults)."""
-    return {"g": optax.adam(cfg.lr_g), "d": optax.adam(cfg.lr_d)}
+    """Adam 4e-4 for the generator and for the discriminator (official defaults); with ``pose_refine``,
+    Adam ``pose_lr`` for the training rotations."""
+    opts = {"g": optax.adam(cfg.lr_g), "d": optax.adam(cfg.lr_d)}
+    if cfg.pose_refine:
+        opts["pose"] = optax.adam(cfg.pose_lr)
+    return opts
 
 
 def _check_batch(cfg: DeepVoxelsConfig, batch) -> None:
@@ -641,8 +665,12 @@ def _check_batch(cfg: DeepVoxelsConfig, batch) -> None:
 
 
 def init(cfg: DeepVoxelsConfig, batch, *, key):
-    """``({"g", "d"} params, {"g", "d": batch stats, "grid": {"volume": zeros [R, R, R, C]}})``."""
+    """``({"g", "d"} params, {"g", "d": batch stats, "grid": {"volume": zeros [R, R, R, C]}})``; with
+    ``pose_refine`` also ``params["pose"]``: zeros [V, 3]."""
     _check_batch(cfg, batch)
+    if cfg.pose_refine and cfg.num_views < 1:
+        raise ValueError("pose_refine needs num_views, the number of training views (configure sets it from the "
+                         "training data)")
     gen, disc = _nets(cfg)
     kg, kd = jax.random.split(key)
     r, c = cfg.grid_resolution, cfg.grid_features
@@ -654,7 +682,8 @@ def init(cfg: DeepVoxelsConfig, batch, *, key):
 
     vg = jax.jit(g_init)(kg)
     vd = jax.jit(lambda k, x: disc.init(k, x, train=False))(kd, batch["tgt_image"] - 0.5)
-    return ({"g": vg["params"], "d": vd["params"]},
+    pose = {"pose": jnp.zeros((cfg.num_views, 3), jnp.float32)} if cfg.pose_refine else {}
+    return ({"g": vg["params"], "d": vd["params"], **pose},
             {"g": {"batch_stats": vg["batch_stats"]}, "d": {"batch_stats": vd["batch_stats"]},
              "grid": {"volume": grid}})
 
@@ -699,8 +728,9 @@ def crop(x, border: int):
 
 def train_step(cfg: DeepVoxelsConfig, state: TrainState, batch, *, key, fraction, optimizers):
     """Integrate the source into the grid, render both targets, one Adam step for G and one for D, both
-    from the same state (the official loop stepped D before G's backward through it)."""
-    del fraction
+    from the same state (the official loop stepped D before G's backward through it). With
+    ``pose_refine`` the training rotations of the three views step with G, on G's loss (their
+    gradient is zero before the fraction ``pose_start``)."""
     if batch["tgt_image"].shape[0] != 1:
         raise ValueError(f"DeepVoxels trains with batch size 1 (one persistent grid), got {batch['tgt_image'].shape[0]}")
     gen, disc = _nets(cfg)
@@ -708,6 +738,8 @@ def train_step(cfg: DeepVoxelsConfig, state: TrainState, batch, *, key, fraction
     real = jnp.concatenate([batch["tgt_image"], batch["tgt2_image"]])  # [2, H, W, 3]
     tgt_k = jnp.concatenate([batch["intrinsics"], batch["tgt2_intrinsics"]])
     tgt_c2w = jnp.concatenate([batch["tgt_c2w"], batch["tgt2_c2w"]])
+    src_c2w = batch["src_c2w"][0]
+    refine = cfg.pose_refine
     border = border_pixels(cfg.image_size)
     old = state.collections["grid"]["volume"]
 
@@ -716,10 +748,15 @@ def train_step(cfg: DeepVoxelsConfig, state: TrainState, batch, *, key, fraction
                               mutable=["batch_stats"])
         return out, upd["batch_stats"]
 
-    def g_loss(g_params):
+    def g_loss(g_params, pose):
+        tgt, src = tgt_c2w, src_c2w
+        if refine:
+            tgt_idx = jnp.concatenate([batch["index"], batch["tgt2_index"]])
+            tgt = jax.vmap(pose_tools.turn_camera)(tgt_c2w, pose[tgt_idx])
+            src = jax.lax.stop_gradient(pose_tools.turn_camera(src_c2w, pose[batch["src_index"][0]]))
         (out, new, update), g_upd = gen.apply(
             {"params": g_params, **state.collections["g"]}, batch["src_image"][0], batch["src_intrinsics"][0],
-            batch["src_c2w"][0], old, tgt_k, tgt_c2w, train=True, rngs={"dropout": k_g}, mutable=["batch_stats"])
+            src, old, tgt_k, tgt, train=True, pose_gradient=refine, rngs={"dropout": k_g}, mutable=["batch_stats"])
         fake = out["image"]
         l1 = jnp.mean(jnp.abs(crop(fake, border) - crop(real, border)))
         logits, _ = d_apply(state.params["d"], state.collections["d"]["batch_stats"], fake, k_d)
@@ -730,18 +767,27 @@ def train_step(cfg: DeepVoxelsConfig, state: TrainState, batch, *, key, fraction
                "update": jnp.mean(update)}
         return loss, aux
 
-    (loss_g, aux), g_grads = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"])
+    grads = {}
+    if refine:
+        (loss_g, aux), (grads["g"], pose_grads) = jax.value_and_grad(g_loss, argnums=(0, 1), has_aux=True)(
+            state.params["g"], state.params["pose"])
+        grads["pose"] = pose_grads * (fraction >= cfg.pose_start).astype(pose_grads.dtype)
+    else:
+        (loss_g, aux), grads["g"] = jax.value_and_grad(g_loss, has_aux=True)(state.params["g"], None)
 
     def d_loss(d_params):
         both, stats = d_apply(d_params, state.collections["d"]["batch_stats"],
                               jnp.concatenate([real, aux["fake"]]), k_d)
         return losses.bce_d(both[:2], both[2:]), stats
 
-    (loss_d, d_stats), d_grads = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
-    state, norms = apply_gradients(state, {"g": g_grads, "d": d_grads}, optimizers, collections={
+    (loss_d, d_stats), grads["d"] = jax.value_and_grad(d_loss, has_aux=True)(state.params["d"])
+    state, norms = apply_gradients(state, grads, optimizers, collections={
         "g": {"batch_stats": aux["stats"]}, "d": {"batch_stats": d_stats}, "grid": {"volume": aux["grid"]}})
-    return state, {"loss": loss_g, "loss/d": loss_d, **aux["terms"], **norms, "update_gate": aux["update"],
-                   "grid_norm": jnp.sqrt(jnp.mean(jnp.square(aux["grid"])))}
+    logs = {"loss": loss_g, "loss/d": loss_d, **aux["terms"], **norms, "update_gate": aux["update"],
+            "grid_norm": jnp.sqrt(jnp.mean(jnp.square(aux["grid"])))}
+    if refine:  # how far the rotations have turned, mean over the views (degrees)
+        logs["pose/turn_deg"] = jnp.rad2deg(jnp.mean(jnp.linalg.norm(state.params["pose"], axis=-1)))
+    return state, logs
 
 
 # --------------------------------------------------------------------------------------------------

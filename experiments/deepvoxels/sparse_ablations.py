@@ -33,9 +33,35 @@ IMAGE = ("psnr", "ssim")
 _DV = next(r for r in SPARSE.rows if r.name == "deepvoxels")
 
 
-def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, paper=None, **over):
+def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, paper=None, train=None, **over):
     prepare = DENSE.views(fraction, noise) if fraction < 1.0 or noise > 0 else None
-    return ex.Row(name, model, label, {**_DV.overrides, **over}, prepare=prepare, paper=paper or {})
+    return ex.Row(name, model, label, {**_DV.overrides, **over}, prepare=prepare, paper=paper or {}, train=train)
+
+
+def joint_refined(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clean_ds):
+    """Train with the training rotations refined jointly with the model (`DeepVoxelsConfig.pose_refine`,
+    beyond the paper) and record their error against the clean poses, before and after; the row is
+    then scored and referenced with the refined poses."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from nvs_jax import pose_tools, train
+
+    result = train.fit(spec, train_ds, workdir, train_cfg, model_cfg, val_ds=val_ds, preset="cpu")
+    v = jnp.asarray(jax.device_get(result.state.params["pose"]), jnp.float32)
+    turned = np.asarray(jax.vmap(pose_tools.turn_camera)(jnp.asarray(train_ds.c2w), v))
+    before = pose_tools.rotation_error_deg(train_ds.c2w, clean_ds.c2w)
+    after = pose_tools.rotation_error_deg(turned, clean_ds.c2w)
+    extra = {"rotation_error_deg_noisy": float(np.mean(before)), "rotation_error_deg_refined": float(np.mean(after)),
+             "rotation_error_deg_noisy_median": float(np.median(before)),
+             "rotation_error_deg_refined_median": float(np.median(after)),
+             "rotation_error_deg_refined_per_view": [round(float(x), 4) for x in after],
+             "pose_turn_deg": float(np.rad2deg(np.mean(np.linalg.norm(np.asarray(v), axis=-1))))}
+    return result, dataclasses.replace(train_ds, c2w=turned), extra
+
+
+POSE_LR = 1e-3  # the joint refinement's Adam rate (pose_lr.py chose it on val)
 
 
 ROWS = (
@@ -43,6 +69,9 @@ ROWS = (
     ablation("deepvoxels_no_occlusion", "DeepVoxels, no occlusion net", "deepvoxels_no_occlusion"),
     ablation("deepvoxels_grid8", "DeepVoxels, grid 8³ (D 16)", grid_resolution=8, paper={"psnr": 30.13}),
     ablation("deepvoxels_views5", "DeepVoxels, 5 of the 10 views", fraction=0.5),
+    ablation("deepvoxels_noise5", "DeepVoxels, training rotations ±5°", noise=5.0, paper={"psnr": 23.33}),
+    ablation("deepvoxels_noise5_joint", "DeepVoxels, ±5°, rotations refined jointly with the model", noise=5.0,
+             train=joint_refined, pose_refine=True, pose_lr=POSE_LR),
 )
 REFERENCES = (
     next(r for r in SPARSE.references if r.name == "ref_nn"),
@@ -58,6 +87,8 @@ CLAIMS = (
     claim("the occlusion net helps", "deepvoxels", "deepvoxels_no_occlusion", IMAGE + ("abs_rel",)),
     claim("a finer grid helps (16³ vs 8³)", "deepvoxels", "deepvoxels_grid8", IMAGE + ("abs_rel",)),
     claim("more views help (10 vs 5)", "deepvoxels", "deepvoxels_views5"),
+    claim("pose noise hurts (0 vs ±5°)", "deepvoxels", "deepvoxels_noise5"),
+    claim("joint pose refinement recovers ±5° noise", "deepvoxels_noise5_joint", "deepvoxels_noise5"),
     claim("DeepVoxels beats nearest neighbour", "deepvoxels", "ref_nn"),
     claim("DeepVoxels on 5 views beats nearest neighbour on them", "deepvoxels_views5", "ref_nn_views5"),
 )
