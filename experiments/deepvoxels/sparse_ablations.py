@@ -61,7 +61,7 @@ def joint_refined(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clean_d
     return result, dataclasses.replace(train_ds, c2w=turned), extra
 
 
-POSE_LR = 1e-3  # the joint refinement's Adam rate (pose_lr.py chose it on val)
+POSE_LR = 3e-3  # the joint refinement's Adam rate, chosen on val by pose_lr.py (the largest of its three)
 
 
 ROWS = (

@@ -15,7 +15,14 @@ For each of the 48 objects the measures score (latent seeds 10,000 + i at the co
   opacities leave over goes to the middle plane, which is where a rotation about the centre moves nothing);
 * ``normalised``: Σ_d w_d z_d / Σ_d w_d where Σ_d w_d >= 0.5, no surface (0) elsewhere: the volume's own
   expected surface without the leftover;
-* ``first``: the first plane whose cumulative opacity reaches 0.5, no surface where none does.
+* ``first``: the first plane whose cumulative opacity reaches 0.5, no surface where none does;
+* ``hard``: the volume's own surface, the first plane whose opacity σ_d reaches 0.5 (a property of the
+  sample, not of the ray, so the same 3D surface from both cameras), with the images rendered again
+  through hard weights (``occlusion_logits``: that plane opaque, nothing elsewhere), so each pixel
+  shows one surface point: the pair then is that surface turned by Δ, up to what the 2D renderer adds;
+* ``features``: ``hard``'s depth with the renderer left out: the composited volume features of the
+  hard render (three fixed random projections of the C channels) in place of the images. Sampled from
+  one volume, they are the surface turned by Δ up to trilinear sampling: the probe's own control.
 
 Per depth: its relief over the foreground (P90 − P10, `trajectory.relief`) against the real cars' GT
 relief (val), the background-nearer rate, and the azimuth change recovered from the pair
@@ -38,7 +45,8 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-DEPTHS = ("reported", "normalised", "first")
+DEPTHS = ("reported", "normalised", "first", "hard", "features")
+HARD = 30.0  # |logit| of the hard render: sigmoid(30) = 1 - 9e-14
 
 
 def weights_of(logits) -> np.ndarray:
@@ -94,30 +102,45 @@ def main(argv=None) -> int:
     k = np.asarray(cfg.intrinsics(), np.float32)
 
     @jax.jit
-    def render(params, az, el, seeds):
+    def render(params, az, el, seeds, logits=None):
         z, _ = rgbdgan._latents(cfg, seeds)
         z1, z2 = jnp.split(z, 2, axis=-1)
         w, w2 = (nets["map"].apply({"params": params["map"]}, zz) for zz in (z1, z2))
         c2w = camera.spherical_pose_jax(az, el, cfg.camera_radius)
-        rgb, depth, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), w_render=w2, return_aux=True)
-        return jnp.clip(0.5 * (rgb + 1.0), 0.0, 1.0), depth, aux["logits"], aux["plane_depths"]
+        rgb, depth, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), w_render=w2, return_aux=True,
+                                    occlusion_logits=logits)
+        return jnp.clip(0.5 * (rgb + 1.0), 0.0, 1.0), depth, aux["logits"], aux["plane_depths"], aux["features"]
 
     n, delta = args.objects, rm.DELTA
     seeds = jnp.arange(10_000, 10_000 + n, dtype=jnp.int32)
     az, el = rm.commanded_cameras(cfg.azimuth_range, cfg.elevation_range, n)
     views = []
     for a in (az, az + delta):
-        rgb, depth, logits, planes = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds)
-        d = depths_of(weights_of(logits), np.asarray(planes), rv.middle_depth(gen.num_depth, gen.near, gen.far))
+        rgb, depth, logits, planes, _ = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds)
+        wts = weights_of(logits)
+        d = depths_of(wts, np.asarray(planes), rv.middle_depth(gen.num_depth, gen.near, gen.far))
         # the model's own depth is the reported one: a check that the weights are read as the model reads them
         np.testing.assert_allclose(d["reported"], np.asarray(depth), rtol=1e-4, atol=1e-5)
         pred = spec.predict(cfg, state, {"tgt_c2w": camera.spherical_pose_jax(jnp.asarray(a), jnp.asarray(el),
                                                                                cfg.camera_radius), "seed": seeds})
         np.testing.assert_allclose(np.asarray(pred["depth"]), np.asarray(depth), rtol=1e-5, atol=1e-6)
-        views.append({"rgb": np.asarray(rgb), **d})
+        iso = 1.0 / (1.0 + np.exp(-np.asarray(logits, np.float64))) >= 0.5
+        first = iso & (np.cumsum(iso, axis=1) == 1)  # [N, D, H, W]: the first plane of opacity >= 0.5
+        surf = first.any(axis=1)
+        hard = np.where(surf, np.asarray(planes)[np.argmax(first, axis=1)], 0.0)
+        hard_rgb, hard_depth, _, _, feats = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds,
+                                                   jnp.asarray(np.where(first, HARD, -HARD), jnp.float32))
+        np.testing.assert_allclose(np.asarray(hard_depth)[surf], hard[surf], rtol=1e-5, atol=1e-5)
+        proj = np.asarray(feats, np.float64) @ np.random.default_rng(0).normal(size=(feats.shape[-1], 3))
+        views.append({"rgb": np.asarray(rgb), **d, "hard": hard, "hard_rgb": np.asarray(hard_rgb),
+                      "features": hard, "features_rgb": proj})
 
     real = load_dataset(args.data, "val")
     real_relief = relief(real.depths, real.depths > 0)
+    lo = min(v["features_rgb"].min() for v in views)
+    hi = max(v["features_rgb"].max() for v in views)
+    for v in views:  # one affine map for both views, into [0, 1]
+        v["features_rgb"] = ((v["features_rgb"] - lo) / max(hi - lo, 1e-12)).astype(np.float32)
     fg = rm.foreground_mask(views[0]["rgb"])
     c2w1 = np.asarray(camera.spherical_pose_jax(jnp.asarray(az), jnp.asarray(el), cfg.camera_radius))
     per = {"index": np.arange(n),
@@ -131,15 +154,17 @@ def main(argv=None) -> int:
         bg = rm.background_nearer_rate(d1, fg)  # no-surface pixels count in neither region
         per[f"bg_nearer_{name}"] = np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)
         per[f"surface_{name}"] = (d1 > 0).mean(axis=(1, 2))
-        rec = [pose_tools.recover_azimuth(views[0]["rgb"][i], d1[i], views[1]["rgb"][i], d2[i], k, c2w1[i]).delta
+        im = {"hard": "hard_rgb", "features": "features_rgb"}.get(name, "rgb")
+        rec = [pose_tools.recover_azimuth(views[0][im][i], d1[i], views[1][im][i], d2[i], k, c2w1[i]).delta
                for i in range(n)]
         per[f"pose_rec_err_{name}"] = np.rad2deg(np.abs(np.asarray(rec) - delta))
         print(f"{name}: Δ err {per[f'pose_rec_err_{name}'].mean():.1f}° relief "
-              f"{np.nanmedian(per[f'relief_{name}']):.4f} (real {np.nanmedian(real_relief):.4f}) bg nearer "
-              f"{np.nanmean(per[f'bg_nearer_{name}']):.2f}", flush=True)
+              f"{_summary(per[f'relief_{name}'], np.nanmedian)} (real {np.nanmedian(real_relief):.4f}) bg nearer "
+              f"{_summary(per[f'bg_nearer_{name}'], np.nanmean)}, surface share {per[f'surface_{name}'].mean():.3f}",
+              flush=True)
 
     found = []
-    for name in DEPTHS[1:]:
+    for name in DEPTHS[1:4]:
         found.append(results.finding(f"the {name} depth recovers Δ better than the reported one",
                                      per[f"pose_rec_err_{name}"][None], per["pose_rec_err_reported"][None],
                                      direction="min"))
@@ -152,8 +177,7 @@ def main(argv=None) -> int:
                "opacity_fg_mean": float(np.nanmean(per["opacity_fg"])),
                "opacity_bg_mean": float(np.nanmean(per["opacity_bg"])),
                "recover_s": time.perf_counter() - t0,
-               **{f"{m}_{name}": float(np.nanmean(per[f"{m}_{name}"]) if m != "relief" else
-                                       np.nanmedian(per[f"{m}_{name}"]))
+               **{f"{m}_{name}": _summary(per[f"{m}_{name}"], np.nanmedian if m == "relief" else np.nanmean)
                   for name in DEPTHS for m in ("pose_rec_err", "relief", "bg_nearer", "surface")}}
     out.mkdir(parents=True, exist_ok=True)
     rec = json.loads((out / "probe.json").read_text()) if (out / "probe.json").is_file() else {"steps": {}}
@@ -173,6 +197,12 @@ def main(argv=None) -> int:
     return 0
 
 
+def _summary(x, stat):
+    """``stat`` over the finite values of x; None (null in JSON) when there are none."""
+    x = np.asarray(x, np.float64)
+    return float(stat(x)) if np.isfinite(x).any() else None
+
+
 def _figure(view, fg, path: Path, summary: dict, rows: int = 4) -> None:
     """Four objects: the render, the total opacity, and the three depths (one colour scale per column)."""
     import matplotlib
@@ -182,13 +212,14 @@ def _figure(view, fg, path: Path, summary: dict, rows: int = 4) -> None:
 
     from nvs_jax.io import atomic_write_bytes
 
-    cols = [("rgb", "render"), ("total", "Σ w (opacity)")] + [(d, f"{d} depth") for d in DEPTHS]
+    cols = [("rgb", "render"), ("total", "Σ w (opacity)")] + [(d, f"{d} depth") for d in DEPTHS[:4]] + [
+        ("hard_rgb", "hard render"), ("features_rgb", "hard features")]
     fig, axes = plt.subplots(rows, len(cols), figsize=(2.2 * len(cols), 2.2 * rows))
     for r in range(rows):
         for c, (key, title) in enumerate(cols):
             ax = axes[r, c]
             x = view[key][r]
-            if key == "rgb":
+            if key in ("rgb", "hard_rgb", "features_rgb"):
                 ax.imshow(x)
             else:
                 shown = np.where(x > 0, x, np.nan) if key != "total" else x
