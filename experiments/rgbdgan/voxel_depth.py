@@ -22,14 +22,19 @@ For each of the 48 objects the measures score (latent seeds 10,000 + i at the co
   shows one surface point: the pair then is that surface turned by Δ, up to what the 2D renderer adds;
 * ``features``: ``hard``'s depth with the renderer left out: the composited volume features of the
   hard render (three fixed random projections of the C channels) in place of the images. Sampled from
-  one volume, they are the surface turned by Δ up to trilinear sampling: the probe's own control.
+  one volume, they are the surface turned by Δ up to trilinear sampling;
+* ``truth``: the control with the truth known: the same frustum, cameras, hard compositing and
+  recovery on a hand-made volume in place of the generated one (a box of half-sides 0.3 × 0.15 × 0.1
+  of the scene's unit, textured by smooth random features, empty outside; its surface the first plane
+  where the box's occupancy channel reaches 0.5), read through its composited features.
 
 Per depth: its relief over the foreground (P90 − P10, `trajectory.relief`) against the real cars' GT
 relief (val), the background-nearer rate, and the azimuth change recovered from the pair
 (`pose_tools.recover_azimuth`) against the commanded Δ; per object the total opacity Σ w on the
 foreground and on the background. Findings: paired intervals over the objects (`nvs_jax.results`).
 Writes probe.json (per checkpoint step: summary, per-object columns, findings; a rerun at another
-``--checkpoint`` adds its step), and per_object.csv and probe.png of the step just measured, atomically.
+``--checkpoint`` adds its step), findings.json (every step's findings), and per_object.csv and
+probe.png of the step just measured, atomically.
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-DEPTHS = ("reported", "normalised", "first", "hard", "features")
+DEPTHS = ("reported", "normalised", "first", "hard", "features", "truth")
 HARD = 30.0  # |logit| of the hard render: sigmoid(30) = 1 - 9e-14
 
 
@@ -111,6 +116,25 @@ def main(argv=None) -> int:
                                     occlusion_logits=logits)
         return jnp.clip(0.5 * (rgb + 1.0), 0.0, 1.0), depth, aux["logits"], aux["plane_depths"], aux["features"]
 
+    @jax.jit
+    def frustum_of(params, az, el, seeds, volume):
+        z, _ = rgbdgan._latents(cfg, seeds)
+        z1, _ = jnp.split(z, 2, axis=-1)
+        w = nets["map"].apply({"params": params["map"]}, z1)
+        c2w = camera.spherical_pose_jax(az, el, cfg.camera_radius)
+        _, _, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), volume=volume, return_aux=True)
+        return aux["frustum"]
+
+    @jax.jit
+    def composite_of(params, az, el, seeds, volume, logits):
+        z, _ = rgbdgan._latents(cfg, seeds)
+        z1, _ = jnp.split(z, 2, axis=-1)
+        w = nets["map"].apply({"params": params["map"]}, z1)
+        c2w = camera.spherical_pose_jax(az, el, cfg.camera_radius)
+        _, depth, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), volume=volume,
+                                  occlusion_logits=logits, return_aux=True)
+        return aux["features"], depth
+
     n, delta = args.objects, rm.DELTA
     seeds = jnp.arange(10_000, 10_000 + n, dtype=jnp.int32)
     az, el = rm.commanded_cameras(cfg.azimuth_range, cfg.elevation_range, n)
@@ -137,10 +161,23 @@ def main(argv=None) -> int:
 
     real = load_dataset(args.data, "val")
     real_relief = relief(real.depths, real.depths > 0)
+    box = jnp.asarray(_box_volume(gen, n))
+    for v, a in zip(views, (az, az + delta)):
+        fr = np.asarray(frustum_of(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds, box))
+        occ = fr[..., 0] >= 0.5
+        first = occ & (np.cumsum(occ, axis=1) == 1)
+        surf = first.any(axis=1)
+        planes = np.asarray(rv.plane_depths(gen.num_depth, gen.near, gen.far))
+        v["truth"] = np.where(surf, planes[np.argmax(first, axis=1)], 0.0)
+        feats, tdepth = composite_of(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds, box,
+                                     jnp.asarray(np.where(first, HARD, -HARD), jnp.float32))
+        np.testing.assert_allclose(np.asarray(tdepth)[surf], v["truth"][surf], rtol=1e-5, atol=1e-5)
+        v["truth_rgb"] = np.asarray(feats)[..., 1:4]
     lo = min(v["features_rgb"].min() for v in views)
     hi = max(v["features_rgb"].max() for v in views)
     for v in views:  # one affine map for both views, into [0, 1]
         v["features_rgb"] = ((v["features_rgb"] - lo) / max(hi - lo, 1e-12)).astype(np.float32)
+        v["truth_rgb"] = np.clip(v["truth_rgb"], 0.0, 1.0).astype(np.float32)
     fg = rm.foreground_mask(views[0]["rgb"])
     c2w1 = np.asarray(camera.spherical_pose_jax(jnp.asarray(az), jnp.asarray(el), cfg.camera_radius))
     per = {"index": np.arange(n),
@@ -150,11 +187,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     for name in DEPTHS:
         d1, d2 = views[0][name], views[1][name]
-        per[f"relief_{name}"] = relief(d1, fg & (d1 > 0))
-        bg = rm.background_nearer_rate(d1, fg)  # no-surface pixels count in neither region
+        region = (d1 > 0) if name == "truth" else fg & (d1 > 0)  # the box is its own foreground
+        per[f"relief_{name}"] = relief(d1, region)
+        bg = rm.background_nearer_rate(d1, d1 > 0 if name == "truth" else fg)  # no surface: in neither region
         per[f"bg_nearer_{name}"] = np.where(bg["defined"], bg["nearer"].astype(np.float64), np.nan)
         per[f"surface_{name}"] = (d1 > 0).mean(axis=(1, 2))
-        im = {"hard": "hard_rgb", "features": "features_rgb"}.get(name, "rgb")
+        im = {"hard": "hard_rgb", "features": "features_rgb", "truth": "truth_rgb"}.get(name, "rgb")
         rec = [pose_tools.recover_azimuth(views[0][im][i], d1[i], views[1][im][i], d2[i], k, c2w1[i]).delta
                for i in range(n)]
         per[f"pose_rec_err_{name}"] = np.rad2deg(np.abs(np.asarray(rec) - delta))
@@ -171,6 +209,9 @@ def main(argv=None) -> int:
         found.append(results.finding(f"the {name} depth has more relief than the reported one",
                                      np.nan_to_num(per[f"relief_{name}"])[None],
                                      np.nan_to_num(per["relief_reported"])[None]))
+    found.append(results.finding("the known box gives Δ better than the generated volume's own surface",
+                                 per["pose_rec_err_truth"][None], per["pose_rec_err_features"][None],
+                                 direction="min"))
     found = results.adjust(found)
     summary = {"workdir": str(wd), "step": step, "objects": n, "delta_deg": float(np.rad2deg(delta)),
                "real_relief_median": float(np.nanmedian(real_relief)),
@@ -184,6 +225,9 @@ def main(argv=None) -> int:
     rec["steps"][str(step)] = {"summary": summary, "findings": found,
                                "per_object": {c: np.asarray(v).tolist() for c, v in per.items()}}
     atomic_write_bytes(out / "probe.json", json.dumps(rec, indent=1).encode())
+    flat = [{**f, "step": int(st), "claim": f"step {st}: {f['claim']}"} for st in sorted(rec["steps"], key=int)
+            for f in rec["steps"][st]["findings"]]  # what the README may quote (tests/test_readme_intervals.py)
+    atomic_write_bytes(out / "findings.json", json.dumps(flat, indent=1).encode())
     buf = io.StringIO()
     wr = csv.writer(buf)
     wr.writerow(list(per))
@@ -195,6 +239,21 @@ def main(argv=None) -> int:
     for f in found:
         print(f"{f['claim']}: {f['mean']:+.3g} [{f['lo']:+.3g}, {f['hi']:+.3g}] {f['holm_verdict']}")
     return 0
+
+
+def _box_volume(gen, n: int) -> np.ndarray:
+    """[n, R, R, R, C] the control's volume on ``gen``'s grid (`render.voxels`' axis order): channel 0 the occupancy of a box of half-sides (0.3, 0.15, 0.1) at the origin, the
+    others a smooth random texture in [0.1, 0.9] (a 4³ draw, rng 0, trilinearly upsampled) inside it."""
+    import jax
+
+    g = gen.grid
+    r, c = g.resolution, gen.feature_channels
+    centres = np.asarray(g.centers())  # [R, R, R, 3] world coordinates, in the volume axis order
+    inside = np.all(np.abs(centres) <= np.array([0.3, 0.15, 0.1]), axis=-1).astype(np.float32)
+    coarse = np.random.default_rng(0).uniform(0.1, 0.9, (4, 4, 4, c - 1)).astype(np.float32)
+    tex = np.asarray(jax.image.resize(coarse, (r, r, r, c - 1), "trilinear"))
+    vol = np.concatenate([inside[..., None], tex * inside[..., None]], axis=-1)
+    return np.broadcast_to(vol, (n,) + vol.shape).copy()
 
 
 def _summary(x, stat):
@@ -213,13 +272,13 @@ def _figure(view, fg, path: Path, summary: dict, rows: int = 4) -> None:
     from nvs_jax.io import atomic_write_bytes
 
     cols = [("rgb", "render"), ("total", "Σ w (opacity)")] + [(d, f"{d} depth") for d in DEPTHS[:4]] + [
-        ("hard_rgb", "hard render"), ("features_rgb", "hard features")]
+        ("hard_rgb", "hard render"), ("features_rgb", "hard features"), ("truth_rgb", "control: box")]
     fig, axes = plt.subplots(rows, len(cols), figsize=(2.2 * len(cols), 2.2 * rows))
     for r in range(rows):
         for c, (key, title) in enumerate(cols):
             ax = axes[r, c]
             x = view[key][r]
-            if key in ("rgb", "hard_rgb", "features_rgb"):
+            if key in ("rgb", "hard_rgb", "features_rgb", "truth_rgb"):
                 ax.imshow(x)
             else:
                 shown = np.where(x > 0, x, np.nan) if key != "total" else x
