@@ -1,4 +1,6 @@
-"""DeepVoxels' ablations at the 10-view regime of `sparse.py`: the occlusion net, the grid, and the view count, each against DeepVoxels itself on three of its objects, three seeds.
+"""DeepVoxels' ablations at the 10-view regime of `sparse.py`: the occlusion net, the grid, the view count
+and pose noise (with and without joint refinement), each against DeepVoxels itself on three of its
+objects, three seeds.
 
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/sparse_ablations.py run --lanes 2
     .venv/bin/python experiments/deepvoxels/sparse_ablations.py report
@@ -6,11 +8,14 @@
 The DeepVoxels row is `sparse.py`'s (its records are read from ``results/sparse``, never retrained
 here), so each ablation pairs with it by seed. Objects: cube, chair, mug (a box, thin legs, a curved
 handle; those `features.py` chose on val). The rows are the paper's ablations (Sec. 4, "Ablation
-studies": no occlusion network, a coarser grid, fewer views) at the cpu preset's 2,000 steps; the 5-view row takes 5 of the 10 views evenly in view order and is
-compared with nearest neighbour on the same 5 views as well as with DeepVoxels on all 10.
+studies": no occlusion network, a coarser grid, fewer views, ±5° rotation noise on the training poses) at
+the cpu preset's 2,000 steps; the 5-view row takes 5 of the 10 views evenly in view order and is
+compared with nearest neighbour on the same 5 views as well as with DeepVoxels on all 10. Beyond the
+paper, the noisy poses refined jointly with the model (`DeepVoxelsConfig.pose_refine`, its rate chosen
+on val by `pose_lr.py`), with the rotation error before and after in its records.
 
 Cost (measured in the records, 2-core machine): a DeepVoxels run ≈ 4–8 min per object and seed; the
-27 runs ≈ 1.5 h on two lanes.
+45 runs ≈ 2 h on two lanes.
 """
 
 from __future__ import annotations
