@@ -40,10 +40,18 @@ def main(argv=None) -> int:
     runs = ROOT / spec_file.workdirs
     out = Path(spec_file.out) / "pose_probe"
     rec, rows = {"runs": {}}, {r: {"noisy": [], "clean": [], "refined": []} for r in ROWS}
+    prepare = {r.name: r.prepare for r in spec_file.rows if r.name in ROWS}  # the noise the runs trained with
+    renderers = {}  # one compiled render per model config
+
+    def render_of(mc):
+        if mc not in renderers:
+            renderers[mc] = jax.jit(lambda st, c2w, k: dv.predict(mc, st, {"tgt_c2w": c2w, "intrinsics": k})["image"])
+        return renderers[mc]
+
     for task in spec_file.tasks:
         clean = task.dataset("train", 64)
-        noisy = pose_tools.rotation_noise(clean, 5.0, seed=0)
         for row in ROWS:
+            noisy = prepare[row](clean)
             for seed in spec_file.seeds:
                 wd = runs / task.name / row / f"seed{seed}"
                 if not (wd / "checkpoints").is_dir():
@@ -55,7 +63,7 @@ def main(argv=None) -> int:
                     print(f"{wd}: at step {int(state.step)} of {tc.steps}, left out", flush=True)
                     continue
                 border = dv.border_pixels(mc.image_size)
-                render = jax.jit(lambda st, c2w, k: dv.predict(mc, st, {"tgt_c2w": c2w, "intrinsics": k})["image"])
+                render = render_of(mc)
                 k = jnp.asarray(clean.intrinsics)
                 poses = {"noisy": jnp.asarray(noisy.c2w), "clean": jnp.asarray(clean.c2w)}
                 if "pose" in state.params:

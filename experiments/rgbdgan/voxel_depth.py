@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import io
 import json
 import sys
@@ -62,6 +63,13 @@ def weights_of(logits) -> np.ndarray:
     return np.minimum(s, np.maximum(0.0, 1.0 - before))
 
 
+def first_plane(mask, planes):
+    """Per pixel of ``mask`` [N, D, H, W] (bool): the first plane where it holds ([N, D, H, W], one True
+    at most per pixel) and that plane's depth [N, H, W] (0, no surface, where it never holds)."""
+    first = mask & (np.cumsum(mask, axis=1) == 1)
+    return first, np.where(first.any(axis=1), np.asarray(planes)[np.argmax(first, axis=1)], 0.0)
+
+
 def depths_of(weights, planes, middle) -> dict:
     """The three depths of the module docstring from weights [N, D, H, W] and plane depths [D]."""
     z = np.asarray(planes, np.float64)[None, :, None, None]
@@ -69,9 +77,7 @@ def depths_of(weights, planes, middle) -> dict:
     reported = (weights * z).sum(axis=1) + (1.0 - total) * middle
     surface = total >= 0.5
     normalised = np.where(surface, (weights * z).sum(axis=1) / np.maximum(total, 1e-12), 0.0)
-    cum = np.cumsum(weights, axis=1)
-    hit = cum >= 0.5
-    first = np.where(hit.any(axis=1), np.asarray(planes)[np.argmax(hit, axis=1)], 0.0)
+    _, first = first_plane(np.cumsum(weights, axis=1) >= 0.5, planes)
     return {"reported": reported, "normalised": normalised, "first": first, "total": total}
 
 
@@ -106,54 +112,39 @@ def main(argv=None) -> int:
     nets, _ = rgbdgan._networks(cfg)
     k = np.asarray(cfg.intrinsics(), np.float32)
 
-    @jax.jit
-    def render(params, az, el, seeds, logits=None):
+    @functools.partial(jax.jit, static_argnames="keys")
+    def render(params, az, el, seeds, volume=None, logits=None, *, keys):
+        """The EMA generator at cameras (az, el) for latent seeds, as `rgbdgan.generate` calls it, with
+        ``volume`` / ``logits`` replacing the generated ones: (RGB in [0, 1], depth, {key: aux[key]})."""
         z, _ = rgbdgan._latents(cfg, seeds)
         z1, z2 = jnp.split(z, 2, axis=-1)
         w, w2 = (nets["map"].apply({"params": params["map"]}, zz) for zz in (z1, z2))
         c2w = camera.spherical_pose_jax(az, el, cfg.camera_radius)
-        rgb, depth, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), w_render=w2, return_aux=True,
-                                    occlusion_logits=logits)
-        return jnp.clip(0.5 * (rgb + 1.0), 0.0, 1.0), depth, aux["logits"], aux["plane_depths"], aux["features"]
-
-    @jax.jit
-    def frustum_of(params, az, el, seeds, volume):
-        z, _ = rgbdgan._latents(cfg, seeds)
-        z1, _ = jnp.split(z, 2, axis=-1)
-        w = nets["map"].apply({"params": params["map"]}, z1)
-        c2w = camera.spherical_pose_jax(az, el, cfg.camera_radius)
-        _, _, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), volume=volume, return_aux=True)
-        return aux["frustum"]
-
-    @jax.jit
-    def composite_of(params, az, el, seeds, volume, logits):
-        z, _ = rgbdgan._latents(cfg, seeds)
-        z1, _ = jnp.split(z, 2, axis=-1)
-        w = nets["map"].apply({"params": params["map"]}, z1)
-        c2w = camera.spherical_pose_jax(az, el, cfg.camera_radius)
-        _, depth, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), volume=volume,
-                                  occlusion_logits=logits, return_aux=True)
-        return aux["features"], depth
+        rgb, depth, aux = gen.apply({"params": params["gen"]}, w, c2w, jnp.asarray(k), w_render=w2, volume=volume,
+                                    occlusion_logits=logits, return_aux=True)
+        return jnp.clip(0.5 * (rgb + 1.0), 0.0, 1.0), depth, {key: aux[key] for key in keys}
 
     n, delta = args.objects, rm.DELTA
     seeds = jnp.arange(10_000, 10_000 + n, dtype=jnp.int32)
     az, el = rm.commanded_cameras(cfg.azimuth_range, cfg.elevation_range, n)
     views = []
     for a in (az, az + delta):
-        rgb, depth, logits, planes, _ = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds)
+        rgb, depth, aux = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds,
+                                 keys=("logits", "plane_depths"))
+        logits, planes = np.asarray(aux["logits"]), np.asarray(aux["plane_depths"])
         wts = weights_of(logits)
-        d = depths_of(wts, np.asarray(planes), rv.middle_depth(gen.num_depth, gen.near, gen.far))
+        d = depths_of(wts, planes, rv.middle_depth(gen.num_depth, gen.near, gen.far))
         # the model's own depth is the reported one: a check that the weights are read as the model reads them
         np.testing.assert_allclose(d["reported"], np.asarray(depth), rtol=1e-4, atol=1e-5)
         pred = spec.predict(cfg, state, {"tgt_c2w": camera.spherical_pose_jax(jnp.asarray(a), jnp.asarray(el),
                                                                                cfg.camera_radius), "seed": seeds})
         np.testing.assert_allclose(np.asarray(pred["depth"]), np.asarray(depth), rtol=1e-5, atol=1e-6)
-        iso = 1.0 / (1.0 + np.exp(-np.asarray(logits, np.float64))) >= 0.5
-        first = iso & (np.cumsum(iso, axis=1) == 1)  # [N, D, H, W]: the first plane of opacity >= 0.5
+        first, hard = first_plane(1.0 / (1.0 + np.exp(-logits.astype(np.float64))) >= 0.5, planes)  # σ >= 0.5
         surf = first.any(axis=1)
-        hard = np.where(surf, np.asarray(planes)[np.argmax(first, axis=1)], 0.0)
-        hard_rgb, hard_depth, _, _, feats = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds,
-                                                   jnp.asarray(np.where(first, HARD, -HARD), jnp.float32))
+        hard_rgb, hard_depth, aux = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds,
+                                           logits=jnp.asarray(np.where(first, HARD, -HARD), jnp.float32),
+                                           keys=("features",))
+        feats = aux["features"]
         np.testing.assert_allclose(np.asarray(hard_depth)[surf], hard[surf], rtol=1e-5, atol=1e-5)
         proj = np.asarray(feats, np.float64) @ np.random.default_rng(0).normal(size=(feats.shape[-1], 3))
         views.append({"rgb": np.asarray(rgb), **d, "hard": hard, "hard_rgb": np.asarray(hard_rgb),
@@ -163,16 +154,13 @@ def main(argv=None) -> int:
     real_relief = relief(real.depths, real.depths > 0)
     box = jnp.asarray(_box_volume(gen, n))
     for v, a in zip(views, (az, az + delta)):
-        fr = np.asarray(frustum_of(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds, box))
-        occ = fr[..., 0] >= 0.5
-        first = occ & (np.cumsum(occ, axis=1) == 1)
+        _, _, aux = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds, box, keys=("frustum",))
+        first, v["truth"] = first_plane(np.asarray(aux["frustum"])[..., 0] >= 0.5, planes)  # the box's occupancy
         surf = first.any(axis=1)
-        planes = np.asarray(rv.plane_depths(gen.num_depth, gen.near, gen.far))
-        v["truth"] = np.where(surf, planes[np.argmax(first, axis=1)], 0.0)
-        feats, tdepth = composite_of(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds, box,
-                                     jnp.asarray(np.where(first, HARD, -HARD), jnp.float32))
+        _, tdepth, aux = render(state.params["gen_ema"], jnp.asarray(a), jnp.asarray(el), seeds, box,
+                                jnp.asarray(np.where(first, HARD, -HARD), jnp.float32), keys=("features",))
         np.testing.assert_allclose(np.asarray(tdepth)[surf], v["truth"][surf], rtol=1e-5, atol=1e-5)
-        v["truth_rgb"] = np.asarray(feats)[..., 1:4]
+        v["truth_rgb"] = np.asarray(aux["features"])[..., 1:4]
     lo = min(v["features_rgb"].min() for v in views)
     hi = max(v["features_rgb"].max() for v in views)
     for v in views:  # one affine map for both views, into [0, 1]
@@ -234,7 +222,7 @@ def main(argv=None) -> int:
     for i in range(n):
         wr.writerow([f"{per[c][i]:.6g}" for c in per])
     atomic_write_bytes(out / "per_object.csv", buf.getvalue().encode())
-    _figure(views[0], fg, out / "probe.png", summary)
+    _figure(views[0], out / "probe.png", summary)
     print(json.dumps(summary, indent=1))
     for f in found:
         print(f"{f['claim']}: {f['mean']:+.3g} [{f['lo']:+.3g}, {f['hi']:+.3g}] {f['holm_verdict']}")
@@ -262,8 +250,9 @@ def _summary(x, stat):
     return float(stat(x)) if np.isfinite(x).any() else None
 
 
-def _figure(view, fg, path: Path, summary: dict, rows: int = 4) -> None:
-    """Four objects: the render, the total opacity, and the three depths (one colour scale per column)."""
+def _figure(view, path: Path, summary: dict, rows: int = 4) -> None:
+    """Four objects: the render, the total opacity, four of the depths (one colour scale per panel), the
+    hard render, its features and the control box."""
     import matplotlib
 
     matplotlib.use("Agg")
