@@ -124,6 +124,10 @@ class RGBDGANConfig:
       camera at initialisation (`nvs_jax.rgbdgan_probe.camera_motion`) -- beyond the paper.
     camera_levels: how many of the StyleGAN synthesis levels, from 4², take their style from the camera
       MLP's w_cam (official 2: 4² and 8²); more is beyond the paper.
+    lambda_opacity: weight of `opacity_prior` on the DeepVoxels-based generator's per-sample opacities
+      (``occlusion="opacity"`` only), from step 0 and outside λ_3D -- beyond the paper: it pushes each
+      sample to empty or opaque, so that the composited depth is a surface rather than the weighted mean
+      through a cloud (`experiments/rgbdgan/voxel_depth.py` finds the official generator's a cloud).
     """
 
     generator: str = "stylegan"
@@ -152,6 +156,7 @@ class RGBDGANConfig:
     rgb_grad_3d: bool = True
     camera_gain: float = 1.0
     camera_levels: int = 2
+    lambda_opacity: float = 0.0
     azimuth_range: tuple = (-math.pi, math.pi)
     elevation_range: tuple = rgbdgan_camera.RGBD_GAN_ELEVATION_RANGE
     camera_radius: float = 1.0
@@ -205,9 +210,12 @@ class RGBDGANConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("r1_weight", "lambda_3d", "lambda_geo", "lambda_depth", "depth_min", "occlusion_tolerance",
-                     "lambda_contrast"):
+                     "lambda_contrast", "lambda_opacity"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.lambda_opacity and (self.generator != "deepvoxels" or self.occlusion != "opacity"):
+            raise ValueError("lambda_opacity > 0 acts on per-sample opacities: it needs generator='deepvoxels' "
+                             f"and occlusion='opacity', got {self.generator!r} / {self.occlusion!r}")
         if self.lambda_contrast and not self.use_3d:
             raise ValueError("lambda_contrast > 0 is a term of the 3D loss: it needs use_3d=True")
         if not 0.0 < self.contrast_ratio < 1.0:
@@ -387,17 +395,23 @@ def _networks(cfg: RGBDGANConfig):
                                                                    cfg.camera_gain)}, d
 
 
-def generate(cfg: RGBDGANConfig, g_params, z, azimuth, elevation, noise_keys):
+def generate(cfg: RGBDGANConfig, g_params, z, azimuth, elevation, noise_keys, *, return_logits: bool = False):
     """G(z, c): z [B, Z], angles [B] radians, noise_keys [B] typed keys -> (rgb [B, H, W, 3] in ~[-1, 1],
-    depth [B, H, W]). ``g_params`` is ``{"gen": ..., "map": ...}`` (no "map" for PGGAN)."""
+    depth [B, H, W]). ``g_params`` is ``{"gen": ..., "map": ...}`` (no "map" for PGGAN).
+    ``return_logits`` (the DeepVoxels-based generator, opacity or softmax occlusion): also return its
+    occlusion logits [B, D, H, W]."""
     nets, _ = _networks(cfg)
+    if return_logits and (cfg.generator != "deepvoxels" or cfg.occlusion == "hologan"):
+        raise ValueError("return_logits needs the DeepVoxels-based generator with occlusion 'opacity' or 'softmax'")
     if cfg.generator == "deepvoxels":
         z1, z2 = jnp.split(z, 2, axis=-1)
         w, w2 = (nets["map"].apply({"params": g_params["map"]}, zz) for zz in (z1, z2))
         c2w = camera.spherical_pose_jax(azimuth, elevation, cfg.camera_radius)
         if not cfg.conditional:
             c2w = jnp.broadcast_to(camera.spherical_pose_jax(jnp.zeros(()), jnp.zeros(()), cfg.camera_radius), c2w.shape)
-        return nets["gen"].apply({"params": g_params["gen"]}, w, c2w, jnp.asarray(cfg.intrinsics()), w_render=w2)
+        out = nets["gen"].apply({"params": g_params["gen"]}, w, c2w, jnp.asarray(cfg.intrinsics()), w_render=w2,
+                                return_aux=return_logits)
+        return (out[0], out[1], out[2]["logits"]) if return_logits else out
     theta = camera_code(azimuth, elevation)
     if not cfg.conditional:  # the unconditional baseline: the same (zero) code for every camera
         theta = jnp.zeros_like(theta)
@@ -425,6 +439,15 @@ def batch_3d_loss(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, occlusi
                             occlusion_tolerance=occlusion_tolerance, normalize="all", gradient=gradient)
     return jnp.mean(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0, 0))(rgb1, depth1, rgb2, depth2, intrinsics,
                                                                     c2w1, c2w2))
+
+
+def opacity_prior(logits):
+    """Beyond the paper: the mean over samples of Neural Volumes' beta prior (Lombardi et al. 2019; there
+    on the ray's accumulated opacity, here on each sample) on the opacity σ = sigmoid(logits),
+    log(0.1 + σ) + log(1.1 − σ), shifted by its value at σ ∈ {0, 1} so that it is 0 there and
+    log(0.36 / 0.11) ≈ 1.19 at σ = ½. logits [...] -> scalar ≥ 0 (up to rounding)."""
+    sigma = jax.nn.sigmoid(logits)
+    return jnp.mean(jnp.log(0.1 + sigma) + jnp.log(1.1 - sigma)) - math.log(0.11)
 
 
 def camera_contrast(rgb1, depth1, rgb2, depth2, intrinsics, c2w1, c2w2, *, ratio, occlusion_aware,
@@ -585,10 +608,16 @@ def train_step(cfg, state, batch, *, key, fraction, optimizers):
     d_params = state.params["dis"]
 
     def g_loss(gp):
-        rgb, depth = generate(cfg, gp, z, az, el, nk)
+        if cfg.lambda_opacity:
+            rgb, depth, logits = generate(cfg, gp, z, az, el, nk, return_logits=True)
+        else:
+            rgb, depth = generate(cfg, gp, z, az, el, nk)
         adv = losses.nonsaturating_g(_discriminate(cfg, d_params, rgb))
         terms = {"adv": adv}
         loss = adv
+        if cfg.lambda_opacity:  # beyond the paper, from step 0: samples empty or opaque
+            terms["opacity"] = opacity_prior(logits)
+            loss = loss + cfg.lambda_opacity * terms["opacity"]
         if cfg.use_3d:
             l3d = batch_3d_loss(rgb[:half], depth[:half], rgb[half:], depth[half:], k, c2w1, c2w2,
                                 occlusion_aware=on if cfg.occlusion_aware else False, depth_weight=cfg.geo_weight,
@@ -696,6 +725,11 @@ VARIANTS = {
     "deepvoxels": dict(generator="deepvoxels", use_3d=True, occlusion="opacity", lambda_3d=0.3),
     "deepvoxels_no3d": dict(generator="deepvoxels", use_3d=False, occlusion="opacity"),
     "deepvoxels_softmax": dict(generator="deepvoxels", use_3d=True, occlusion="softmax", lambda_3d=0.3),
+    # beyond the paper: the same, each sample's opacity pushed to 0 or 1 (`opacity_prior`); λ 10 gives the
+    # prior's gradient the adversarial term's size at the official cpu run's step-3,000 generator (seed 0:
+    # global norms 0.147 per unit λ against 1.77)
+    "deepvoxels_binary": dict(generator="deepvoxels", use_3d=True, occlusion="opacity", lambda_3d=0.3,
+                              lambda_opacity=10.0),
     "hologan": dict(generator="deepvoxels", use_3d=False, occlusion="hologan"),
 }
 # Sizes of the DeepVoxels-based generator per preset (`nvs_jax.rgbdgan_voxel`: the official widths at

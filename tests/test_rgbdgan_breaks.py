@@ -44,10 +44,10 @@ def _one_step(variant, depth_min):
     return mc, state, batch, key, {n: float(v) for n, v in m.items()}
 
 
-@pytest.mark.parametrize("variant", ["stylegan", "pggan", "stylegan_contrast"])
+@pytest.mark.parametrize("variant", ["stylegan", "pggan", "stylegan_contrast", "deepvoxels_binary"])
 def test_generator_loss_is_its_terms_with_their_signs_and_weights(variant):
-    """loss/g = adv + λ_3D (L_3D + λ_d floor [+ λ_c contrast]) at fraction 1, from the logged terms (breaks
-    if the floor's sign flips, the 3D term is multiplied by 0 or a weight is dropped)."""
+    """loss/g = adv [+ λ_o opacity] + λ_3D (L_3D + λ_d floor [+ λ_c contrast]) at fraction 1, from the
+    logged terms (breaks if the floor's sign flips, the 3D term is multiplied by 0 or a weight is dropped)."""
     mc, _, _, _, m = _one_step(variant, 1.5)
     assert m["warmup_on"] == 1.0
     assert m["loss/g_3d"] > 1e-3 and m["loss/g_depth_floor"] > 1e-3  # both terms carry weight here
@@ -55,6 +55,9 @@ def test_generator_loss_is_its_terms_with_their_signs_and_weights(variant):
     if mc.lambda_contrast:
         inner += mc.lambda_contrast * m["loss/g_contrast"]
     want = m["loss/g_adv"] + mc.lambda_3d * inner
+    if mc.lambda_opacity:
+        assert m["loss/g_opacity"] > 1e-3
+        want += mc.lambda_opacity * m["loss/g_opacity"]
     np.testing.assert_allclose(m["loss/g"], want, rtol=1e-5)
 
 
@@ -96,3 +99,27 @@ def test_every_conditional_generator_follows_its_camera(variant):
         a = gen(jnp.array([0.0]), jnp.array([0.0]))
         b = gen(jnp.array([1.5]), jnp.array([0.25]))
     assert float(jnp.max(jnp.abs(a - b))) > 1e-3
+
+
+def test_opacity_prior_is_the_per_sample_beta_prior():
+    """`opacity_prior` against a loop over samples: 0 at σ ∈ {0, 1}, log(0.36 / 0.11) at σ = ½, and the
+    mean of log(0.1 + σ) + log(1.1 − σ) − log(0.11) elsewhere."""
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0, 3, (2, 5, 3, 4)).astype(np.float32)
+    want = 0.0
+    for v in logits.ravel().astype(np.float64):
+        s = 1.0 / (1.0 + np.exp(-v))
+        want += np.log(0.1 + s) + np.log(1.1 - s) - np.log(0.1) - np.log(1.1)
+    want /= logits.size
+    np.testing.assert_allclose(float(rgbdgan.opacity_prior(jnp.asarray(logits))), want, rtol=1e-5)
+    np.testing.assert_allclose(float(rgbdgan.opacity_prior(jnp.zeros(3))), np.log(0.36 / 0.11), rtol=1e-6)
+    assert abs(float(rgbdgan.opacity_prior(jnp.array([-30.0, 30.0])))) < 1e-5
+
+
+def test_opacity_prior_only_where_there_are_opacities():
+    with pytest.raises(ValueError, match="lambda_opacity"):
+        rgbdgan.variant_config("stylegan", "smoke", lambda_opacity=1.0)
+    with pytest.raises(ValueError, match="lambda_opacity"):
+        rgbdgan.variant_config("deepvoxels_softmax", "smoke", lambda_opacity=1.0)
+    with pytest.raises(ValueError, match="return_logits"):
+        rgbdgan.generate(rgbdgan.variant_config("pggan", "smoke"), {}, None, None, None, None, return_logits=True)

@@ -133,6 +133,8 @@ ROWS = (
     variant("rgbdgan_deepvoxels_no3d", "DeepVoxels (opacity)", 28.6),
     variant("rgbdgan_deepvoxels", "DeepVoxels (opacity) + 3D loss", 31.2),
     variant("rgbdgan_deepvoxels_softmax", "DeepVoxels (softmax) + 3D loss"),
+    # beyond the paper: each sample's opacity pushed to empty or opaque (`rgbdgan.opacity_prior`, λ 10)
+    variant("rgbdgan_deepvoxels_binary", "DeepVoxels (opacity) + 3D loss, opacities pushed to 0 or 1 (beyond the paper)"),
     # beyond the paper (issue of the geometry study): L_3D shapes the depth only, the camera-contrast term the images
     variant("rgbdgan_stylegan_contrast", "StyleGAN + 3D loss on depth + camera contrast (beyond the paper)"),
     # beyond the paper: the mapping and camera MLPs at G's learning rate (the official 1e-5 is 100x below it)
@@ -159,7 +161,7 @@ CLAIMS = tuple(
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
               "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan_camera_all",
-              "rgbdgan_stylegan_curriculum", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
+              "rgbdgan_stylegan_curriculum", "rgbdgan_deepvoxels_binary", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
     ex.Claim("the depth floor keeps the background behind", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor",
@@ -171,6 +173,8 @@ CLAIMS = tuple(
              "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("the camera styling every level improves geometry over the official embedding",
              "rgbdgan_stylegan_camera_all", "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
+    ex.Claim("binary opacities improve the voxel generator's geometry", "rgbdgan_deepvoxels_binary",
+             "rgbdgan_deepvoxels", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("the curriculum improves geometry over the camera styling every level", "rgbdgan_stylegan_curriculum",
              "rgbdgan_stylegan_camera_all", (AZ, "pose_rec_err", "bg_nearer")),
 )
