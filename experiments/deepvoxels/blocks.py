@@ -1,7 +1,7 @@
 """The official DeepVoxels blocks against the cpu preset's compact nets at the 10-view regime, on val at
-equal step budget (2,000 steps), three objects, seeds 0–1 (the occlusion-widths row seed 0).
+equal step budget (2,000 steps), three objects, seeds 0–2 (the occlusion-widths row seed 0).
 
-    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/features.py run --rows deepvoxels --seeds 0,1
+    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/features.py run --rows deepvoxels --seeds 0,1,2
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/blocks.py run --lanes 2
     .venv/bin/python experiments/deepvoxels/blocks.py report
 
@@ -48,9 +48,9 @@ CLAIMS = (
 
 EXPERIMENT = dataclasses.replace(
     FEATURES, name="deepvoxels_blocks", title="DeepVoxels' official blocks at 10 views, on val, equal steps",
-    rows=ROWS, references=REFERENCES, claims=CLAIMS, seeds=(0, 1),
+    rows=ROWS, references=REFERENCES, claims=CLAIMS, seeds=(0, 1, 2),
     note="64², 10 training views per object (sparse.py's data), the 8 val views scored; cpu preset, batch 1, "
-         "seeds 0–1 (the occlusion-widths row seed 0), 2,000 steps every row. \"all\" pools the three objects. The compact row is features.py's.",
+         "seeds 0–2 (the occlusion-widths row seed 0), 2,000 steps every row. \"all\" pools the three objects. The compact row is features.py's.",
     out=str(HERE / "results" / "blocks"), workdirs="out/deepvoxels_blocks_runs")
 
 if __name__ == "__main__":
