@@ -6,7 +6,13 @@ import os
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _flags:
-    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=2").strip()
+    _flags += " --xla_force_host_platform_device_count=2"
+# Compiling is most of the suite's time (smoke-sized models, compiled once or twice each): tests compile
+# without LLVM's expensive passes, 1.6x faster on tests/test_rgbdgan_breaks.py. The library, its
+# benchmarks and experiments compile at XLA's defaults. Subprocesses started by tests inherit the flags.
+if "xla_backend_optimization_level" not in _flags:
+    _flags += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = _flags.strip()
 
 import jax  # noqa: E402
 

@@ -35,6 +35,13 @@ SMOKE = {"features": "8", "pose_features": "8", "progress": "false", "eval_every
 # Tiny room datasets, in memory and in the nvs_jax layout on disk
 
 
+
+def _one_device_flags() -> str:
+    """This process's XLA flags (the suite's compiler options, `conftest.py`) on one host device: the
+    reference is compiled with the same options, so the two processes can agree bit for bit."""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+    return " ".join(flags + ["--xla_force_host_platform_device_count=1"])
+
 def _views(rng, v):
     """Smooth random images (so a network can fit them) with depth, and poses near the identity."""
     yy, xx = np.mgrid[0:SIZE, 0:SIZE] / SIZE
@@ -197,7 +204,7 @@ def test_resume_after_sigkill_gives_the_uninterrupted_parameters(tmp_path, refer
             f"steps={STEPS}", "ckpt_every=2", "keep=2", *(f"{k}={v}" for k, v in SMOKE.items())]
     # A fresh process on one device: the program the reference ran, compiled anew. The resumed process
     # loads that executable from the persistent cache instead of compiling it a second time.
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=1",
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": _one_device_flags(),
            "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "xla_cache"),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}
     work = tmp_path / "killed"

@@ -4,6 +4,8 @@
         --seeds 0 --out out/rgbdgan_dvgen_retrain          # the run (its checkpoint is not committed), ≈ 70 min
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/rgbdgan/voxel_depth.py \
         out/rgbdgan_runs/rgbdgan_deepvoxels/seed0 --out experiments/rgbdgan/results/voxel_depth
+    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/rgbdgan/voxel_depth.py \
+        out/rgbdgan_runs/rgbdgan_deepvoxels_binary/seed0 --out experiments/rgbdgan/results/voxel_depth_binary
 
 The generator (`nvs_jax.rgbdgan_voxel.VoxelSynthesis`, opacity occlusion as the car config) renders one
 volume from two cameras, so the truth of a pair is known: view a + Δ is view a's volume turned by Δ.
@@ -88,6 +90,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="folder for probe.json, per_object.csv, probe.png")
     p.add_argument("--objects", type=int, default=48)
     p.add_argument("--checkpoint", default="latest", help="a kept step, or latest")
+    p.add_argument("--baseline", default=None, help="another run's probe.json: this run against it at the same "
+                   "step, paired by object (the same latents and commanded cameras)")
     args = p.parse_args(argv)
 
     import jax
@@ -101,8 +105,8 @@ def main(argv=None) -> int:
     from trajectory import relief
 
     wd, out = Path(args.workdir), Path(args.out)
-    spec, tc, cfg, _ = train.load_run(wd, "rgbdgan_deepvoxels")
-    if cfg.generator != "deepvoxels" or cfg.occlusion != "opacity":
+    spec, tc, cfg, _ = train.load_run(wd)
+    if not spec.name.startswith("rgbdgan_") or cfg.generator != "deepvoxels" or cfg.occlusion != "opacity":
         raise SystemExit(f"{wd}: the probe reads the opacity generator's weights; this run is "
                          f"{cfg.generator} / {cfg.occlusion}")
     which = "latest" if args.checkpoint == "latest" else int(args.checkpoint)
@@ -200,8 +204,25 @@ def main(argv=None) -> int:
     found.append(results.finding("the known box gives Δ better than the generated volume's own surface",
                                  per["pose_rec_err_truth"][None], per["pose_rec_err_features"][None],
                                  direction="min"))
+    if args.baseline:
+        base = json.loads(Path(args.baseline).read_text())["steps"].get(str(step))
+        if base is None:
+            raise SystemExit(f"{args.baseline}: no probe at step {step}; probe the baseline run at that step first")
+        bp = {c: np.asarray(v, np.float64) for c, v in base["per_object"].items()}
+        if len(bp["index"]) != n:
+            raise SystemExit(f"{args.baseline}: {len(bp['index'])} objects at step {step}, this probe {n}")
+        for col, direction, what in (("pose_rec_err_reported", "min", "recovers Δ from its reported depth better"),
+                                     ("pose_rec_err_hard", "min", "recovers Δ from its σ ≥ 0.5 surface better"),
+                                     ("pose_rec_err_features", "min", "recovers Δ from that surface's features better"),
+                                     ("opacity_fg", "max", "has more opacity on the car"),
+                                     ("opacity_bg", "min", "has less opacity off the car"),
+                                     ("surface_hard", "max", "has a σ ≥ 0.5 surface at more pixels")):
+            a_, b_ = np.asarray(per[col], np.float64), bp[col]
+            keep = np.isfinite(a_) & np.isfinite(b_)  # an object without a car (or background) pixel: left out
+            found.append(results.finding(f"this run {what} than the baseline", a_[keep][None], b_[keep][None],
+                                         direction=direction))
     found = results.adjust(found)
-    summary = {"workdir": str(wd), "step": step, "objects": n, "delta_deg": float(np.rad2deg(delta)),
+    summary = {"workdir": str(wd), "baseline": args.baseline, "step": step, "objects": n, "delta_deg": float(np.rad2deg(delta)),
                "real_relief_median": float(np.nanmedian(real_relief)),
                "opacity_fg_mean": float(np.nanmean(per["opacity_fg"])),
                "opacity_bg_mean": float(np.nanmean(per["opacity_bg"])),
