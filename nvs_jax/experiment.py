@@ -388,10 +388,14 @@ def lanes_of(job_list, lanes: int) -> list[int]:
     """The lane of each job of `jobs` (a stable split, the same whatever is recorded): within each (seed,
     task) block the rows go round the lanes, starting one lane further on in each block, so a row whose
     runs are costly (DeepVoxels beside its cheap baselines) alternates between the lanes from task to task
-    instead of landing on one lane for every task."""
+    instead of landing on one lane for every task. A row another experiment trains (``records``) is
+    never trained here: it goes to lane 0, which reports its state, and takes no turn."""
     blocks: dict = {}
     out = []
-    for seed, task, _ in job_list:
+    for seed, task, row in job_list:
+        if getattr(row, "records", None) is not None:
+            out.append(0)
+            continue
         b = blocks.setdefault((seed, task.name), [len(blocks), 0])
         out.append((b[0] + b[1]) % lanes)
         b[1] += 1
@@ -815,14 +819,22 @@ def _read_curve(path: Path) -> dict:
 # --------------------------------------------------------------------------------------- command line
 
 
-def load(path) -> Experiment:
-    """The `Experiment` named ``EXPERIMENT`` in the experiment file ``path``."""
+def load_module(path):
+    """The module of the experiment file ``path`` (its rows, references and helpers, for a spec that
+    builds on another's)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no experiment file")
-    spec = importlib.util.spec_from_file_location(f"experiment_{path.parent.name}", path)
+    spec = importlib.util.spec_from_file_location(f"experiment_{path.parent.name}_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def load(path) -> Experiment:
+    """The `Experiment` named ``EXPERIMENT`` in the experiment file ``path``."""
+    path = Path(path)
+    module = load_module(path)
     if not isinstance(getattr(module, "EXPERIMENT", None), Experiment):
         raise ValueError(f"{path}: defines no EXPERIMENT (an nvs_jax.experiment.Experiment)")
     return module.EXPERIMENT

@@ -3,7 +3,6 @@ the sources and targets of the orbit task, the per-view scores against loops ove
 self-consistency, the one-view training set of the GAN, and a smoke run of the whole benchmark spec."""
 
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
@@ -173,10 +172,9 @@ def test_by_offset_matches_a_loop():
 
 
 def _spec():
-    spec = importlib.util.spec_from_file_location("compare_spec", ROOT / "experiments/compare/experiment.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from nvs_jax import experiment as ex
+
+    return ex.load_module(ROOT / "experiments/compare/experiment.py")
 
 
 def test_the_whole_benchmark_runs_at_smoke_size(tmp_path):

@@ -270,3 +270,19 @@ def test_lanes_alternate_each_row_between_tasks():
     costly = [ln for (_, _, r), ln in zip(job_list, lanes) if r == "costly"]
     assert costly.count(0) == costly.count(1) == 6
     assert ex.lanes_of(job_list, 2) == lanes and set(ex.lanes_of(job_list, 3)) == {0, 1, 2}
+
+
+def test_rows_trained_elsewhere_take_no_lane_turn():
+    """A borrowed row (``records``: another experiment trains it) costs nothing here, so the rows trained
+    here split over the lanes as if it were absent (breaks if it takes a turn: with a borrowed row
+    between two trained ones, both trained rows of a task land on one lane and the other idles)."""
+    borrowed = ex.Row("b", "m", "borrowed", records="/elsewhere")
+    first, second = ex.Row("t1", "m", "trained"), ex.Row("t2", "m", "trained")
+    task = ex.Task("t0", path="/nowhere/0")
+    job_list = [(0, task, r) for r in (first, borrowed, second)]
+    assert ex.lanes_of(job_list, 2) == [0, 0, 1]  # the borrowed row on lane 0, which reports it
+    tasks = [ex.Task(f"t{i}", path=f"/nowhere/{i}") for i in range(4)]
+    job_list = [(s, t, r) for s in (0, 1) for t in tasks for r in (first, borrowed, second)]
+    lanes = ex.lanes_of(job_list, 2)
+    mine = [ln for (_, _, r), ln in zip(job_list, lanes) if r is not borrowed]
+    assert mine.count(0) == mine.count(1)

@@ -393,6 +393,7 @@ def test_train_evaluate_render_report_end_to_end(tmp_path):
     mesh = train.make_mesh(0)
     state = train.restore_state(spec, tc, mc, work, train.get_batch(test, [0, 1]), mesh, "latest")
     predict = train.make_predict(spec, mc, mesh)
+    assert train.make_predict(spec, mc, mesh) is predict  # one compiled predict per config, not one per call
     for r in rows[:3]:
         i = int(r["index"])
         batch = train.put_batch(train.get_batch(test, [i, i]), mesh)

@@ -21,16 +21,13 @@ Cost (measured in the records, 2-core machine): a DeepVoxels run ≈ 4–8 min p
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import sys
 from pathlib import Path
 
 from nvs_jax import experiment as ex
 
 HERE = Path(__file__).resolve().parent
-_spec = importlib.util.spec_from_file_location("deepvoxels_dense_spec", HERE / "experiment.py")
-DENSE = importlib.util.module_from_spec(_spec)  # the 48-view spec's module: its view subsets, noise, references
-_spec.loader.exec_module(DENSE)
+DENSE = ex.load_module(HERE / "experiment.py")  # the 48-view spec's module: its view subsets, noise, references
 SPARSE = ex.load(HERE / "sparse.py")
 OBJECTS = ("cube", "chair", "mug")
 IMAGE = ("psnr", "ssim")

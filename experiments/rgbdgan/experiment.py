@@ -102,9 +102,12 @@ def curriculum_train(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clea
     from nvs_jax import camera, rgbdgan_curriculum as rc
 
     regressor, _ = _regressor(EXPERIMENT.tasks[0])
+    compiled = {}  # one jitted predict per config, not one per check (each new jit would compile again)
 
     def follows(state, cfg):
-        predict = jax.jit(lambda st, inp: spec.predict(cfg, st, inp))
+        if cfg not in compiled:
+            compiled[cfg] = jax.jit(lambda st, inp, cfg=cfg: spec.predict(cfg, st, inp))
+        predict = compiled[cfg]
 
         def render(az, el, seeds):
             c2w = camera.spherical_pose_jax(jnp.asarray(az), jnp.asarray(el), cfg.camera_radius)

@@ -271,9 +271,11 @@ def make_train_step(spec: models_lib.ModelSpec, model_cfg, mesh, *, nan_guard: b
 
 
 @functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=16)
 def make_predict(spec: models_lib.ModelSpec, model_cfg, mesh):
     """``predict(state, batch) -> prediction``, jitted (state replicated, batch sharded along B, output
-    replicated). Only the model's declared inputs of ``batch`` reach it."""
+    replicated). Only the model's declared inputs of ``batch`` reach it. Cached like `make_eval_step`, so
+    that predicting run after run of one config (a model fitted per scene) compiles once."""
     repl, data_sh = shardings(mesh)
 
     def predict(state, batch):
