@@ -725,9 +725,9 @@ VARIANTS = {
     "deepvoxels": dict(generator="deepvoxels", use_3d=True, occlusion="opacity", lambda_3d=0.3),
     "deepvoxels_no3d": dict(generator="deepvoxels", use_3d=False, occlusion="opacity"),
     "deepvoxels_softmax": dict(generator="deepvoxels", use_3d=True, occlusion="softmax", lambda_3d=0.3),
-    # beyond the paper: the same, each sample's opacity pushed to 0 or 1 (`opacity_prior`); λ 10 gives the
-    # prior's gradient the adversarial term's size at the official cpu run's step-3,000 generator (seed 0:
-    # global norms 0.147 per unit λ against 1.77)
+    # beyond the paper: the same, each sample's opacity pushed to 0 or 1 (`opacity_prior`); λ 10 puts the
+    # prior's gradient near the adversarial term's at the official cpu run's step-3,000 generator (seed 0,
+    # `experiments/rgbdgan/opacity_weight.py`: global norms 0.147 per unit λ against 1.77, ratio 12.1)
     "deepvoxels_binary": dict(generator="deepvoxels", use_3d=True, occlusion="opacity", lambda_3d=0.3,
                               lambda_opacity=10.0),
     "hologan": dict(generator="deepvoxels", use_3d=False, occlusion="hologan"),
