@@ -1,14 +1,12 @@
 """experiments/rgbdgan/turntable.py: the frame layout and the one depth scale per object."""
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 
-_PATH = Path(__file__).resolve().parents[1] / "experiments" / "rgbdgan" / "turntable.py"
-_spec = importlib.util.spec_from_file_location("rgbdgan_turntable", _PATH)
-tt = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tt)
+from nvs_jax import experiment as ex
+
+tt = ex.load_module(Path(__file__).resolve().parents[1] / "experiments" / "rgbdgan" / "turntable.py")
 
 
 def test_frames_put_each_object_on_a_row_image_then_depth():

@@ -1,19 +1,15 @@
 """experiments/rgbdgan/voxel_depth.py: the opacity weights and the three depths it reads from a voxel
 generator's logits, against the model's own compositing and hand-made columns."""
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 
 import jax.numpy as jnp
 
-from nvs_jax import rgbdgan_voxel as rv
+from nvs_jax import experiment as ex, rgbdgan_voxel as rv
 
-_PATH = Path(__file__).resolve().parents[1] / "experiments" / "rgbdgan" / "voxel_depth.py"
-_spec = importlib.util.spec_from_file_location("rgbdgan_voxel_depth", _PATH)
-vd = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(vd)
+vd = ex.load_module(Path(__file__).resolve().parents[1] / "experiments" / "rgbdgan" / "voxel_depth.py")
 
 
 def test_the_reported_depth_is_the_models_composite():
