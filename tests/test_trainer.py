@@ -26,13 +26,6 @@ from nvs_jax.data import load_dataset
 HERE = Path(__file__).resolve().parent
 
 
-
-def _one_device_flags() -> str:
-    """This process's XLA flags (the suite's compiler options, `conftest.py`) on one host device: the
-    reference is compiled with the same options, so the two processes can agree bit for bit."""
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
-    return " ".join(flags + ["--xla_force_host_platform_device_count=1"])
-
 def leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(tree))]
 
@@ -122,10 +115,11 @@ def test_train_eval_logs_the_training_split_beside_val(tmp_path):
 def test_toy_model_resumes_after_sigkill_to_the_identical_state(tmp_path, toy_reference):
     _, ref = toy_reference
     work = tmp_path / "killed"
+    from test_train import _one_device_flags, kill_after_checkpoint
+
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": _one_device_flags(),
            "PYTHONPATH": str(HERE) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     cmd = [sys.executable, str(HERE / "toy_model.py"), str(work), "12"]
-    from test_train import kill_after_checkpoint
 
     killed_at = kill_after_checkpoint(cmd, env, work / "checkpoints", 4)
     assert 4 <= killed_at < 12
