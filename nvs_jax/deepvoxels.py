@@ -106,10 +106,12 @@ class DeepVoxelsConfig:
     gru_candidate: the integration GRU's candidate nonlinearity: "relu" (official; unbounded, so the
       persistent grid can run away: measured, the no-occlusion variant's grid norm went from 3 to 6e6
       between steps 250 and 450 on one cpu run) or "tanh" (the textbook ConvGRU's, bounded).
-    blocks: "compact" (the cpu preset's nets: one conv per U-Net level, a one-conv rendering tail) or
-      "official" (the official blocks, `UNet`'s ``official``: in-layers, prep and post convs, BN + ReLU
-      out-layers where the official U-Nets are not linear, a prep conv in each feature downsampling
-      block, a post conv in each rendering upsampling block and its nf0 -> nf0/2 -> 3 head).
+    blocks: "official" (the default and the cpu preset's: the official blocks, `UNet`'s ``official``:
+      in-layers, prep and post convs, BN + ReLU out-layers where the official U-Nets are not linear, a
+      prep conv in each feature downsampling block, a post conv in each rendering upsampling block and
+      its nf0 -> nf0/2 -> 3 head; kept because they beat the compact nets on val,
+      ``experiments/deepvoxels/blocks.py``) or "compact" (the smoke preset's, and that of the tables
+      trained before the switch: one conv per U-Net level, a one-conv rendering tail).
     occlusion_widths: "constant" (every level of the occlusion U-Net ``occlusion_features`` wide) or
       "official" (doubling from it, capped at 4×: 4 -> 8 -> 16 at the official width).
     grid_from_data: when the training data is in the official layout (its ``intrinsics.txt`` gives a grid
@@ -150,7 +152,7 @@ class DeepVoxelsConfig:
     near_plane: float = 0.0
     grid_from_data: bool = True
     gru_candidate: str = "relu"
-    blocks: str = "compact"
+    blocks: str = "official"
     occlusion_widths: str = "constant"
     pose_refine: bool = False
     pose_lr: float = 1e-3
@@ -793,15 +795,16 @@ def train_step(cfg: DeepVoxelsConfig, state: TrainState, batch, *, key, fraction
 # --------------------------------------------------------------------------------------------------
 # Presets and registration
 
-# CPU: 64² images, 16² features, R 16, C 16, D 32, narrow 2D nets. With 32² features a step took 1.1-1.3 s
-# (and 4 min to compile) on the shared 2-core machine, too slow for a 2,000-step run within ~15 min
-# (experiments/bench_deepvoxels/ measures the step).
+# CPU: 64² images, 16² features, R 16, C 16, D 32, narrow 2D nets with the official blocks (on val at 10
+# views the compact one-conv nets scored 1.13 dB lower: experiments/deepvoxels/blocks.py). With 32²
+# features a step took 1.1-1.3 s (and 4 min to compile) on the shared 2-core machine, too slow for a
+# 2,000-step run within ~15 min (experiments/bench_deepvoxels/ measures the step).
 _CPU = dict(image_size=64, feature_size=16, grid_resolution=16, grid_features=16, nf0=8, max_features=32,
             occlusion_levels=2, disc_features=16)
 # Smoke: the smallest network of each kind (16² images), for tests that compile in seconds.
 _SMOKE = dict(image_size=16, feature_size=8, grid_resolution=8, grid_features=4, nf0=4, max_features=8,
               occlusion_features=2, occlusion_levels=2, disc_features=4, disc_layers=2, lr_g=1e-3, lr_d=1e-3,
-              conv3d_impl="xla")
+              conv3d_impl="xla", blocks="compact")
 
 
 def variant_config(variant: str = "deepvoxels", preset: str = "paper", **overrides) -> DeepVoxelsConfig:

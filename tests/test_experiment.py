@@ -254,7 +254,27 @@ def test_feature_resolution_spec_gives_the_wider_row_the_same_wall_time():
     assert wide.steps == round(2000 * times["16"]["step_s"] / times["32"]["step_s"])
     assert {k: v for k, v in wide.overrides.items() if base.overrides.get(k) != v} == {"feature_size": 32}
     sparse = ex.load(root / "sparse.py")
-    assert [r.name for r in sparse.rows if r.overrides.get("train_eval")] == ["deepvoxels"]
+    assert [r.name for r in sparse.rows if r.overrides.get("train_eval")] == ["deepvoxels", "deepvoxels_compact"]
+
+
+def test_deepvoxels_tables_trained_before_the_official_blocks_keep_the_compact_nets():
+    """The cpu preset took the official blocks (chosen on val by `blocks.py`); the tables whose records
+    were trained before keep the compact nets row by row, so that a rerun reproduces its records, and
+    `sparse.py`'s main DeepVoxels row is the preset's (breaks if a pin is dropped or the preset reverts)."""
+    from nvs_jax import deepvoxels as dv, models, train
+
+    assert dv.variant_config("deepvoxels", "cpu").blocks == "official"
+    assert train.resolve_config(models.get("deepvoxels"), "smoke", {})[1].blocks == "compact"
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    for name in ("deepvoxels/experiment.py", "deepvoxels/features.py", "deepvoxels/sparse_ablations.py",
+                 "compare/experiment.py"):
+        e = ex.load(root / name)
+        dv_rows = [r for r in e.rows if r.model.startswith("deepvoxels")]
+        assert dv_rows and all(r.overrides.get("blocks") == "compact" for r in dv_rows), name
+    blocks = ex.load(root / "deepvoxels" / "blocks.py")
+    assert [r.overrides.get("blocks") for r in blocks.rows] == ["compact", "official", "official"]
+    sparse = {r.name: r for r in ex.load(root / "deepvoxels" / "sparse.py").rows}
+    assert "blocks" not in sparse["deepvoxels"].overrides and sparse["deepvoxels_compact"].overrides["blocks"] == "compact"
 
 
 def test_lanes_alternate_each_row_between_tasks():

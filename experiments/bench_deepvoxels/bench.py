@@ -90,7 +90,7 @@ def main(argv=None):
         parts[name] = median_time(g, v["params"], x, repeats=args.repeats)
     share = sum(parts.values()) / step_s
     res = {"preset": args.preset, "config": {k2: getattr(mc, k2) for k2 in ("image_size", "feature_size",
-           "grid_resolution", "grid_features", "depth_planes", "nf0", "conv3d_impl")} | {"depth_planes": d},
+           "grid_resolution", "grid_features", "depth_planes", "nf0", "conv3d_impl", "blocks")} | {"depth_planes": d},
            "backend": jax.default_backend(), "compile_s": compile_s, "step_s": step_s, "step_times_s": ts,
            "parts_fwd_bwd_s": parts, "share_3d": share, "memory_bytes": memory,
            "loadavg": list(__import__("os").getloadavg())}

@@ -97,8 +97,14 @@ def reference(kind: str, fraction: float):
     return compute
 
 
+# The 48-view table was trained with the compact nets, before the cpu preset took the official blocks
+# (`blocks.py`, on val); its DeepVoxels rows keep them, so that its records are the rows' runs.
+DENSE_BLOCKS = {"blocks": "compact"}
+
+
 def row(name, model, label, *, fraction=1.0, noise=0.0, paper=None, train=None, **over):
     prepare = views(fraction, noise) if fraction < 1.0 or noise > 0 else None
+    over = (DENSE_BLOCKS | over) if model.startswith("deepvoxels") else over
     return ex.Row(name, model, label, COMMON | over, paper=paper or {}, prepare=prepare, train=train,
                   main=name in ("deepvoxels", "dv_tatarchenko", "dv_worrall", "dv_pix2pix"))
 

@@ -45,7 +45,8 @@ def main(argv=None) -> int:
     spec = models.get("deepvoxels")
     steps, batches = {}, None
     for f in FEATURES:
-        tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1", "feature_size": str(f)})
+        # the compact nets, those of features.py's rows (measured before the preset took the official blocks)
+        tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1", "feature_size": str(f), "blocks": "compact"})
         ds = load_dataset(args.data, "train", image_size=tc.image_size)
         if batches is None:
             batches = [train.train_batch(spec, mc, ds, tc, i) for i in range(args.repeats + 1)]

@@ -43,9 +43,10 @@ def _equal_time_steps(features: int) -> int:
     return int(round(STEPS / ratio))
 
 
-_DV = next(r for r in SPARSE.rows if r.name == "deepvoxels")
+# Measured with the compact nets, before `blocks.py` chose the official blocks for the cpu preset.
+_DV = dataclasses.replace(next(r for r in SPARSE.rows if r.name == "deepvoxels_compact"), name="deepvoxels")
 ROWS = (
-    dataclasses.replace(_DV, label="DeepVoxels, 16² features (cpu preset)", main=True),
+    dataclasses.replace(_DV, label="DeepVoxels, 16² features (compact nets)", main=True),
     dataclasses.replace(_DV, name="deepvoxels_f32", label="DeepVoxels, 32² features, equal wall time",
                         overrides={**_DV.overrides, "feature_size": 32}, steps=_equal_time_steps(32), main=True),
 )

@@ -12,7 +12,10 @@ training views on the upper hemisphere, 8 val views, seed 0: the cameras the rul
 objects) and the learned baselines' source (the target's nearest training view) are those of
 `experiment.py`; its 48-view table is the dense column beside this one.
 
-Cost (measured in the records, 2-core machine): DeepVoxels 2,000 steps ≈ 6 min per object and seed, a
+DeepVoxels is the cpu preset's, with the official blocks (chosen on val by `blocks.py`); the row
+``deepvoxels_compact`` (the compact nets) is the table trained before that choice.
+
+Cost (measured in the records, 2-core machine): DeepVoxels 2,000 steps ≈ 6–7 min per object and seed, a
 baseline 1–2 min.
 """
 
@@ -31,15 +34,27 @@ VIEWS = 10  # view_rule.json's "chosen_views"
 VAL_VIEWS = 8  # view_rule.py's VAL_VIEWS: the same val cameras as the rule scored
 
 # DeepVoxels also scores 4 of its training views at each validation (`TrainConfig.train_eval`: the curve's
-# train/psnr beside val/psnr is its overfitting; seed 0 ran without it). The learned baselines would be
-# given the training target itself as their source there, so they do not.
-ROWS = tuple(dataclasses.replace(r, overrides={**r.overrides, "train_eval": True}) if r.name == "deepvoxels" else r
-             for r in DENSE.rows if r.main)
+# train/psnr beside val/psnr is its overfitting; the compact row's seed 0 ran without it). The learned
+# baselines would be given the training target itself as their source there, so they do not.
+# DeepVoxels is the cpu preset's, with the official blocks (chosen on val by `blocks.py`); the row with the
+# compact nets is the table trained before that choice, kept beside it.
+def _deepvoxels(r):
+    over = {k: v for k, v in r.overrides.items() if k != "blocks"} | {"train_eval": True}
+    return (dataclasses.replace(r, label="DeepVoxels (official blocks)", overrides=over),
+            dataclasses.replace(r, name="deepvoxels_compact", label="DeepVoxels, compact nets",
+                                overrides={**r.overrides, "train_eval": True}, main=False))
+
+
+ROWS = tuple(x for r in DENSE.rows if r.main for x in (_deepvoxels(r) if r.name == "deepvoxels" else (r,)))
 REFERENCES = tuple(r for r in DENSE.references if r.name in ("ref_nn", "ref_mean_colour"))
 _NAMES = {r.name for r in ROWS + REFERENCES}
 CLAIMS = tuple(c for c in DENSE.claims if c.a in _NAMES and c.b in _NAMES) + tuple(
     ex.Claim(f"{label} beats nearest neighbour (its source)", name, "ref_nn", ("psnr", "ssim"), per_task=True)
-    for name, label in (("dv_tatarchenko", "Tatarchenko et al."), ("dv_worrall", "Worrall et al.")))
+    for name, label in (("dv_tatarchenko", "Tatarchenko et al."), ("dv_worrall", "Worrall et al."))) + (
+    ex.Claim("the official blocks beat the compact nets", "deepvoxels", "deepvoxels_compact", ("psnr", "ssim"),
+             per_task=True),
+    ex.Claim("DeepVoxels with the compact nets beats nearest neighbour", "deepvoxels_compact", "ref_nn",
+             ("psnr", "ssim"), per_task=True))
 
 EXPERIMENT = ex.Experiment(
     name="deepvoxels_sparse", title=f"DeepVoxels and its baselines at {VIEWS} training views, six objects, cpu preset",

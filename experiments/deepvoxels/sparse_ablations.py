@@ -32,7 +32,9 @@ SPARSE = ex.load(HERE / "sparse.py")
 OBJECTS = ("cube", "chair", "mug")
 IMAGE = ("psnr", "ssim")
 
-_DV = next(r for r in SPARSE.rows if r.name == "deepvoxels")
+# Measured with the compact nets, before `blocks.py` chose the official blocks for the cpu preset: the
+# DeepVoxels row is sparse.py's compact row, and every ablation keeps its nets.
+_DV = next(r for r in SPARSE.rows if r.name == "deepvoxels_compact")
 
 
 def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, paper=None, train=None, **over):
@@ -67,7 +69,7 @@ POSE_LR = 3e-3  # the joint refinement's Adam rate, chosen on val by pose_lr.py 
 
 
 ROWS = (
-    dataclasses.replace(_DV, label="DeepVoxels (10 views, sparse.py's row)", records=SPARSE.out),
+    dataclasses.replace(_DV, label="DeepVoxels (10 views, sparse.py's compact row)", records=SPARSE.out),
     ablation("deepvoxels_no_occlusion", "DeepVoxels, no occlusion net", "deepvoxels_no_occlusion"),
     ablation("deepvoxels_grid8", "DeepVoxels, grid 8³ (D 16)", grid_resolution=8, paper={"psnr": 30.13}),
     ablation("deepvoxels_views5", "DeepVoxels, 5 of the 10 views", fraction=0.5),
@@ -86,12 +88,12 @@ def claim(text, a, b, metrics=IMAGE):
 
 
 CLAIMS = (
-    claim("the occlusion net helps", "deepvoxels", "deepvoxels_no_occlusion", IMAGE + ("abs_rel",)),
-    claim("a finer grid helps (16³ vs 8³)", "deepvoxels", "deepvoxels_grid8", IMAGE + ("abs_rel",)),
-    claim("more views help (10 vs 5)", "deepvoxels", "deepvoxels_views5"),
-    claim("pose noise hurts (0 vs ±5°)", "deepvoxels", "deepvoxels_noise5"),
+    claim("the occlusion net helps", "deepvoxels_compact", "deepvoxels_no_occlusion", IMAGE + ("abs_rel",)),
+    claim("a finer grid helps (16³ vs 8³)", "deepvoxels_compact", "deepvoxels_grid8", IMAGE + ("abs_rel",)),
+    claim("more views help (10 vs 5)", "deepvoxels_compact", "deepvoxels_views5"),
+    claim("pose noise hurts (0 vs ±5°)", "deepvoxels_compact", "deepvoxels_noise5"),
     claim("joint pose refinement recovers ±5° noise", "deepvoxels_noise5_joint", "deepvoxels_noise5"),
-    claim("DeepVoxels beats nearest neighbour", "deepvoxels", "ref_nn"),
+    claim("DeepVoxels beats nearest neighbour", "deepvoxels_compact", "ref_nn"),
     claim("DeepVoxels on 5 views beats nearest neighbour on them", "deepvoxels_views5", "ref_nn_views5"),
 )
 
