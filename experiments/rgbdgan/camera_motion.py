@@ -24,7 +24,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 EMBEDDINGS = (  # (generator, camera_gain, camera_levels); the official embedding first for each
     ("stylegan", 1.0, 2), ("stylegan", 4.0, 2), ("stylegan", 16.0, 2), ("stylegan", 1.0, 3), ("stylegan", 1.0, 4),
-    ("pggan", 1.0, 2), ("pggan", 4.0, 2), ("pggan", 16.0, 2),
+    ("pggan", 1.0, 2), ("pggan", 2.0, 2), ("pggan", 4.0, 2), ("pggan", 16.0, 2),
 )
 
 

@@ -119,6 +119,25 @@ def curriculum_train(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clea
     return fitted, train_ds, meta
 
 
+CAMERA_MOTION = HERE / "results" / "geometry" / "camera_motion.json"
+
+
+def pggan_camera_gain() -> float:
+    """The PGGAN camera gain (`RGBDGANConfig.camera_gain`) of the row ``rgbdgan_pggan_camera_gain``, by a rule
+    fixed before it was trained: of the gains `camera_motion.py` measured at initialisation, the one whose
+    image motion (0.5 rad of azimuth over a new z) is nearest that of the StyleGAN embedding styling every
+    level (``camera_levels`` 4, the embedding of ``rgbdgan_stylegan_camera_all``)."""
+    import json
+
+    if not CAMERA_MOTION.is_file():
+        raise SystemExit(f"{CAMERA_MOTION}: missing; run experiments/rgbdgan/camera_motion.py first")
+    rows = json.loads(CAMERA_MOTION.read_text())["rows"]
+    target = next(r["ratio_mean"] for r in rows if r["generator"] == "stylegan" and r["camera_levels"] == 4
+                  and r["camera_gain"] == 1.0)
+    pggan = [r for r in rows if r["generator"] == "pggan"]
+    return float(min(pggan, key=lambda r: abs(r["ratio_mean"] - target))["camera_gain"])
+
+
 def variant(name, label, fid=None, main=False):
     return ex.Row(name, name, label, {"tensorboard": False}, paper={"fid": fid} if fid else {}, main=main)
 
@@ -149,6 +168,11 @@ ROWS = (
     ex.Row("rgbdgan_stylegan_camera_all", "rgbdgan_stylegan",
            "StyleGAN + 3D loss, the camera styles every level (beyond the paper)",
            {"tensorboard": False, "camera_levels": 4}),
+    # beyond the paper: PGGAN's camera code scaled so that at init it moves the image as much as the StyleGAN
+    # embedding above does (`pggan_camera_gain`; official PGGAN ~0.55 of a new z)
+    ex.Row("rgbdgan_pggan_camera_gain", "rgbdgan_pggan",
+           "PGGAN + 3D loss, the camera code's gain raised (beyond the paper)",
+           {"tensorboard": False, "camera_gain": pggan_camera_gain()}),
     # beyond the paper: the same embedding, L_3D shaping the depth only (no gradient to the RGB), switched on
     # once the images follow the camera (`nvs_jax.rgbdgan_curriculum`)
     ex.Row("rgbdgan_stylegan_curriculum", "rgbdgan_stylegan",
@@ -164,7 +188,7 @@ CLAIMS = tuple(
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
               "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan_camera_all",
-              "rgbdgan_stylegan_curriculum", "rgbdgan_deepvoxels_binary", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
+              "rgbdgan_pggan_camera_gain", "rgbdgan_stylegan_curriculum", "rgbdgan_deepvoxels_binary", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
     ex.Claim("the depth floor keeps the background behind", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor",
@@ -176,6 +200,8 @@ CLAIMS = tuple(
              "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("the camera styling every level improves geometry over the official embedding",
              "rgbdgan_stylegan_camera_all", "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
+    ex.Claim("a raised camera gain improves PGGAN's geometry over the official embedding", "rgbdgan_pggan_camera_gain",
+             "rgbdgan_pggan", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("binary opacities improve the voxel generator's geometry", "rgbdgan_deepvoxels_binary",
              "rgbdgan_deepvoxels", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("the curriculum improves geometry over the camera styling every level", "rgbdgan_stylegan_curriculum",
