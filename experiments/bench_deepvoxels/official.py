@@ -66,8 +66,12 @@ def parse_args(argv=None):
     ap.add_argument("--widths", choices=("cpu", "official"), default="cpu",
                     help="ours at the cpu preset's widths, or at the official code's hard-coded ones (2D width cap "
                          "8 · nf0, occlusion U-Net depth min(log2 D, log2 s)): the same widths in both")
-    ap.add_argument("--out", type=Path, default=None, help="default official.json (official_equal_widths.json "
-                                                           "with --widths official) next to this file")
+    ap.add_argument("--blocks", choices=("official", "compact"), default="official",
+                    help="our nets' blocks (`DeepVoxelsConfig.blocks`): the cpu preset's official blocks, or the "
+                         "compact one-conv nets of the earlier runs")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default next to this file: official_blocks.json (official_equal_size.json with --widths "
+                         "official); with --blocks compact official.json (official_equal_widths.json)")
     args = ap.parse_args(argv)
     if not (args.official / "deep_voxels.py").exists():
         ap.error(f"--official {args.official}: no deep_voxels.py there (an export of vsitzmann/deepvoxels?)")
@@ -77,16 +81,20 @@ def parse_args(argv=None):
     if args.repeats < 1 or args.threads < 1:
         ap.error("--repeats and --threads must be >= 1")
     if args.out is None:
-        args.out = HERE / ("official.json" if args.widths == "cpu" else "official_equal_widths.json")
+        names = {("cpu", "compact"): "official.json", ("official", "compact"): "official_equal_widths.json",
+                 ("cpu", "official"): "official_blocks.json", ("official", "official"): "official_equal_size.json"}
+        args.out = HERE / names[args.widths, args.blocks]
     return args
 
 
 def official_widths(mc) -> dict:
     """Our config's overrides that give the official code's hard-coded widths at ``mc``'s sizes: the 2D nets'
     cap ``max_channels = 8 · nf0`` (FeatureExtractor, RenderingNet) and the occlusion U-Net's
-    ``num_down = min(log2 D, log2 s)`` levels (D = 2R planes, s the frustum side)."""
+    ``num_down = min(log2 D, log2 s)`` levels (D = 2R planes, s the frustum side); with the official blocks
+    also the occlusion U-Net's doubling widths (``occlusion_widths``), so that the two nets are the same size."""
     return {"max_features": 8 * mc.nf0,
-            "occlusion_levels": min(int(math.log2(2 * mc.grid_resolution)), int(math.log2(mc.feature_size)))}
+            "occlusion_levels": min(int(math.log2(2 * mc.grid_resolution)), int(math.log2(mc.feature_size)))} | (
+        {"occlusion_widths": "official"} if mc.blocks == "official" else {})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -187,9 +195,13 @@ def official_config(mc, ds):
             f"{min(int(math.log2(2 * mc.grid_resolution)), n_down_feat)} (hard-coded), ours occlusion_levels = "
             f"{mc.occlusion_levels}",
             f"loss border: official crops 5 px (hard-coded, from 512²), ours {border_pixels(mc.image_size)} px",
-            "layer layout: the official U-Nets add a 3x3 in-layer and out-layer around the stride-2 levels and "
-            "upsample 2D maps by transposed convs; ours start at the first stride-2 4x4 conv and upsample by "
-            "bilinear x2 + 3x3 conv; the official PatchGAN's last level has stride 1 and a sigmoid + log loss",
+            ("layer layout: ours has the official U-Nets' in-layers, prep and post convs and out-layers "
+             "(blocks 'official') but upsamples 2D maps by bilinear x2 + 3x3 conv, not transposed convs"
+             if mc.blocks == "official" else
+             "layer layout: the official U-Nets add a 3x3 in-layer and out-layer around the stride-2 levels and "
+             "upsample 2D maps by transposed convs; ours start at the first stride-2 4x4 conv and upsample by "
+             "bilinear x2 + 3x3 conv")
+            + "; the official PatchGAN's last level has stride 1 and a sigmoid + log loss",
             "official D runs three times per target (fake detached, real, fake for G); ours runs D on "
             "[real, fake] once for D's loss and on fake once for G's",
             "official lifting/projection indices are computed eagerly each step (boolean masks, variable "
@@ -305,10 +317,10 @@ def main(argv=None):
     load_start = os.getloadavg()
     mods, notes = import_official(args.official)
     spec = models.get("deepvoxels")
-    tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1"})
+    over = {"num_devices": "1", "blocks": args.blocks}
+    tc, mc = train.resolve_config(spec, "cpu", over)
     if args.widths == "official":
-        tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1",
-                                                    **{k: str(v) for k, v in official_widths(mc).items()}})
+        tc, mc = train.resolve_config(spec, "cpu", over | {k: str(v) for k, v in official_widths(mc).items()})
     if not (args.data / "meta.json").exists():
         generate("object", args.data, size=64, views=48, seed=0, progress=False)
     ds = load_dataset(args.data, "train", image_size=tc.image_size)
@@ -376,7 +388,8 @@ def main(argv=None):
         "parameters": {"official": n_official, "ours": n_ours},
         "config_ours": {k: getattr(mc, k) for k in ("image_size", "feature_size", "grid_resolution", "grid_features",
                                                     "nf0", "max_features", "occlusion_features", "occlusion_levels",
-                                                    "disc_features", "disc_layers", "conv3d_impl")}
+                                                    "disc_features", "disc_layers", "conv3d_impl", "blocks",
+                                                    "occlusion_widths")}
         | {"depth_planes": mc.depth_planes, "grid_side": mc.grid_side},
         "config_mapping": mapping,
         "versions": {"torch": torch.__version__, "jax": jax.__version__, "python": sys.version.split()[0]},

@@ -1,13 +1,13 @@
 """DeepVoxels' learning curves at the 10-view regime of `sparse.py`: val PSNR (and the PSNR of 4 of its
-training views) every 500 steps up to 6,000 steps, beside nearest neighbour's val PSNR on the same 8
+training views) every 500 steps up to 4,000 steps, beside nearest neighbour's val PSNR on the same 8
 views, per object, so that a reader sees where, and whether, each object's curve crosses it.
 
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/sparse.py run --rows deepvoxels --seeds 0 \\
-        --steps 6000 --out experiments/deepvoxels/results/sparse_steps6000 --lanes 2   # ≈ 50 min
+        --steps 4000 --out experiments/deepvoxels/results/sparse_steps4000            # ≈ 1 h on one core
     .venv/bin/python experiments/deepvoxels/curves.py
 
-The 6,000-step runs continue `sparse.py`'s 2,000-step ones (the same work dirs; Adam at a constant rate, so
-a continued run is one long run). Reads only records: each run's ``curve.csv`` (``val/psnr``,
+The 4,000-step runs (twice the table's budget) continue `sparse.py`'s 2,000-step ones (the same work
+dirs; Adam at a constant rate, so a continued run is one long run). Reads only records: each run's ``curve.csv`` (``val/psnr``,
 ``train/psnr``, written by the trainer at every validation) under ``RECORDS/runs/OBJECT/ROW/seedS``, and
 nearest neighbour's val PSNR at 10 views from ``results/view_rule.json`` (the rule's own scores: the same
 objects, cameras, 8 val views and evaluator, `deepvoxels.evaluator`). The compact nets' seed-0 curve to
@@ -32,7 +32,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 OBJECTS = ("cube", "sphere", "vase", "chair", "pedestal", "mug")
 VIEWS = 10
-MARKS = (1000, 2000, 4000, 6000)
+MARKS = (1000, 2000, 3000, 4000)
 
 
 def read_curve(path: Path) -> dict[str, list[float]]:
@@ -125,7 +125,7 @@ def table(summary: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--records", type=Path, default=HERE / "results" / "sparse_steps6000",
+    ap.add_argument("--records", type=Path, default=HERE / "results" / "sparse_steps4000",
                     help="a results folder with runs/OBJECT/ROW/seedS/curve.csv")
     ap.add_argument("--row", default="deepvoxels")
     ap.add_argument("--compact", type=Path, default=HERE / "results" / "sparse",
