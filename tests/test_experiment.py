@@ -306,3 +306,23 @@ def test_rows_trained_elsewhere_take_no_lane_turn():
     lanes = ex.lanes_of(job_list, 2)
     mine = [ln for (_, _, r), ln in zip(job_list, lanes) if r is not borrowed]
     assert mine.count(0) == mine.count(1)
+
+
+def test_pggan_camera_gain_is_the_measured_gain_nearest_the_every_level_styling(tmp_path, monkeypatch):
+    """`experiments/rgbdgan/experiment.py`'s rule for ``rgbdgan_pggan_camera_gain``: of PGGAN's measured gains,
+    the one whose init image motion is nearest the StyleGAN every-level embedding's (not the largest, not
+    StyleGAN's own rows), and the row takes it."""
+    mod = ex.load_module(Path(__file__).resolve().parents[1] / "experiments" / "rgbdgan" / "experiment.py")
+    row = lambda g, gain, levels, ratio: {"generator": g, "camera_gain": gain, "camera_levels": levels,  # noqa: E731
+                                          "ratio_mean": ratio}
+    f = tmp_path / "camera_motion.json"
+    f.write_text(json.dumps({"rows": [row("stylegan", 1.0, 2, 0.5), row("stylegan", 1.0, 4, 1.3),
+                                      row("stylegan", 3.0, 2, 1.25), row("pggan", 1.0, 2, 0.5),
+                                      row("pggan", 2.0, 2, 0.9), row("pggan", 4.0, 2, 1.4), row("pggan", 16.0, 2, 6.0)]}))
+    monkeypatch.setattr(mod, "CAMERA_MOTION", f)
+    assert mod.pggan_camera_gain() == 4.0
+    monkeypatch.setattr(mod, "CAMERA_MOTION", tmp_path / "missing.json")
+    with pytest.raises(SystemExit, match="camera_motion"):
+        mod.pggan_camera_gain()
+    committed = next(r for r in mod.ROWS if r.name == "rgbdgan_pggan_camera_gain")
+    assert committed.model == "rgbdgan_pggan" and set(committed.overrides) == {"tensorboard", "camera_gain"}
