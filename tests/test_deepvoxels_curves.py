@@ -36,7 +36,7 @@ def test_curves_find_the_crossing_and_the_overfitting(curves, tmp_path):
     assert cube["first_step_at_or_above_nn"] == 1000  # 12.0 meets the level 12.0
     assert cube["best_step"] == 2000 and cube["val_psnr_at"]["2000"] == 13.0 and cube["val_psnr_at"]["4000"] is None
     assert cube["train_minus_val_last"] == pytest.approx(3.5) and cube["last_minus_nn"] == pytest.approx(1.0)
-    assert cube["minutes"] == pytest.approx(20.01)
+    assert cube["minutes_since_first_log"] == pytest.approx(20.01)
     assert mug["first_step_at_or_above_nn"] is None and mug["last_minus_nn"] == pytest.approx(-1.0)
     md = (tmp_path / "curves.md").read_text()
     assert "| mug | 20.00 |" in md and "never" in md

@@ -67,7 +67,8 @@ def summarise(curve: dict[str, list[float]], nn: float) -> dict:
     at = {int(s): v for s, v in zip(steps, val)}
     best = max(range(len(val)), key=lambda i: val[i])
     cross = next((int(s) for s, v in zip(steps, val) if v >= nn), None)
-    return {"last_step": int(steps[-1]), "minutes": curve["minutes"][-1],
+    # minutes since the run's first log: a continued run's include the pause before it was continued
+    return {"last_step": int(steps[-1]), "minutes_since_first_log": curve["minutes"][-1],
             "val_psnr_at": {str(m): at.get(m) for m in MARKS}, "best_step": int(steps[best]),
             "best_val_psnr": val[best], "nn_val_psnr": nn, "first_step_at_or_above_nn": cross,
             "last_minus_nn": val[-1] - nn,
@@ -114,12 +115,12 @@ def plot(path: Path, curves: dict, compact: dict, nn: dict) -> None:
 def table(summary: dict) -> str:
     fmt = lambda v, p=2: "—" if v is None else f"{v:.{p}f}"  # noqa: E731
     lines = ["| object | NN val | " + " | ".join(f"step {m}" for m in MARKS)
-             + " | best (step) | first step ≥ NN | last − NN | train − val (last) | minutes |",
-             "|---" * (7 + len(MARKS)) + "|"]
+             + " | best (step) | first step ≥ NN | last − NN | train − val (last) |",
+             "|---" * (6 + len(MARKS)) + "|"]
     for o, s in summary.items():
         lines.append(f"| {o} | {fmt(s['nn_val_psnr'])} | " + " | ".join(fmt(s["val_psnr_at"][str(m)]) for m in MARKS)
                      + f" | {fmt(s['best_val_psnr'])} ({s['best_step']}) | {s['first_step_at_or_above_nn'] or 'never'}"
-                     + f" | {s['last_minus_nn']:+.2f} | {fmt(s['train_minus_val_last'])} | {s['minutes']:.1f} |")
+                     + f" | {s['last_minus_nn']:+.2f} | {fmt(s['train_minus_val_last'])} |")
     return "\n".join(lines) + "\n"
 
 
