@@ -326,3 +326,5 @@ def test_pggan_camera_gain_is_the_measured_gain_nearest_the_every_level_styling(
         mod.pggan_camera_gain()
     committed = next(r for r in mod.ROWS if r.name == "rgbdgan_pggan_camera_gain")
     assert committed.model == "rgbdgan_pggan" and set(committed.overrides) == {"tensorboard", "camera_gain"}
+    depth_only = next(r for r in mod.ROWS if r.name == "rgbdgan_pggan_camera_gain_depth3d")
+    assert depth_only.overrides == {**committed.overrides, "rgb_grad_3d": False}

@@ -173,6 +173,11 @@ ROWS = (
     ex.Row("rgbdgan_pggan_camera_gain", "rgbdgan_pggan",
            "PGGAN + 3D loss, the camera code's gain raised (beyond the paper)",
            {"tensorboard": False, "camera_gain": pggan_camera_gain()}),
+    # beyond the paper: that gain, and L_3D shaping the depth only (no gradient to the RGB, which at the flat
+    # initial depth points toward images that ignore the camera: the probe)
+    ex.Row("rgbdgan_pggan_camera_gain_depth3d", "rgbdgan_pggan",
+           "PGGAN, the camera code's gain raised, 3D loss on depth only (beyond the paper)",
+           {"tensorboard": False, "camera_gain": pggan_camera_gain(), "rgb_grad_3d": False}),
     # beyond the paper: the same embedding, L_3D shaping the depth only (no gradient to the RGB), switched on
     # once the images follow the camera (`nvs_jax.rgbdgan_curriculum`)
     ex.Row("rgbdgan_stylegan_curriculum", "rgbdgan_stylegan",
@@ -188,7 +193,7 @@ CLAIMS = tuple(
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
               "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan_camera_all",
-              "rgbdgan_pggan_camera_gain", "rgbdgan_stylegan_curriculum", "rgbdgan_deepvoxels_binary", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
+              "rgbdgan_pggan_camera_gain", "rgbdgan_pggan_camera_gain_depth3d", "rgbdgan_stylegan_curriculum", "rgbdgan_deepvoxels_binary", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
     ex.Claim("the depth floor keeps the background behind", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor",
@@ -202,6 +207,8 @@ CLAIMS = tuple(
              "rgbdgan_stylegan_camera_all", "rgbdgan_stylegan", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("a raised camera gain improves PGGAN's geometry over the official embedding", "rgbdgan_pggan_camera_gain",
              "rgbdgan_pggan", (AZ, "pose_rec_err", "bg_nearer")),
+    ex.Claim("the 3D loss on depth only improves the raised-gain PGGAN's geometry", "rgbdgan_pggan_camera_gain_depth3d",
+             "rgbdgan_pggan_camera_gain", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("binary opacities improve the voxel generator's geometry", "rgbdgan_deepvoxels_binary",
              "rgbdgan_deepvoxels", (AZ, "pose_rec_err", "bg_nearer")),
     ex.Claim("the curriculum improves geometry over the camera styling every level", "rgbdgan_stylegan_curriculum",
