@@ -81,12 +81,14 @@ def plot(path: Path, curves: dict, compact: dict, nn: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    objs = [o for o in OBJECTS if o in curves]
+    objs = [o for o in OBJECTS if o in curves or o in nn]
     cols = 3
     fig, axes = plt.subplots(math.ceil(len(objs) / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(len(objs) / cols)),
                              squeeze=False, sharex=True)
     for ax, o in zip(axes.flat, objs):
-        for i, (seed, c) in enumerate(sorted(curves[o].items())):
+        if o not in curves:  # e.g. a run that diverged: the harness records none (its results.md names it)
+            ax.text(0.5, 0.5, "no record of this run", ha="center", va="center", transform=ax.transAxes)
+        for i, (seed, c) in enumerate(sorted(curves.get(o, {}).items())):
             ax.plot(c["step"], c["val/psnr"], "-o", ms=3, color=f"C{i}", label=f"val, official blocks, seed {seed}")
             ax.plot(c["step"], c["train/psnr"], "--", color=f"C{i}", alpha=0.6, label=f"4 training views, seed {seed}")
         for seed, c in sorted(compact.get(o, {}).items()):
@@ -156,8 +158,11 @@ def main(argv=None) -> int:
          "per_object": summary}, indent=1) + "\n")
     write(args.records / "curves.md",
                       f"# DeepVoxels' val PSNR by step at {VIEWS} views (the first seed of each object)\n\n"
-                      + table(first))
+                      + table(first) + "".join(f"| {o} | no record |\n" for o in OBJECTS if o in nn and o not in curves))
     plot(args.records / "curves.png", curves, compact, nn)
+    missing = [o for o in OBJECTS if o in nn and o not in curves]
+    if missing:
+        print("no record:", ", ".join(missing))
     print(table(first))
     return 0
 
