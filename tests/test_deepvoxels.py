@@ -277,7 +277,7 @@ def test_official_unet_blocks_are_the_official_layers():
     y = net.apply(v, x + ramp, train=True, rngs={"dropout": jax.random.key(2)}, mutable=["batch_stats"])[0]
     assert float(y.min()) >= 0.0 and float(y.max()) > 0.0  # the non-linear out-layer
     cfg = dv.DeepVoxelsConfig(image_size=32, feature_size=8, grid_resolution=8, grid_features=4, nf0=4,
-                              max_features=8, occlusion_widths="official")
+                              max_features=8, occlusion_widths="official", blocks="compact")
     occ = dv.OcclusionNet(cfg)
     f = jnp.ones((1, 16, 8, 8, 4))
     p = jax.eval_shape(lambda: occ.init(keys, f, train=True))["params"]
