@@ -272,7 +272,7 @@ def test_deepvoxels_tables_trained_before_the_official_blocks_keep_the_compact_n
         dv_rows = [r for r in e.rows if r.model.startswith("deepvoxels")]
         assert dv_rows and all(r.overrides.get("blocks") == "compact" for r in dv_rows), name
     blocks = ex.load(root / "deepvoxels" / "blocks.py")
-    assert [r.overrides.get("blocks") for r in blocks.rows] == ["compact", "official", "official"]
+    assert [r.overrides.get("blocks") for r in blocks.rows] == ["compact", "official", "official", "official"]
     sparse = {r.name: r for r in ex.load(root / "deepvoxels" / "sparse.py").rows}
     assert "blocks" not in sparse["deepvoxels"].overrides and sparse["deepvoxels_compact"].overrides["blocks"] == "compact"
 

@@ -32,6 +32,12 @@ ROWS = (
     dataclasses.replace(_DV, label="DeepVoxels, compact nets (cpu preset)", records=FEATURES.out),
     dataclasses.replace(_DV, name="deepvoxels_official_blocks", label="DeepVoxels, the official blocks",
                         overrides={**_DV.overrides, "blocks": "official"}),
+    # The integration GRU's candidate with the official blocks: the official ReLU let a sparse.py run's grid run
+    # away (pedestal, seed 0); the rule, fixed before this row ran: tanh (bounded) replaces it in the preset
+    # unless on val it is separated below the ReLU row
+    dataclasses.replace(_DV, name="deepvoxels_official_blocks_tanh",
+                        label="DeepVoxels, the official blocks, tanh GRU candidate",
+                        overrides={**_DV.overrides, "blocks": "official", "gru_candidate": "tanh"}),
     dataclasses.replace(_DV, name="deepvoxels_official_blocks_occ",
                         label="DeepVoxels, the official blocks and occlusion widths",
                         overrides={**_DV.overrides, "blocks": "official", "occlusion_widths": "official"}),
@@ -40,6 +46,8 @@ REFERENCES = FEATURES.references
 CLAIMS = (
     ex.Claim("the official blocks beat the compact nets", "deepvoxels_official_blocks", "deepvoxels",
              ("psnr", "ssim"), per_task=True),
+    ex.Claim("the tanh GRU candidate is not worse than the official ReLU (both with the official blocks)",
+             "deepvoxels_official_blocks_tanh", "deepvoxels_official_blocks", ("psnr", "ssim"), per_task=True),
     ex.Claim("the official occlusion widths help (both with the official blocks)", "deepvoxels_official_blocks_occ",
              "deepvoxels_official_blocks", ("psnr", "ssim", "abs_rel"), per_task=True),
     ex.Claim("the official blocks beat nearest neighbour on val", "deepvoxels_official_blocks", "ref_nn",
