@@ -5,11 +5,12 @@ equal step budget (2,000 steps), three objects, seeds 0–2 (the occlusion-width
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/blocks.py run --lanes 2
     .venv/bin/python experiments/deepvoxels/blocks.py report
 
-Rows (`DeepVoxelsConfig.blocks`, ``occlusion_widths``): the compact nets (the cpu preset: one conv per
+Rows (`DeepVoxelsConfig.blocks`, ``occlusion_widths``): the compact nets (the cpu preset's before this study: one conv per
 U-Net level, a one-conv rendering tail; `features.py`'s 16² row, its records read from
 ``results/features``); the official blocks (in-layers, prep and post convs, BN + ReLU out-layers where
 the official U-Nets are not linear, the rendering head nf0 -> nf0/2 -> 3; G 393 k -> 541 k parameters at
-the cpu preset); those and the official occlusion widths (4 -> 8 -> 16, G 565 k). Kept ours in every row:
+the cpu preset); those with the tanh GRU candidate (the official ReLU let a `sparse.py` grid run away);
+those and the official occlusion widths (4 -> 8 -> 16, G 565 k). Kept ours in every row:
 bilinear upsampling in 2D, each level's down conv at the preset's widths. Scored as `features.py`: the 8
 val views of each of cube, chair and mug, each view its own cluster, the objects strata.
 
@@ -29,7 +30,7 @@ FEATURES = ex.load(HERE / "features.py")
 _DV = next(r for r in FEATURES.rows if r.name == "deepvoxels")
 
 ROWS = (
-    dataclasses.replace(_DV, label="DeepVoxels, compact nets (cpu preset)", records=FEATURES.out),
+    dataclasses.replace(_DV, label="DeepVoxels, compact nets (the cpu preset's before)", records=FEATURES.out),
     dataclasses.replace(_DV, name="deepvoxels_official_blocks", label="DeepVoxels, the official blocks",
                         overrides={**_DV.overrides, "blocks": "official"}),
     # The integration GRU's candidate with the official blocks: the official ReLU let a sparse.py run's grid run

@@ -87,7 +87,7 @@ def plot(path: Path, curves: dict, compact: dict, nn: dict) -> None:
                              squeeze=False, sharex=True)
     for ax, o in zip(axes.flat, objs):
         if o not in curves:  # e.g. a run that diverged: the harness records none (its results.md names it)
-            ax.text(0.5, 0.5, "no record of this run", ha="center", va="center", transform=ax.transAxes)
+            ax.text(0.5, 0.85, "no record of this run", ha="center", va="center", transform=ax.transAxes)
         for i, (seed, c) in enumerate(sorted(curves.get(o, {}).items())):
             ax.plot(c["step"], c["val/psnr"], "-o", ms=3, color=f"C{i}", label=f"val, official blocks, seed {seed}")
             ax.plot(c["step"], c["train/psnr"], "--", color=f"C{i}", alpha=0.6, label=f"4 training views, seed {seed}")
@@ -101,17 +101,11 @@ def plot(path: Path, curves: dict, compact: dict, nn: dict) -> None:
         ax.set_visible(False)
     for ax in axes[-1]:
         ax.set_xlabel("step")
-    h, lab = axes.flat[0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    next(ax for ax, o in zip(axes.flat, objs) if o in curves).legend(fontsize=7)
     fig.suptitle(f"DeepVoxels at {VIEWS} training views: val PSNR against nearest neighbour's (64², cpu preset)")
-    fig.tight_layout(rect=(0, 0.06, 1, 0.96))
-    from nvs_jax.io import atomic_write_bytes
-    import io
+    from nvs_jax.visual import save_figure
 
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path, dpi=110)
 
 
 def table(summary: dict) -> str:

@@ -142,6 +142,7 @@ def variant(name, label, fid=None, main=False):
     return ex.Row(name, name, label, {"tensorboard": False}, paper={"fid": fid} if fid else {}, main=main)
 
 
+PGGAN_CAMERA_GAIN = pggan_camera_gain()
 ROWS = (
     variant("rgbdgan_pggan", "PGGAN + 3D loss", 14.5, main=True),
     variant("rgbdgan_pggan_no3d", "PGGAN, camera, no 3D loss", main=True),
@@ -172,12 +173,12 @@ ROWS = (
     # embedding above does (`pggan_camera_gain`; official PGGAN ~0.55 of a new z)
     ex.Row("rgbdgan_pggan_camera_gain", "rgbdgan_pggan",
            "PGGAN + 3D loss, the camera code's gain raised (beyond the paper)",
-           {"tensorboard": False, "camera_gain": pggan_camera_gain()}),
+           {"tensorboard": False, "camera_gain": PGGAN_CAMERA_GAIN}),
     # beyond the paper: that gain, and L_3D shaping the depth only (no gradient to the RGB, which at the flat
     # initial depth points toward images that ignore the camera: the probe)
     ex.Row("rgbdgan_pggan_camera_gain_depth3d", "rgbdgan_pggan",
            "PGGAN, the camera code's gain raised, 3D loss on depth only (beyond the paper)",
-           {"tensorboard": False, "camera_gain": pggan_camera_gain(), "rgb_grad_3d": False}),
+           {"tensorboard": False, "camera_gain": PGGAN_CAMERA_GAIN, "rgb_grad_3d": False}),
     # beyond the paper: the same embedding, L_3D shaping the depth only (no gradient to the RGB), switched on
     # once the images follow the camera (`nvs_jax.rgbdgan_curriculum`)
     ex.Row("rgbdgan_stylegan_curriculum", "rgbdgan_stylegan",
@@ -193,7 +194,9 @@ CLAIMS = tuple(
     for v in ("rgbdgan_pggan", "rgbdgan_stylegan", "rgbdgan_deepvoxels", "rgbdgan_pggan_no3d", "rgbdgan_stylegan_no3d",
               "rgbdgan_deepvoxels_no3d", "rgbdgan_stylegan_no_floor", "rgbdgan_stylegan_no_occlusion",
               "rgbdgan_stylegan_contrast", "rgbdgan_stylegan_fast_mapping", "rgbdgan_stylegan_camera_all",
-              "rgbdgan_pggan_camera_gain", "rgbdgan_pggan_camera_gain_depth3d", "rgbdgan_stylegan_curriculum", "rgbdgan_deepvoxels_binary", "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
+              "rgbdgan_pggan_camera_gain", "rgbdgan_pggan_camera_gain_depth3d", "rgbdgan_stylegan_curriculum",
+              "rgbdgan_deepvoxels_binary",
+              "rgbdgan_pggan_uncond", "rgbdgan_stylegan_uncond")  # the unconditional rows: the negative control
 ) + (
     ex.Claim("the depth floor prevents collapsed depth", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor", ("valid_fwd",)),
     ex.Claim("the depth floor keeps the background behind", "rgbdgan_stylegan", "rgbdgan_stylegan_no_floor",
