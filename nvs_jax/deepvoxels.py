@@ -105,7 +105,9 @@ class DeepVoxelsConfig:
       camera; the official code reads it from ``intrinsics.txt``).
     gru_candidate: the integration GRU's candidate nonlinearity: "relu" (official; unbounded, so the
       persistent grid can run away: measured, the no-occlusion variant's grid norm went from 3 to 6e6
-      between steps 250 and 450 on one cpu run) or "tanh" (the textbook ConvGRU's, bounded).
+      between steps 250 and 450 on one cpu run, and with the official blocks one of 18 ``sparse.py``
+      grids became non-finite at step 305) or "tanh" (the textbook ConvGRU's, bounded; the cpu preset's,
+      chosen by a rule fixed before it ran: on val it is not separated below ReLU, ``blocks.py``).
     blocks: "official" (the default and the cpu preset's: the official blocks, `UNet`'s ``official``:
       in-layers, prep and post convs, BN + ReLU out-layers where the official U-Nets are not linear, a
       prep conv in each feature downsampling block, a post conv in each rendering upsampling block and
@@ -796,11 +798,13 @@ def train_step(cfg: DeepVoxelsConfig, state: TrainState, batch, *, key, fraction
 # Presets and registration
 
 # CPU: 64² images, 16² features, R 16, C 16, D 32, narrow 2D nets with the official blocks (on val at 10
-# views the compact one-conv nets scored 1.13 dB lower: experiments/deepvoxels/blocks.py). With 32²
+# views the compact one-conv nets scored 1.13 dB lower: experiments/deepvoxels/blocks.py) and the tanh GRU
+# candidate (the official ReLU let a 10-view grid run away to non-finite values; on val tanh is not separated
+# from it, +0.0876 [-0.871, +1.05] dB, the rule blocks.py fixed before it ran). With 32²
 # features a step took 1.1-1.3 s (and 4 min to compile) on the shared 2-core machine, too slow for a
 # 2,000-step run within ~15 min (experiments/bench_deepvoxels/ measures the step).
 _CPU = dict(image_size=64, feature_size=16, grid_resolution=16, grid_features=16, nf0=8, max_features=32,
-            occlusion_levels=2, disc_features=16)
+            occlusion_levels=2, disc_features=16, gru_candidate="tanh")
 # Smoke: the smallest network of each kind (16² images), for tests that compile in seconds.
 _SMOKE = dict(image_size=16, feature_size=8, grid_resolution=8, grid_features=4, nf0=4, max_features=8,
               occlusion_features=2, occlusion_levels=2, disc_features=4, disc_layers=2, lr_g=1e-3, lr_d=1e-3,

@@ -258,23 +258,31 @@ def test_feature_resolution_spec_gives_the_wider_row_the_same_wall_time():
 
 
 def test_deepvoxels_tables_trained_before_the_official_blocks_keep_the_compact_nets():
-    """The cpu preset took the official blocks (chosen on val by `blocks.py`); the tables whose records
-    were trained before keep the compact nets row by row, so that a rerun reproduces its records, and
-    `sparse.py`'s main DeepVoxels row is the preset's (breaks if a pin is dropped or the preset reverts)."""
+    """The cpu preset took the official blocks and the tanh GRU candidate (each chosen on val by `blocks.py`);
+    the tables whose records were trained before keep the compact nets and ReLU row by row (a row named for
+    tanh keeps tanh), so that a rerun reproduces its records, and `sparse.py`'s main DeepVoxels row is the
+    preset's (breaks if a pin is dropped or the preset reverts)."""
     from nvs_jax import deepvoxels as dv, models, train
 
-    assert dv.variant_config("deepvoxels", "cpu").blocks == "official"
+    cpu = dv.variant_config("deepvoxels", "cpu")
+    assert (cpu.blocks, cpu.gru_candidate) == ("official", "tanh")
+    assert dv.variant_config("deepvoxels", "paper").gru_candidate == "relu"  # the official candidate
     assert train.resolve_config(models.get("deepvoxels"), "smoke", {})[1].blocks == "compact"
     root = Path(__file__).resolve().parents[1] / "experiments"
     for name in ("deepvoxels/experiment.py", "deepvoxels/features.py", "deepvoxels/sparse_ablations.py",
-                 "compare/experiment.py"):
+                 "deepvoxels/pose_lr.py", "compare/experiment.py"):
         e = ex.load(root / name)
         dv_rows = [r for r in e.rows if r.model.startswith("deepvoxels")]
         assert dv_rows and all(r.overrides.get("blocks") == "compact" for r in dv_rows), name
+        assert all(r.overrides.get("gru_candidate") == ("tanh" if "tanh" in r.name else "relu") for r in dv_rows), name
     blocks = ex.load(root / "deepvoxels" / "blocks.py")
     assert [r.overrides.get("blocks") for r in blocks.rows] == ["compact", "official", "official", "official"]
+    assert [r.overrides.get("gru_candidate") for r in blocks.rows] == ["relu", "relu", "tanh", "relu"]
     sparse = {r.name: r for r in ex.load(root / "deepvoxels" / "sparse.py").rows}
-    assert "blocks" not in sparse["deepvoxels"].overrides and sparse["deepvoxels_compact"].overrides["blocks"] == "compact"
+    assert not {"blocks", "gru_candidate"} & set(sparse["deepvoxels"].overrides)
+    assert sparse["deepvoxels_relu"].overrides["gru_candidate"] == "relu" and "blocks" not in sparse["deepvoxels_relu"].overrides
+    assert sparse["deepvoxels_compact"].overrides["blocks"] == "compact"
+    assert sparse["deepvoxels_compact"].overrides["gru_candidate"] == "relu"
 
 
 def test_lanes_alternate_each_row_between_tasks():

@@ -317,7 +317,7 @@ def main(argv=None):
     load_start = os.getloadavg()
     mods, notes = import_official(args.official)
     spec = models.get("deepvoxels")
-    over = {"num_devices": "1", "blocks": args.blocks}
+    over = {"num_devices": "1", "blocks": args.blocks, "gru_candidate": "relu"}  # the official candidate
     tc, mc = train.resolve_config(spec, "cpu", over)
     if args.widths == "official":
         tc, mc = train.resolve_config(spec, "cpu", over | {k: str(v) for k, v in official_widths(mc).items()})

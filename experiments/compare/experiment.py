@@ -62,9 +62,10 @@ SIZE = {"image_size": 32}
 # 0.5 px here, which leaves most target pixels uncovered); SynSin renders through the same footprint.
 SPLAT_RADIUS = 1.5
 SYNSIN = {**SIZE, "min_depth": 0.5, "max_depth": 1.5, "depth_features": "16,32,64,128,128", "radius_px": SPLAT_RADIUS}
-# The compact nets: the benchmark's DeepVoxels was fitted before the cpu preset took the official blocks
-# (experiments/deepvoxels/blocks.py), and its records are those runs.
-DEEPVOXELS = {**SIZE, "feature_size": 16, "grid_side": 0.8, "blocks": "compact", "num_devices": 1}
+# The compact nets and the ReLU GRU candidate: the benchmark's DeepVoxels was fitted before the cpu preset took
+# the official blocks and tanh (experiments/deepvoxels/blocks.py), and its records are those runs.
+DEEPVOXELS = {**SIZE, "feature_size": 16, "grid_side": 0.8, "blocks": "compact", "gru_candidate": "relu",
+              "num_devices": 1}
 
 
 def task_of(task, sources: int = 1, cars: int | None = None):

@@ -46,7 +46,8 @@ HERE = Path(__file__).resolve().parent
 # and sets the depth range of the cars and the splat footprint it chose for 32².
 ROWS = (("synsin", "cpu", {"image_size": "32", "min_depth": "0.5", "max_depth": "1.5",
                            "depth_features": "16,32,64,128,128", "radius_px": "1.5"}),
-        ("deepvoxels", "cpu", {"image_size": "32", "feature_size": "16", "grid_side": "0.8", "blocks": "compact"}),
+        ("deepvoxels", "cpu", {"image_size": "32", "feature_size": "16", "grid_side": "0.8", "blocks": "compact",
+                               "gru_candidate": "relu"}),
         ("rgbdgan_stylegan", "cpu", {}))
 DATA = dict(size=32, seed=0, scenes=20, views=2, pair_azimuth=45, orbit=2)
 SMOKE_DATA = dict(size=16, seed=0, scenes=8, views=2, pair_azimuth=45, orbit=1)

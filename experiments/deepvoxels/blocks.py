@@ -32,7 +32,7 @@ _DV = next(r for r in FEATURES.rows if r.name == "deepvoxels")
 ROWS = (
     dataclasses.replace(_DV, label="DeepVoxels, compact nets (the cpu preset's before)", records=FEATURES.out),
     dataclasses.replace(_DV, name="deepvoxels_official_blocks", label="DeepVoxels, the official blocks",
-                        overrides={**_DV.overrides, "blocks": "official"}),
+                        overrides={**_DV.overrides, "blocks": "official", "gru_candidate": "relu"}),
     # The integration GRU's candidate with the official blocks: the official ReLU let a sparse.py run's grid run
     # away (pedestal, seed 0); the rule, fixed before this row ran: tanh (bounded) replaces it in the preset
     # unless on val it is separated below the ReLU row
@@ -41,7 +41,8 @@ ROWS = (
                         overrides={**_DV.overrides, "blocks": "official", "gru_candidate": "tanh"}),
     dataclasses.replace(_DV, name="deepvoxels_official_blocks_occ",
                         label="DeepVoxels, the official blocks and occlusion widths",
-                        overrides={**_DV.overrides, "blocks": "official", "occlusion_widths": "official"}),
+                        overrides={**_DV.overrides, "blocks": "official", "gru_candidate": "relu",
+                                   "occlusion_widths": "official"}),
 )
 REFERENCES = FEATURES.references
 CLAIMS = (

@@ -2,7 +2,7 @@
 training views) every 500 steps up to 4,000 steps, beside nearest neighbour's val PSNR on the same 8
 views, per object, so that a reader sees where, and whether, each object's curve crosses it.
 
-    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/sparse.py run --rows deepvoxels --seeds 0 \\
+    PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/sparse.py run --rows deepvoxels_relu --seeds 0 \\
         --steps 4000 --out experiments/deepvoxels/results/sparse_steps4000            # ≈ 1 h on one core
     .venv/bin/python experiments/deepvoxels/curves.py
 
@@ -124,7 +124,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--records", type=Path, default=HERE / "results" / "sparse_steps4000",
                     help="a results folder with runs/OBJECT/ROW/seedS/curve.csv")
-    ap.add_argument("--row", default="deepvoxels")
+    ap.add_argument("--row", default="deepvoxels_relu", help="the row (the official blocks with ReLU: its seed-0 "
+                    "runs, one of which diverged, motivated the tanh candidate)")
     ap.add_argument("--compact", type=Path, default=HERE / "results" / "sparse",
                     help="records holding the compact row's curves (deepvoxels_compact), drawn beside")
     ap.add_argument("--view-rule", type=Path, default=HERE / "results" / "view_rule.json")

@@ -97,9 +97,10 @@ def reference(kind: str, fraction: float):
     return compute
 
 
-# The 48-view table was trained with the compact nets, before the cpu preset took the official blocks
-# (`blocks.py`, on val); its DeepVoxels rows keep them, so that its records are the rows' runs.
-DENSE_BLOCKS = {"blocks": "compact"}
+# The 48-view table was trained with the compact nets and the ReLU GRU candidate, before the cpu preset took the
+# official blocks and tanh (`blocks.py`, on val); its DeepVoxels rows keep them, so that its records are the
+# rows' runs (a row naming its own candidate keeps it).
+DENSE_BLOCKS = {"blocks": "compact", "gru_candidate": "relu"}
 
 
 def row(name, model, label, *, fraction=1.0, noise=0.0, paper=None, train=None, **over):

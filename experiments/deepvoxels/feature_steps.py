@@ -45,8 +45,9 @@ def main(argv=None) -> int:
     spec = models.get("deepvoxels")
     steps, batches = {}, None
     for f in FEATURES:
-        # the compact nets, those of features.py's rows (measured before the preset took the official blocks)
-        tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1", "feature_size": str(f), "blocks": "compact"})
+        # the compact nets and ReLU, those of features.py's rows (measured before the preset took the official blocks)
+        tc, mc = train.resolve_config(spec, "cpu", {"num_devices": "1", "feature_size": str(f), "blocks": "compact",
+                                                    "gru_candidate": "relu"})
         ds = load_dataset(args.data, "train", image_size=tc.image_size)
         if batches is None:
             batches = [train.train_batch(spec, mc, ds, tc, i) for i in range(args.repeats + 1)]

@@ -12,8 +12,9 @@ training views on the upper hemisphere, 8 val views, seed 0: the cameras the rul
 objects) and the learned baselines' source (the target's nearest training view) are those of
 `experiment.py`; its 48-view table is the dense column beside this one.
 
-DeepVoxels is the cpu preset's, with the official blocks (chosen on val by `blocks.py`); the row
-``deepvoxels_compact`` (the compact nets) is the table trained before that choice.
+DeepVoxels is the cpu preset's: the official blocks and the tanh GRU candidate, each chosen on val by
+`blocks.py`. The rows ``deepvoxels_relu`` (the official blocks, ReLU) and ``deepvoxels_compact`` (the
+compact nets, ReLU) are the tables trained before those choices.
 
 Cost (measured in the records, 2-core machine): DeepVoxels 2,000 steps ≈ 6–7 min per object and seed, a
 baseline 1–2 min.
@@ -36,11 +37,14 @@ VAL_VIEWS = 8  # view_rule.py's VAL_VIEWS: the same val cameras as the rule scor
 # DeepVoxels also scores 4 of its training views at each validation (`TrainConfig.train_eval`: the curve's
 # train/psnr beside val/psnr is its overfitting; the compact row's seed 0 ran without it). The learned
 # baselines would be given the training target itself as their source there, so they do not.
-# DeepVoxels is the cpu preset's, with the official blocks (chosen on val by `blocks.py`); the row with the
-# compact nets is the table trained before that choice, kept beside it.
+# DeepVoxels is the cpu preset's: the official blocks and the tanh GRU candidate (each chosen on val by
+# `blocks.py`). Beside it the tables trained before each choice: the official blocks with the official ReLU
+# candidate (one of its 18 grids ran away), and the compact nets (with ReLU).
 def _deepvoxels(r):
-    over = {k: v for k, v in r.overrides.items() if k != "blocks"} | {"train_eval": True}
-    return (dataclasses.replace(r, label="DeepVoxels (official blocks)", overrides=over),
+    over = {k: v for k, v in r.overrides.items() if k not in ("blocks", "gru_candidate")} | {"train_eval": True}
+    return (dataclasses.replace(r, label="DeepVoxels (official blocks, tanh GRU)", overrides=over),
+            dataclasses.replace(r, name="deepvoxels_relu", label="DeepVoxels, official blocks, ReLU GRU",
+                                overrides={**over, "gru_candidate": "relu"}, main=False),
             dataclasses.replace(r, name="deepvoxels_compact", label="DeepVoxels, compact nets",
                                 overrides={**r.overrides, "train_eval": True}, main=False))
 
@@ -51,7 +55,11 @@ _NAMES = {r.name for r in ROWS + REFERENCES}
 CLAIMS = tuple(c for c in DENSE.claims if c.a in _NAMES and c.b in _NAMES) + tuple(
     ex.Claim(f"{label} beats nearest neighbour (its source)", name, "ref_nn", ("psnr", "ssim"), per_task=True)
     for name, label in (("dv_tatarchenko", "Tatarchenko et al."), ("dv_worrall", "Worrall et al."))) + (
-    ex.Claim("the official blocks beat the compact nets", "deepvoxels", "deepvoxels_compact", ("psnr", "ssim"),
+    ex.Claim("the official blocks beat the compact nets", "deepvoxels_relu", "deepvoxels_compact", ("psnr", "ssim"),
+             per_task=True),
+    ex.Claim("the tanh GRU candidate is not worse than ReLU", "deepvoxels", "deepvoxels_relu", ("psnr", "ssim"),
+             per_task=True),
+    ex.Claim("DeepVoxels with the ReLU GRU beats nearest neighbour", "deepvoxels_relu", "ref_nn", ("psnr", "ssim"),
              per_task=True),
     ex.Claim("DeepVoxels with the compact nets beats nearest neighbour", "deepvoxels_compact", "ref_nn",
              ("psnr", "ssim"), per_task=True))

@@ -179,6 +179,12 @@ ROWS = (
     ex.Row("rgbdgan_pggan_camera_gain_depth3d", "rgbdgan_pggan",
            "PGGAN, the camera code's gain raised, 3D loss on depth only (beyond the paper)",
            {"tensorboard": False, "camera_gain": PGGAN_CAMERA_GAIN, "rgb_grad_3d": False}),
+    # the faithful long run of PGGAN (one seed): the official 32² stage is ~100k steps with the 3D loss on from
+    # step ~2k; 30,000 steps, as StyleGAN's (`results/geometry/long_run/`), checkpoints every 2,000 for
+    # `trajectory.py`
+    ex.Row("rgbdgan_pggan_long", "rgbdgan_pggan", "PGGAN + 3D loss, 30,000 steps (the official 32² schedule)",
+           {"tensorboard": False, "warmup": 2000 / 30000, "ckpt_every": 2000, "keep": 16, "eval_every": 2000},
+           steps=30000),
     # beyond the paper: the same embedding, L_3D shaping the depth only (no gradient to the RGB), switched on
     # once the images follow the camera (`nvs_jax.rgbdgan_curriculum`)
     ex.Row("rgbdgan_stylegan_curriculum", "rgbdgan_stylegan",
