@@ -3,7 +3,7 @@ official recipe at the table's 3,000 steps, its faithful long run at the officia
 variant beyond the paper.
 
     PYOPENGL_PLATFORM=egl python experiments/rgbdgan/criteria.py measure   # the best variants' checkpoints, 1–3 min each
-    python experiments/rgbdgan/criteria.py report                          # criteria.json / .md from the records
+    python experiments/rgbdgan/criteria.py report                          # results/geometry/criteria/ from the records
 
 Sources, each committed:
 - official, 3,000 steps: the table's records (`experiment.py`, 48 objects, 3 seeds). Their checkpoints are
@@ -41,12 +41,15 @@ COMMANDED_DEG = float(np.degrees(0.5))
 DELTA_MAX = COMMANDED_DEG / 3
 BG_NEARER_MAX = 0.10
 
-# generator -> (the official row, its row without the 3D loss, the faithful long run's trajectory or None, why not)
+# generator -> (the official row, its row without the 3D loss, the faithful long run's trajectory and its record
+# (test SWD) or None, why not)
 GENERATORS = {
-    "pggan": ("rgbdgan_pggan", "rgbdgan_pggan_no3d", RESULTS / "geometry" / "long_run_pggan" / "trajectory.json",
-              None),
-    "stylegan": ("rgbdgan_stylegan", "rgbdgan_stylegan_no3d", RESULTS / "geometry" / "long_run" / "trajectory.json",
-                 None),
+    "pggan": ("rgbdgan_pggan", "rgbdgan_pggan_no3d",
+              (RESULTS / "geometry" / "long_run_pggan" / "trajectory.json",
+               RESULTS / "runs" / "rgbdgan_pggan_long" / "seed0" / "metrics.json"), None),
+    "stylegan": ("rgbdgan_stylegan", "rgbdgan_stylegan_no3d",
+                 (RESULTS / "geometry" / "long_run" / "trajectory.json",
+                  RESULTS / "geometry" / "long_run" / "metrics.json"), None),
     "deepvoxels": ("rgbdgan_deepvoxels", "rgbdgan_deepvoxels_no3d", None,
                    "not run: 1.7 s a step on one core, so the official 32² stage (~100k steps) is ~2 days"),
 }
@@ -105,10 +108,13 @@ def judge(label: str, source: str, v: dict, swd, swd_ref, real_relief) -> dict:
             "bg_farther": far, "bg_met": far >= 1.0 - BG_NEARER_MAX,
             "relief_median": rel, "real_relief_median": real_relief,
             "chance": {k: f[k] for k in ("mean", "lo", "hi", "p", "verdict")}, "chance_met": f["verdict"] == "held",
+            "finding": f,
             "swd": None if swd is None else swd[0], "swd_ref": list(swd_ref), "swd_met": swd_ok}
 
 
-def report(out: Path = RESULTS / "geometry") -> list[dict]:
+def report(out: Path = RESULTS / "geometry" / "criteria") -> list[dict]:
+    """criteria.json / .md (the table) and findings.json (the chance findings, Holm-adjusted over the table)
+    in ``out``."""
     from nvs_jax.io import atomic_write_bytes
 
     sys.path.insert(0, str(HERE))
@@ -120,22 +126,21 @@ def report(out: Path = RESULTS / "geometry") -> list[dict]:
     labels = {name: label for name, _, label in rows}
     real = None
     found = []
-    for g, (official, no3d, long_path, why_not) in GENERATORS.items():
+    for g, (official, no3d, long_run, why_not) in GENERATORS.items():
         ref = _swd(table, no3d)
         found.append({"generator": g, **judge(labels[official], "table records, 3,000 steps", _from_records(official),
                                               _swd(table, official), ref, None)})
-        if long_path is not None and long_path.is_file():
-            rec = json.loads(long_path.read_text())
+        if long_run is not None and long_run[0].is_file():
+            rec = json.loads(long_run[0].read_text())
             last = max(rec["steps"], key=int)
             real = rec["real_relief_median"]
-            lm = json.loads((long_path.parent / "metrics.json").read_text())["metrics"]["swd"]["mean"] \
-                if (long_path.parent / "metrics.json").is_file() else None
+            lm = json.loads(long_run[1].read_text())["metrics"]["swd"]["mean"] if long_run[1].is_file() else None
             found.append({"generator": g, **judge(f"{labels[official]}, long run", f"trajectory, step {last}",
                                                   _from_trajectory([rec["steps"][last]["per_example"]]),
                                                   None if lm is None else (lm, None), ref, real)})
         else:
             found.append({"generator": g, "label": f"{labels[official]}, long run",
-                          "source": why_not or f"not measured yet: {long_path.relative_to(ROOT)}"})
+                          "source": why_not or f"not measured yet: {long_run[0].relative_to(ROOT)}"})
         best = best_variant(rows, findings, g)
         paths = [BEST_DIR / best / f"seed{s}" / "trajectory.json" for s in range(3)]
         if all(p.is_file() for p in paths):
@@ -165,7 +170,11 @@ def report(out: Path = RESULTS / "geometry") -> list[dict]:
                      f"{f['pose_rec_err_deg']:.1f}{mark(f['delta_met'])} | {f['bg_farther']:.2f}{mark(f['bg_met'])} | "
                      f"{'not recorded' if rel is None else f'{rel:.3f}'} | {c['mean']:+.3g} [{c['lo']:+.3g}, "
                      f"{c['hi']:+.3g}]{mark(f['chance_met'])} | {swd} ({ref}){mark(f['swd_met'])} |")
+    from nvs_jax import results
+
     out.mkdir(parents=True, exist_ok=True)
+    chance = results.adjust([f.pop("finding") for f in found if "finding" in f])
+    atomic_write_bytes(out / "findings.json", json.dumps(chance, indent=1).encode())
     atomic_write_bytes(out / "criteria.json", json.dumps(found, indent=1).encode())
     atomic_write_bytes(out / "criteria.md", ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
