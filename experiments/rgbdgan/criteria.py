@@ -51,7 +51,7 @@ GENERATORS = {
                  (RESULTS / "geometry" / "long_run" / "trajectory.json",
                   RESULTS / "geometry" / "long_run" / "metrics.json"), None),
     "deepvoxels": ("rgbdgan_deepvoxels", "rgbdgan_deepvoxels_no3d", None,
-                   "not run: 1.7 s a step on one core, so the official 32² stage (~100k steps) is ~2 days"),
+                   "not run: 0.78 s a step idle, 1.7 s beside another run, so the official 32² stage (~100k steps) is 22–47 h"),
 }
 CHANCE_SUFFIX = " obeys its camera (beats its own chance level)"
 
