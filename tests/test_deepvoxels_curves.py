@@ -16,7 +16,7 @@ def curves():
 
 
 def _write_run(root: Path, obj: str, rows):
-    d = root / "runs" / obj / "deepvoxels" / "seed0"
+    d = root / "runs" / obj / "deepvoxels_relu" / "seed0"  # curves.py's default row
     d.mkdir(parents=True)
     lines = ["step,minutes,loss,val/psnr,train/psnr"]
     for step, val, tr in rows:  # the trainer's layout: val and training-view scores on rows of their own

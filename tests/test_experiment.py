@@ -254,7 +254,8 @@ def test_feature_resolution_spec_gives_the_wider_row_the_same_wall_time():
     assert wide.steps == round(2000 * times["16"]["step_s"] / times["32"]["step_s"])
     assert {k: v for k, v in wide.overrides.items() if base.overrides.get(k) != v} == {"feature_size": 32}
     sparse = ex.load(root / "sparse.py")
-    assert [r.name for r in sparse.rows if r.overrides.get("train_eval")] == ["deepvoxels", "deepvoxels_compact"]
+    assert [r.name for r in sparse.rows if r.overrides.get("train_eval")] == ["deepvoxels", "deepvoxels_relu",
+                                                                             "deepvoxels_compact"]
 
 
 def test_deepvoxels_tables_trained_before_the_official_blocks_keep_the_compact_nets():
