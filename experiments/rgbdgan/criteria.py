@@ -71,6 +71,14 @@ def best_variant(rows, findings, generator: str) -> str:
     return min(cands, key=lambda n: pooled[n]["mean"])
 
 
+def _spec():
+    """The table's rows as (name, model, label) and its findings (`experiment.py`, its committed findings.json)."""
+    from nvs_jax import experiment as ex
+
+    rows = [(r.name, r.model, r.label) for r in ex.load_module(HERE / "experiment.py").ROWS]
+    return rows, json.loads((RESULTS / "findings.json").read_text())
+
+
 def _from_records(row: str):
     """Per seed [S, N]: recovered-Δ error, background nearer, az error and its chance reading (the table's)."""
     from nvs_jax import results
@@ -115,13 +123,10 @@ def judge(label: str, source: str, v: dict, swd, swd_ref, real_relief) -> dict:
 def report(out: Path = RESULTS / "geometry" / "criteria") -> list[dict]:
     """criteria.json / .md (the table) and findings.json (the chance findings, Holm-adjusted over the table)
     in ``out``."""
+    from nvs_jax import results
     from nvs_jax.io import atomic_write_bytes
 
-    sys.path.insert(0, str(HERE))
-    import experiment as spec
-
-    rows = [(r.name, r.model, r.label) for r in spec.ROWS]
-    findings = json.loads((RESULTS / "findings.json").read_text())
+    rows, findings = _spec()
     table = next(iter(json.loads((RESULTS / "results.json").read_text())["tables"].values()))
     labels = {name: label for name, _, label in rows}
     real = None
@@ -170,8 +175,6 @@ def report(out: Path = RESULTS / "geometry" / "criteria") -> list[dict]:
                      f"{f['pose_rec_err_deg']:.1f}{mark(f['delta_met'])} | {f['bg_farther']:.2f}{mark(f['bg_met'])} | "
                      f"{'not recorded' if rel is None else f'{rel:.3f}'} | {c['mean']:+.3g} [{c['lo']:+.3g}, "
                      f"{c['hi']:+.3g}]{mark(f['chance_met'])} | {swd} ({ref}){mark(f['swd_met'])} |")
-    from nvs_jax import results
-
     out.mkdir(parents=True, exist_ok=True)
     chance = results.adjust([f.pop("finding") for f in found if "finding" in f])
     atomic_write_bytes(out / "findings.json", json.dumps(chance, indent=1).encode())
@@ -183,13 +186,10 @@ def report(out: Path = RESULTS / "geometry" / "criteria") -> list[dict]:
 
 def measure(workdirs: Path, data: Path) -> None:
     """`trajectory.py` on the 3,000-step checkpoint of each seed of each generator's best variant."""
-    import trajectory
+    from nvs_jax import experiment as ex
 
-    sys.path.insert(0, str(HERE))
-    import experiment as spec
-
-    rows = [(r.name, r.model, r.label) for r in spec.ROWS]
-    findings = json.loads((RESULTS / "findings.json").read_text())
+    trajectory = ex.load_module(HERE / "trajectory.py")
+    rows, findings = _spec()
     for g in GENERATORS:
         best = best_variant(rows, findings, g)
         for s in range(3):
@@ -207,7 +207,6 @@ def main(argv=None) -> int:
     p.add_argument("--workdirs", default="out/rgbdgan_runs", help="the table's work dirs (experiment.py's)")
     p.add_argument("--data", default=str(HERE / "data"))
     args = p.parse_args(argv)
-    sys.path.insert(0, str(HERE))
     if args.command == "measure":
         measure(Path(args.workdirs), Path(args.data))
     report()
