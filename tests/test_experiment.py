@@ -273,7 +273,9 @@ def test_deepvoxels_tables_trained_before_the_official_blocks_keep_the_compact_n
     for name in ("deepvoxels/experiment.py", "deepvoxels/features.py", "deepvoxels/sparse_ablations.py",
                  "deepvoxels/pose_lr.py", "compare/experiment.py"):
         e = ex.load(root / name)
-        dv_rows = [r for r in e.rows if r.model.startswith("deepvoxels")]
+        preset = ("deepvoxels",) if name.endswith("sparse_ablations.py") else ()  # sparse.py's preset row
+        dv_rows = [r for r in e.rows if r.model.startswith("deepvoxels") and not r.name.endswith("_official")
+                   and r.name not in preset]
         assert dv_rows and all(r.overrides.get("blocks") == "compact" for r in dv_rows), name
         assert all(r.overrides.get("gru_candidate") == ("tanh" if "tanh" in r.name else "relu") for r in dv_rows), name
     blocks = ex.load(root / "deepvoxels" / "blocks.py")
@@ -284,6 +286,12 @@ def test_deepvoxels_tables_trained_before_the_official_blocks_keep_the_compact_n
     assert sparse["deepvoxels_relu"].overrides["gru_candidate"] == "relu" and "blocks" not in sparse["deepvoxels_relu"].overrides
     assert sparse["deepvoxels_compact"].overrides["blocks"] == "compact"
     assert sparse["deepvoxels_compact"].overrides["gru_candidate"] == "relu"
+    # sparse_ablations.py: its rows named *_official are the preset's, against sparse.py's preset row.
+    abl = ex.load(root / "deepvoxels" / "sparse_ablations.py")
+    official = [r for r in abl.rows if r.name.endswith("_official")]
+    assert len(official) == 5 and "deepvoxels" in {r.name for r in abl.rows}
+    assert not any({"blocks", "gru_candidate"} & set(r.overrides) for r in official)
+    assert all(c.a in ("deepvoxels",) or c.a.endswith("_official") for c in abl.claims if c.b.endswith("_official"))
 
 
 def test_lanes_alternate_each_row_between_tasks():

@@ -5,13 +5,15 @@
     PYOPENGL_PLATFORM=egl .venv/bin/python experiments/deepvoxels/features.py run --lanes 2
     .venv/bin/python experiments/deepvoxels/features.py report
 
-Why: the ground truth pushed through 16² and bilinearly back scores 24.8 / 25.0 / 20.6 dB (pedestal /
-chair / mug), through 32² 28.9 / 29.6 / 24.7 dB — the 16² maps cap what DeepVoxels can render. A 32²
+Why: the ground truth pushed through 16² and bilinearly back scores 25.3 / 24.8 / 21.1 dB on val (chair /
+pedestal / mug), through 32² 30.0 / 29.1 / 25.4 dB (`resolution_cap.py`) — the 16² maps bound what a
+bilinear upsampling of them can carry (the rendering net's learned upsampling is not bound by it). A 32²
 step costs 4.6× a 16² one (`results/features/step_time.json`, one core), so at equal wall time the 32²
 row gets 2,000 / 4.6 ≈ 430 steps. Scored on the val split (8 views per object, the cameras
 `view_rule.py` scored), each view its own cluster, three of `sparse.py`'s objects (cube, chair, mug: a
 box, thin legs, a curved handle), seed 0; the official ratio (features at ⅛ of the image) would be 8²
-at 64², below the preset, and is not run.
+at 64², whose ceiling (15.4–23.8 dB on val, `resolution_cap.py`) is above the preset's spiral renders on
+five of the six objects; it is not run.
 
 The 16² row also has seed 1 (`run --rows deepvoxels --seeds 1`), which `blocks.py` pairs with.
 

@@ -14,6 +14,10 @@ compared with nearest neighbour on the same 5 views as well as with DeepVoxels o
 paper, the noisy poses refined jointly with the model (`DeepVoxelsConfig.pose_refine`, its rate chosen
 on val by `pose_lr.py`), with the rotation error before and after in its records.
 
+Two sets of rows: the cpu preset's nets (the official blocks and the tanh GRU candidate, rows ``*_official``,
+paired with sparse.py's ``deepvoxels`` row), and the compact nets the table was first measured with (paired
+with sparse.py's ``deepvoxels_compact``). The joint refinement's rate was chosen on val with the compact nets.
+
 Cost (measured in the records, 2-core machine): a DeepVoxels run ≈ 4–8 min per object and seed; the
 45 runs ≈ 2 h on two lanes.
 """
@@ -32,14 +36,16 @@ SPARSE = ex.load(HERE / "sparse.py")
 OBJECTS = ("cube", "chair", "mug")
 IMAGE = ("psnr", "ssim")
 
-# Measured with the compact nets, before `blocks.py` chose the official blocks for the cpu preset: the
-# DeepVoxels row is sparse.py's compact row, and every ablation keeps its nets.
+# Two sets of rows, each against its own DeepVoxels row of sparse.py: the cpu preset's nets (the official
+# blocks, the tanh GRU candidate; rows named ``*_official``), and the compact nets the table was first
+# measured with, before `blocks.py` chose the official blocks (every compact ablation keeps its nets).
 _DV = next(r for r in SPARSE.rows if r.name == "deepvoxels_compact")
+_PRESET = next(r for r in SPARSE.rows if r.name == "deepvoxels")
 
 
-def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, paper=None, train=None, **over):
+def ablation(name, label, model="deepvoxels", *, fraction=1.0, noise=0.0, paper=None, train=None, base=_DV, **over):
     prepare = DENSE.views(fraction, noise) if fraction < 1.0 or noise > 0 else None
-    return ex.Row(name, model, label, {**_DV.overrides, **over}, prepare=prepare, paper=paper or {}, train=train)
+    return ex.Row(name, model, label, {**base.overrides, **over}, prepare=prepare, paper=paper or {}, train=train)
 
 
 def joint_refined(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clean_ds):
@@ -68,14 +74,25 @@ def joint_refined(spec, train_ds, workdir, train_cfg, model_cfg, val_ds, clean_d
 POSE_LR = 3e-3  # the joint refinement's Adam rate, chosen on val by pose_lr.py (the largest of its three)
 
 
+def _ablations(suffix="", label="", base=_DV):
+    return (
+        ablation(f"deepvoxels_no_occlusion{suffix}", f"DeepVoxels{label}, no occlusion net", "deepvoxels_no_occlusion",
+                 base=base),
+        ablation(f"deepvoxels_grid8{suffix}", f"DeepVoxels{label}, grid 8³ (D 16)", grid_resolution=8,
+                 paper={"psnr": 30.13}, base=base),
+        ablation(f"deepvoxels_views5{suffix}", f"DeepVoxels{label}, 5 of the 10 views", fraction=0.5, base=base),
+        ablation(f"deepvoxels_noise5{suffix}", f"DeepVoxels{label}, training rotations ±5°", noise=5.0,
+                 paper={"psnr": 23.33}, base=base),
+        ablation(f"deepvoxels_noise5_joint{suffix}", f"DeepVoxels{label}, ±5°, rotations refined jointly with the model",
+                 noise=5.0, train=joint_refined, pose_refine=True, pose_lr=POSE_LR, base=base))
+
+
 ROWS = (
+    dataclasses.replace(_PRESET, label="DeepVoxels (10 views, sparse.py's row: official blocks, tanh GRU)",
+                        records=SPARSE.out),
+    *_ablations("_official", " (official blocks, tanh)", _PRESET),
     dataclasses.replace(_DV, label="DeepVoxels (10 views, sparse.py's compact row)", records=SPARSE.out),
-    ablation("deepvoxels_no_occlusion", "DeepVoxels, no occlusion net", "deepvoxels_no_occlusion"),
-    ablation("deepvoxels_grid8", "DeepVoxels, grid 8³ (D 16)", grid_resolution=8, paper={"psnr": 30.13}),
-    ablation("deepvoxels_views5", "DeepVoxels, 5 of the 10 views", fraction=0.5),
-    ablation("deepvoxels_noise5", "DeepVoxels, training rotations ±5°", noise=5.0, paper={"psnr": 23.33}),
-    ablation("deepvoxels_noise5_joint", "DeepVoxels, ±5°, rotations refined jointly with the model", noise=5.0,
-             train=joint_refined, pose_refine=True, pose_lr=POSE_LR),
+    *_ablations(),
 )
 REFERENCES = (
     next(r for r in SPARSE.references if r.name == "ref_nn"),
@@ -87,15 +104,20 @@ def claim(text, a, b, metrics=IMAGE):
     return ex.Claim(text, a, b, metrics, per_task=True)
 
 
-CLAIMS = (
-    claim("the occlusion net helps", "deepvoxels_compact", "deepvoxels_no_occlusion", IMAGE + ("abs_rel",)),
-    claim("a finer grid helps (16³ vs 8³)", "deepvoxels_compact", "deepvoxels_grid8", IMAGE + ("abs_rel",)),
-    claim("more views help (10 vs 5)", "deepvoxels_compact", "deepvoxels_views5"),
-    claim("pose noise hurts (0 vs ±5°)", "deepvoxels_compact", "deepvoxels_noise5"),
-    claim("joint pose refinement recovers ±5° noise", "deepvoxels_noise5_joint", "deepvoxels_noise5"),
-    claim("DeepVoxels beats nearest neighbour", "deepvoxels_compact", "ref_nn"),
-    claim("DeepVoxels on 5 views beats nearest neighbour on them", "deepvoxels_views5", "ref_nn_views5"),
-)
+def _claims(dv, suffix="", nets=""):
+    return (
+        claim(f"the occlusion net helps{nets}", dv, f"deepvoxels_no_occlusion{suffix}", IMAGE + ("abs_rel",)),
+        claim(f"a finer grid helps (16³ vs 8³){nets}", dv, f"deepvoxels_grid8{suffix}", IMAGE + ("abs_rel",)),
+        claim(f"more views help (10 vs 5){nets}", dv, f"deepvoxels_views5{suffix}"),
+        claim(f"pose noise hurts (0 vs ±5°){nets}", dv, f"deepvoxels_noise5{suffix}"),
+        claim(f"joint pose refinement recovers ±5° noise{nets}", f"deepvoxels_noise5_joint{suffix}",
+              f"deepvoxels_noise5{suffix}"),
+        claim(f"DeepVoxels beats nearest neighbour{nets}", dv, "ref_nn"),
+        claim(f"DeepVoxels on 5 views beats nearest neighbour on them{nets}", f"deepvoxels_views5{suffix}",
+              "ref_nn_views5"))
+
+
+CLAIMS = _claims("deepvoxels", "_official", " (official blocks)") + _claims("deepvoxels_compact", nets=" (compact nets)")
 
 EXPERIMENT = ex.Experiment(
     name="deepvoxels_sparse_ablations", title="DeepVoxels' ablations at 10 training views, three objects, cpu preset",
@@ -104,7 +126,7 @@ EXPERIMENT = ex.Experiment(
     columns=SPARSE.columns, clusters=SPARSE.clusters, strata=SPARSE.strata,
     pool=True, curve=SPARSE.curve,
     note="64², 10 training views per object (sparse.py's data), the 24-view spiral scored; cpu preset, batch 1. "
-         "\"all\" pools the three objects. The DeepVoxels row is sparse.py's records.",
+         "\"all\" pools the three objects. The DeepVoxels rows are sparse.py's records.",
     out=str(HERE / "results" / "sparse_ablations"), workdirs="out/deepvoxels_sparse_ablations_runs")
 
 if __name__ == "__main__":
