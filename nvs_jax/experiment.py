@@ -584,7 +584,8 @@ def table(experiment: Experiment, per: dict, recs: dict) -> list[dict]:
                      "seeds": len(per[name]), "examples": int(np.asarray(per[name][0]["index"]).size), "metrics": stats, "paper": dict(experiment.paper.get(name, {})),
                      "training_views": recs[name][0].get("training_views"),
                      "step_time_s": float(np.median([1.0 / s for s in sps])) if sps else None,
-                     "train_time_s": float(np.median(tts)) if tts else None})
+                     "train_time_s": float(np.median(tts)) if tts else None,
+                     "resumed": sum(1 for r in recs[name] if (r.get("resumed_from") or 0) > 0)})
     return rows
 
 
@@ -624,13 +625,15 @@ def table_markdown(experiment: Experiment, rows: list[dict], directions: Mapping
                 cell = f"**{cell}**"
             cells.append(cell + (f" ({k})" if r["learned"] and k < r["seeds"] else ""))
         step = "—" if r["step_time_s"] is None else f"{r['step_time_s']:.{experiment.step_digits}f} s"
-        tt = "—" if r["train_time_s"] is None else f"{r['train_time_s'] / 60:.1f} min"
+        tt = "—" if r["train_time_s"] is None else f"{r['train_time_s'] / 60:.1f} min" + "†" * bool(r.get("resumed"))
         cells += [step, tt]
         if has_paper:
             cells.append(" / ".join(f"{r['paper'][k]:g}" if k in r["paper"] else "—" for k in on_paper)
                          if r["paper"] else "—")
         lines.append(f"| {r['label']} | {r['seeds'] if r['learned'] else '—'} | "
                      + (f"{r.get('examples')} | " if scored else "") + " | ".join(cells) + " |")
+    if any(r.get("resumed") and r["train_time_s"] is not None for r in rows):
+        lines += ["", "† resumed runs among the seeds: a record's train time is its last sitting's, not the run's."]
     return lines
 
 

@@ -93,6 +93,25 @@ def test_run_records_each_row_and_seed_resumes_and_reports(tmp_path):
     assert (out / "grid.png").is_file() and (out / "curves.png").is_file()
 
 
+def test_a_resumed_runs_train_time_is_marked_as_its_last_sitting(tmp_path):
+    """A run resumed from its work dir records its last sitting's time alone: the table marks that cell
+    (†) and says so under the table; runs trained in one go are not marked (breaks if the mark is dropped
+    or put on every row)."""
+    out, work = tmp_path / "results", tmp_path / "work"
+    short = toy_experiment(seeds=(0,))
+    ex.run(short, out=out, workdirs=work)
+    ex.report(short, out=out)
+    assert "†" not in (out / "results.md").read_text()
+    longer = toy_experiment(seeds=(0,), steps=4)
+    ex.run(longer, out=out, workdirs=work)
+    assert results.read_record(out / "runs/fast/seed0")["resumed_from"] == 2
+    ex.report(longer, out=out)
+    md = (out / "results.md").read_text()
+    line = next(x for x in md.splitlines() if x.startswith(f"| {longer.labels['fast']} |"))
+    assert line.rstrip(" |").split("|")[-2].strip().endswith("min†")
+    assert "last sitting" in md and not any("†" in x for x in md.splitlines() if x.startswith("| grey |"))
+
+
 def test_a_grown_task_is_rescored_keeping_what_the_training_measured(tmp_path):
     """A record of another task (the task grew) is stale: the finished run resumes, trains nothing and
     is scored again; its time, rate and resume point stay those the training measured."""
