@@ -92,7 +92,7 @@ ROWS = (
                         records=SPARSE.out),
     *_ablations("_official", " (official blocks, tanh)", _PRESET),
     dataclasses.replace(_DV, label="DeepVoxels (10 views, sparse.py's compact row)", records=SPARSE.out),
-    *_ablations(),
+    *_ablations("", " (compact nets)"),
 )
 REFERENCES = (
     next(r for r in SPARSE.references if r.name == "ref_nn"),
