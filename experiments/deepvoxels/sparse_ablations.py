@@ -18,8 +18,8 @@ Two sets of rows: the cpu preset's nets (the official blocks and the tanh GRU ca
 paired with sparse.py's ``deepvoxels`` row), and the compact nets the table was first measured with (paired
 with sparse.py's ``deepvoxels_compact``). The joint refinement's rate was chosen on val with the compact nets.
 
-Cost (measured in the records, 2-core machine): a DeepVoxels run ≈ 4–8 min per object and seed; the
-45 runs ≈ 2 h on two lanes.
+Cost (measured in the records, 2-core machine): a DeepVoxels run ≈ 3–8 min per object and seed (the 8³
+grid 2.6 min); each set's 45 runs ≈ 2 h on two lanes. The official set's joint-refinement row is not run yet.
 """
 
 from __future__ import annotations
